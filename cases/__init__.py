@@ -1,0 +1,1 @@
+"""Bundled case files (plain JSON, format cvfit.case/1): copy one and edit it."""

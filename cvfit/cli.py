@@ -1,0 +1,175 @@
+"""The ``cvfit`` command line: plain functions doing the work, typer only at the edge.
+
+Exit codes: 0 success, 2 bad input (one line naming the field; no output file is written),
+1 solver failure.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from . import __version__
+from .schema import DATASETS, Case, InputError, json_schema, load
+
+app = typer.Typer(
+    name="cvfit",
+    help="Estimate left-ventricle elastances from non-invasive measurements of one heartbeat.",
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+
+
+# --------------------------------------------------------------------------------------------
+# Plain functions (also used by tests and benchmarks)
+
+
+def bundled_cases() -> dict[str, str]:
+    """Bundled case name -> JSON text."""
+    out = {}
+    for f in resources.files("cvfit.cases").iterdir():
+        if f.name.endswith(".json"):
+            out[f.name[:-5]] = f.read_text()
+    return out
+
+
+def load_case(case: str) -> Case:
+    """A bundled case by name, or a case file by path."""
+    from .schema import parse
+
+    cases = bundled_cases()
+    if case in cases:
+        return parse(Case, cases[case], f"case {case}")
+    if Path(case).exists() or case.endswith(".json") or "/" in case:
+        return load(Case, case)
+    raise InputError(f"case: unknown case {case!r}; bundled cases: {', '.join(sorted(cases))}, or give a case file path")
+
+
+def write_output(text: str, out: str) -> None:
+    """Write ``text`` to ``out`` (``-`` = stdout) atomically: a temporary file, then rename."""
+    if out == "-":
+        sys.stdout.write(text)
+        sys.stdout.flush()
+        return
+    import os
+    import tempfile
+
+    path = Path(out)
+    if path.is_dir():
+        raise InputError(f"--out: {out} is a directory")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.exists():
+        raise InputError(f"--out: directory {parent} does not exist")
+    fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+_FLAT_LIST = re.compile(r"\[\s+([^\[\]{}]*?)\s+\]")
+
+
+def dumps(obj) -> str:
+    """JSON with indented structure and each list of scalars on one line; NaN/inf refused."""
+    text = json.dumps(obj, indent=1, allow_nan=False)
+    return _FLAT_LIST.sub(lambda m: "[" + " ".join(m.group(1).split()) + "]", text) + "\n"
+
+
+def _fail(msg: str, code: int):
+    from rich.console import Console
+
+    Console(stderr=True, soft_wrap=True).print(f"[bold red]error[/]: {msg}", highlight=False, markup=True)
+    raise typer.Exit(code)
+
+
+def _run(fn):
+    """Turn domain errors into a message and an exit code."""
+    from .solve import SolverError
+
+    try:
+        return fn()
+    except InputError as e:
+        _fail(str(e), 2)
+    except SolverError as e:
+        _fail(f"solver: {e}", 1)
+
+
+# --------------------------------------------------------------------------------------------
+# Commands
+
+
+def _version(value: bool):
+    if value:
+        typer.echo(f"cvfit {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[
+        Optional[bool],
+        typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit."),
+    ] = None,
+):
+    """cvfit: lumped-parameter circulation model fits from one heartbeat."""
+
+
+@app.command()
+def synth(
+    case: Annotated[str, typer.Argument(help="Bundled case (healthy, aortic_stenosis, mitral_regurgitation) or a case file.")],
+    dataset: Annotated[str, typer.Option("--dataset", "-d", help="Channels to write: D1 (pressure + volumes), D2 (pressure + valve flows), D3 (all).")] = "D3",
+    seed: Annotated[Optional[int], typer.Option("--seed", "-s", help="Noise seed (>= 0); same seed, same bytes.")] = 0,
+    noise_free: Annotated[bool, typer.Option("--noise-free", help="Write the noise-free beat (no seed needed).")] = False,
+    out: Annotated[str, typer.Option("--out", "-o", help="Output patient file, or - for stdout.")] = "-",
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Do not print the physiology summary to stderr.")] = False,
+):
+    """Generate a synthetic patient file: steady-state beat, 100 Hz, the study's noise."""
+
+    def work():
+        from .synth import synthesize
+
+        if dataset not in DATASETS:
+            raise InputError(f"--dataset: unknown dataset {dataset!r}; choose one of {', '.join(DATASETS)}")
+        if seed is not None and seed < 0:
+            raise InputError(f"--seed: must be >= 0, got {seed}")
+        c = load_case(case)
+        patient = synthesize(c, dataset, None if noise_free else seed, noise=not noise_free)
+        text = dumps(patient.model_dump(mode="json", exclude_none=True))
+        write_output(text, out)
+        if not quiet:
+            from .report import print_physiology
+
+            print_physiology(patient)
+
+    _run(work)
+
+
+@app.command()
+def schema(
+    which: Annotated[str, typer.Argument(help="patient or case")] = "patient",
+):
+    """Print the JSON Schema of the patient file (or the case file)."""
+    _run(lambda: write_output(dumps(json_schema(which)), "-"))
+
+
+@app.command()
+def parameters():
+    """Print the parameter registry: name, unit, nominal, bounds, description, source."""
+    from .report import print_registry
+
+    print_registry()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,266 @@
+"""File formats at the edge of cvfit: case files and patient files (pydantic v2).
+
+A **case file** describes a synthetic patient to generate: parameter overrides of the
+registry's nominal values, the heart period, and an initial guess of the 14 states for the
+periodic-steady-state search.
+
+A **patient file** is what ``cvfit synth`` writes and ``cvfit estimate`` reads: measured
+channels (unit, sample times, values) over one heart period, scalar measurements, parameters
+known for this patient (e.g. a valve opening fraction from echo), and -- for synthetic data
+only -- a ``truth`` block with the generating parameters.
+
+Every validation error names the field; :func:`load` turns pydantic's errors into one line.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from . import registry as reg
+
+#: Channels a patient file may carry: name -> unit. Arterial pressure is the systemic
+#: artery pressure P_SAT of the model (sec. 2.2.2 and table 3).
+CHANNEL_UNITS: dict[str, str] = {
+    "P_SAT": "mmHg",
+    "V_lv": "mL", "V_la": "mL", "V_rv": "mL", "V_ra": "mL",
+    "Q_ao": "mL/s", "Q_mi": "mL/s", "Q_po": "mL/s", "Q_ti": "mL/s",
+    "P_lv": "mmHg",
+}
+
+#: The study's datasets (table 3).
+DATASETS: dict[str, tuple[str, ...]] = {
+    "D1": ("P_SAT", "V_la", "V_lv", "V_ra", "V_rv"),
+    "D2": ("P_SAT", "Q_ao", "Q_mi", "Q_po", "Q_ti"),
+    "D3": ("P_SAT", "V_la", "V_lv", "V_ra", "V_rv", "Q_ao", "Q_mi", "Q_po", "Q_ti"),
+}
+
+#: Scalar measurements a patient file may carry (name -> unit, meaning). They stand in for
+#: channels that a dataset lacks when the initial state is built (sec. 2.2.2).
+SCALARS: dict[str, tuple[str, str]] = {
+    "EDV_lv": ("mL", "LV end-diastolic volume = V_lv at t = 0 (onset of ventricular systole)"),
+    "EDV_rv": ("mL", "RV end-diastolic volume = V_rv at t = 0"),
+    "V_la_ed": ("mL", "LA volume at ventricular end-diastole (t = 0)"),
+    "V_ra_ed": ("mL", "RA volume at ventricular end-diastole (t = 0)"),
+    "SV_lv": ("mL", "LV forward stroke volume (Doppler: integral of aortic flow over a beat)"),
+    "SV_rv": ("mL", "RV forward stroke volume (integral of pulmonary flow over a beat)"),
+}
+
+PATIENT_FORMAT = "cvfit.patient/1"
+CASE_FORMAT = "cvfit.case/1"
+
+
+class InputError(ValueError):
+    """Bad user input: the message is one line that names the field and the problem."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _finite(name: str, values) -> None:
+    for i, v in enumerate(values):
+        if not math.isfinite(v):
+            raise ValueError(f"{name}[{i}] is not finite ({v})")
+
+
+class Channel(_Strict):
+    """One measured waveform over one heart period."""
+
+    unit: str = Field(description="unit of `values`; must be the channel's unit (see CHANNEL_UNITS)")
+    t: list[float] = Field(min_length=2, description="sample times [s], strictly increasing, in [0, heart_period)")
+    values: list[float] = Field(min_length=2, description="measured values, one per sample time")
+    noise_sd: float | None = Field(default=None, gt=0, description="measurement noise SD, in `unit` (optional)")
+
+    @model_validator(mode="after")
+    def _check(self):
+        _finite("t", self.t)
+        _finite("values", self.values)
+        if len(self.t) != len(self.values):
+            raise ValueError(f"t has {len(self.t)} samples but values has {len(self.values)}")
+        if any(b <= a for a, b in zip(self.t, self.t[1:])):
+            raise ValueError("t must be strictly increasing")
+        if self.t[0] < 0:
+            raise ValueError(f"t[0] = {self.t[0]} is negative")
+        return self
+
+
+class Truth(_Strict):
+    """What generated a synthetic patient file (absent for real measurements)."""
+
+    case: str
+    dataset: str
+    seed: int | None
+    noise: bool
+    parameters: dict[str, float] = Field(description="the full parameter vector, registry names")
+    initial_state: dict[str, float] = Field(description="the periodic steady state at t = 0")
+    beats_to_steady_state: int
+    physiology: dict[str, float] = Field(description="noise-free summary: SV, EF, pressures, CO")
+
+
+class Patient(_Strict):
+    """A patient file: measurements of one heartbeat (``format`` = cvfit.patient/1)."""
+
+    format: Literal["cvfit.patient/1"] = PATIENT_FORMAT
+    id: str = Field(default="patient", min_length=1)
+    heart_period: float = Field(gt=0.2, le=3.0, description="heart period T [s] (60 / heart rate)")
+    channels: dict[str, Channel] = Field(min_length=1)
+    scalars: dict[str, float] = Field(default_factory=dict, description="scalar measurements, see SCALARS")
+    known_parameters: dict[str, float] = Field(
+        default_factory=dict, description="parameters known for this patient (registry names), fixed in fits")
+    truth: Truth | None = None
+
+    @field_validator("channels")
+    @classmethod
+    def _channels(cls, v: dict[str, Channel]):
+        for name, ch in v.items():
+            if name not in CHANNEL_UNITS:
+                raise ValueError(f"unknown channel {name!r}; known: {', '.join(CHANNEL_UNITS)}")
+            if ch.unit != CHANNEL_UNITS[name]:
+                raise ValueError(f"{name}.unit is {ch.unit!r}, expected {CHANNEL_UNITS[name]!r}")
+            if name[0] == "V" and min(ch.values) <= 0:
+                raise ValueError(f"{name}.values must be > 0 (a volume)")
+        return v
+
+    @field_validator("scalars")
+    @classmethod
+    def _scalars(cls, v: dict[str, float]):
+        for name, val in v.items():
+            if name not in SCALARS:
+                raise ValueError(f"unknown scalar {name!r}; known: {', '.join(SCALARS)}")
+            if not math.isfinite(val) or val <= 0:
+                raise ValueError(f"{name} must be a finite positive number, got {val}")
+        return v
+
+    @field_validator("known_parameters")
+    @classmethod
+    def _known(cls, v: dict[str, float]):
+        return _check_parameters(v)
+
+    @model_validator(mode="after")
+    def _times(self):
+        for name, ch in self.channels.items():
+            if ch.t[-1] >= self.heart_period:
+                raise ValueError(
+                    f"channels.{name}.t: last sample {ch.t[-1]} s is not inside one heart period "
+                    f"(heart_period = {self.heart_period} s)")
+        return self
+
+
+def _check_parameters(v: dict[str, float]) -> dict[str, float]:
+    for name, val in v.items():
+        if name not in reg.BY_NAME:
+            raise ValueError(f"unknown parameter {name!r}")
+        if not math.isfinite(val):
+            raise ValueError(f"{name} is not finite")
+        if name == "T":
+            raise ValueError("T is set by heart_period, not as a parameter")
+        if val < 0:
+            raise ValueError(f"{name} = {val} is negative")
+    return v
+
+
+class Case(_Strict):
+    """A case file: a synthetic patient to generate (``format`` = cvfit.case/1)."""
+
+    format: Literal["cvfit.case/1"] = CASE_FORMAT
+    name: str = Field(min_length=1)
+    description: str = ""
+    heart_period: float = Field(default=1.0, gt=0.2, le=3.0, description="heart period T [s]")
+    parameters: dict[str, float] = Field(
+        default_factory=dict, description="overrides of the registry's nominal values")
+    known_parameters: list[str] = Field(
+        default_factory=list,
+        description="parameters a clinician would measure for this patient (written to the patient file)")
+    initial_state: dict[str, float] = Field(description="initial guess of the 14 states for the steady-state search")
+
+    @field_validator("parameters")
+    @classmethod
+    def _params(cls, v):
+        return _check_parameters(v)
+
+    @field_validator("known_parameters")
+    @classmethod
+    def _known(cls, v):
+        for n in v:
+            if n not in reg.BY_NAME:
+                raise ValueError(f"unknown parameter {n!r}")
+        return v
+
+    @field_validator("initial_state")
+    @classmethod
+    def _state(cls, v):
+        missing = [s for s in reg.STATES if s not in v]
+        extra = [s for s in v if s not in reg.STATES]
+        if extra:
+            raise ValueError(f"unknown state {extra[0]!r}; states: {', '.join(reg.STATES)}")
+        if missing:
+            raise ValueError(f"missing state(s) {', '.join(missing)}")
+        for s, val in v.items():
+            if not math.isfinite(val):
+                raise ValueError(f"{s} is not finite")
+            if s.startswith("V") and val <= 0:
+                raise ValueError(f"{s} must be > 0 (a volume)")
+        return v
+
+    def parameter_vector(self) -> np.ndarray:
+        return reg.vector({**self.parameters, "T": self.heart_period})
+
+    def state_vector(self) -> np.ndarray:
+        return np.array([self.initial_state[s] for s in reg.STATES], dtype=np.float64)
+
+
+def _one_line(err: ValidationError, what: str) -> str:
+    e = err.errors()[0]
+    loc = ".".join(str(x) for x in e["loc"]) or what
+    msg = e["msg"]
+    for prefix in ("Value error, ", "Assertion failed, "):
+        msg = msg.removeprefix(prefix)
+    more = f" (and {err.error_count() - 1} more problem(s))" if err.error_count() > 1 else ""
+    return f"{what}: {loc}: {msg}{more}"
+
+
+def parse(model: type[BaseModel], text: str, what: str):
+    """Parse JSON ``text`` as ``model``; raise :class:`InputError` with a one-line message."""
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{what}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+    try:
+        return model.model_validate(data)
+    except ValidationError as e:
+        raise InputError(_one_line(e, what)) from None
+
+
+def read_text(source: str, stdin=None) -> tuple[str, str]:
+    """Text of ``source`` (a path, or ``-`` for standard input) and a name for messages."""
+    import sys
+
+    if source == "-":
+        return (stdin or sys.stdin).read(), "<stdin>"
+    path = Path(source)
+    try:
+        return path.read_text(), str(path)
+    except FileNotFoundError:
+        raise InputError(f"{source}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{source}: is a directory, not a file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{source}: cannot read ({e.__class__.__name__}: {e})") from None
+
+
+def load(model: type[BaseModel], source: str):
+    text, name = read_text(source)
+    return parse(model, text, name)
+
+
+def json_schema(which: str) -> dict[str, Any]:
+    models = {"patient": Patient, "case": Case}
+    if which not in models:
+        raise InputError(f"schema: unknown format {which!r}; choose one of: {', '.join(models)}")
+    return models[which].model_json_schema()

@@ -1,0 +1,261 @@
+"""Solving the model: one beat, its forward sensitivities, and the periodic steady state.
+
+All solves use diffrax's Tsit5 with a PID step-size controller, float64, and
+``adjoint=diffrax.ForwardMode()`` (no reverse-mode checkpointing machinery in the loop).
+
+**Forward sensitivities.** For tangent directions ``(dx0_j, dp_j)``, j = 1..k, the sensitivity
+``S_j(t) = d x(t) / d(x0, p) . (dx0_j, dp_j)`` solves
+
+    dS_j/dt = f_x(t, x, p) S_j + f_p(t, x, p) dp_j,      S_j(0) = dx0_j,
+
+integrated *together with* ``x`` so that the step-size controller bounds the error of the
+sensitivities as well as of the state (the RMS norm runs over the whole ``(x, S)`` pytree).
+The right-hand side is one ``jax.linearize`` of :func:`cvfit.model.vector_field` applied to all
+k directions with ``jax.vmap``. Differentiating ``diffeqsolve`` directly with ``jax.jacfwd``
+leaves the tangents outside step-size control and is wrong by orders of magnitude on this
+model (valve closure is stiff); do not do that.
+
+**Periodic steady state.** The beat map ``x0 -> x(T)`` is iterated until
+``max_i |x_i(T) - x_i(0)| / range_i < tol``, ``range_i`` the range of state i over the beat.
+The circulation is closed, so the total blood volume (:func:`cvfit.model.stressed_volume`) is
+conserved and selects which periodic orbit is reached; the sensitivity of the steady state is
+taken at constant blood volume (:func:`steady_state_sensitivities`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import model
+from . import registry as reg
+
+
+class SolverOptions(NamedTuple):
+    """Integrator settings.
+
+    The default is rtol = atol = 1e-6, not the study's rtol 1e-4 / atol 1e-6: at 1e-4 the
+    sampled valve flows are off by up to 6 % of their range near valve closure (Q_ao), 25x
+    the 3 % measurement noise; at 1e-6 by < 0.1 % (docs/model.md, benchmarks/solver.py).
+    """
+
+    rtol: float = 1e-6
+    atol: float = 1e-6
+    pcoeff: float = 0.3
+    icoeff: float = 0.3
+    max_steps: int = 200_000
+
+
+class Trajectory(NamedTuple):
+    """One beat sampled at ``ts``: states ``xs`` (n_t, 14), outputs ``ys`` (n_t, n_out),
+    end state ``x1``, and the solver's ``result`` code and number of accepted ``steps``."""
+
+    ts: jax.Array
+    xs: jax.Array
+    ys: jax.Array
+    x1: jax.Array
+    result: jax.Array
+    steps: jax.Array
+
+
+class SensTrajectory(NamedTuple):
+    """A :class:`Trajectory` plus sensitivities: ``dxs`` (n_t, k, 14), ``dys`` (n_t, k, n_out),
+    ``dx1`` (k, 14) at the end of the beat."""
+
+    ts: jax.Array
+    xs: jax.Array
+    ys: jax.Array
+    x1: jax.Array
+    dxs: jax.Array
+    dys: jax.Array
+    dx1: jax.Array
+    result: jax.Array
+    steps: jax.Array
+
+
+class SolverError(RuntimeError):
+    """The ODE solver failed (step limit, non-finite state, non-converged steady state)."""
+
+
+def sample_times(T: float, rate_hz: float = 100.0) -> np.ndarray:
+    """Measurement times over one beat: 0, 1/rate, ... < T (100 samples for T = 1 s)."""
+    n = int(np.floor(T * rate_hz + 1e-9))
+    return np.arange(n, dtype=np.float64) / rate_hz
+
+
+def _controller(opts: SolverOptions):
+    return diffrax.PIDController(rtol=opts.rtol, atol=opts.atol, pcoeff=opts.pcoeff, icoeff=opts.icoeff)
+
+
+def _augmented_field(t, y, args):
+    """d/dt of the flat augmented state ``[x, vec(S)]``, ``S`` (14, k) column j = direction j.
+
+    One flat leaf instead of an ``(x, S)`` pytree: diffrax's per-step work is per leaf, and a
+    single leaf measured 15-20 % faster (benchmarks/solver.py)."""
+    p, dP = args  # dP: (n_par, k)
+    x = y[:14]
+    S = y[14:].reshape(14, dP.shape[1])
+    fx, lin = jax.linearize(lambda x_, p_: model.vector_field(t, x_, p_), x, p)
+    dS = jax.vmap(lin, in_axes=(1, 1), out_axes=1)(S, dP)
+    return jnp.concatenate([fx, dS.ravel()])
+
+
+def _solve(field, y0, args, T, ts, opts):
+    return diffrax.diffeqsolve(
+        diffrax.ODETerm(field),
+        diffrax.Tsit5(),
+        t0=0.0,
+        t1=T,
+        dt0=None,
+        y0=y0,
+        args=args,
+        saveat=diffrax.SaveAt(ts=ts, t1=True),
+        stepsize_controller=_controller(opts),
+        adjoint=diffrax.ForwardMode(),
+        max_steps=opts.max_steps,
+        throw=False,
+    )
+
+
+@eqx.filter_jit
+def beat(x0, p, ts, opts: SolverOptions = SolverOptions()) -> Trajectory:
+    """Integrate one beat t in [0, T] from ``x0`` with parameters ``p``; sample at ``ts``."""
+    T = p[reg.index("T")]
+    sol = _solve(lambda t, x, p_: model.vector_field(t, x, p_), x0, p, T, ts, opts)
+    xs = sol.ys[:-1]
+    ys = jax.vmap(model.outputs, in_axes=(0, 0, None))(ts, xs, p)
+    return Trajectory(ts, xs, ys, sol.ys[-1], sol.result._value, sol.stats["num_accepted_steps"])
+
+
+@eqx.filter_jit
+def beat_sensitivities(x0, p, dx0, dp, ts, opts: SolverOptions = SolverOptions()) -> SensTrajectory:
+    """One beat with forward sensitivities along k directions.
+
+    ``dx0``: (k, 14) initial-state tangents, ``dp``: (k, n_par) parameter tangents. Returns
+    ``dxs[i, j] = d x(ts[i]) . (dx0_j, dp_j)`` and ``dys`` the same for :data:`model.OUTPUTS`.
+    """
+    T = p[reg.index("T")]
+    # T sets the integration interval; it is an input and never a differentiation direction.
+    k = dx0.shape[0]
+    y0 = jnp.concatenate([x0, dx0.T.ravel()])
+    sol = _solve(_augmented_field, y0, (p, dp.T), T, ts, opts)
+    xs_all = sol.ys[:, :14]
+    S_all = sol.ys[:, 14:].reshape(-1, 14, k).transpose(0, 2, 1)  # (n_t + 1, k, 14)
+    xs, S = xs_all[:-1], S_all[:-1]
+
+    def out_sens(t, x, s):
+        y, lin = jax.linearize(lambda x_, p_: model.outputs(t, x_, p_), x, p)
+        return y, jax.vmap(lin)(s, dp)
+
+    ys, dys = jax.vmap(out_sens)(ts, xs, S)
+    return SensTrajectory(ts, xs, ys, xs_all[-1], S, dys, S_all[-1], sol.result._value,
+                          sol.stats["num_accepted_steps"])
+
+
+def check(result, what: str = "ODE solve") -> None:
+    """Raise :class:`SolverError` unless ``result`` (a diffrax RESULTS code) is success."""
+    code = int(np.asarray(result))
+    if code != 0:
+        msgs = getattr(diffrax.RESULTS, "_index_to_message", [])
+        msg = msgs[code].splitlines()[0] if 0 <= code < len(msgs) else f"diffrax result code {code}"
+        raise SolverError(f"{what} failed: {msg}")
+
+
+class SteadyState(NamedTuple):
+    """Periodic steady state: initial state ``x0`` of the periodic beat, its ``trajectory``,
+    ``beats`` simulated, final cycle-to-cycle change ``change`` (relative to state ranges)."""
+
+    x0: np.ndarray
+    trajectory: Trajectory
+    beats: int
+    change: float
+
+
+def cycle_change(traj: Trajectory, x0) -> float:
+    """max_i |x_i(T) - x_i(0)| / range_i over the beat (range floored at 1e-9)."""
+    xs = np.asarray(traj.xs)
+    rng = np.maximum(xs.max(axis=0) - xs.min(axis=0), 1e-9)
+    return float(np.max(np.abs(np.asarray(traj.x1) - np.asarray(x0)) / rng))
+
+
+#: Tight settings for generating data and steady states (the cycle-to-cycle change of an
+#: adaptive solve cannot fall below its own error: ~1e-3 at rtol 1e-4, ~5e-7 at 1e-8).
+TIGHT = SolverOptions(rtol=1e-9, atol=1e-9)
+
+
+def steady_state(x0, p, ts, opts: SolverOptions = TIGHT, tol: float = 1e-5,
+                 max_beats: int = 500) -> SteadyState:
+    """Iterate beats from ``x0`` until the cycle-to-cycle change is below ``tol``.
+
+    Raises :class:`SolverError` if a beat fails or ``max_beats`` pass without convergence.
+    """
+    x = jnp.asarray(x0, dtype=jnp.float64)
+    p = jnp.asarray(p, dtype=jnp.float64)
+    ts = jnp.asarray(ts, dtype=jnp.float64)
+    change = np.inf
+    for n in range(1, max_beats + 1):
+        traj = beat(x, p, ts, opts)
+        check(traj.result, f"beat {n} of the steady-state search")
+        change = cycle_change(traj, x)
+        if not np.isfinite(change):
+            raise SolverError(f"beat {n} of the steady-state search produced non-finite states")
+        if change < tol:
+            return SteadyState(np.asarray(x), traj, n, change)
+        x = traj.x1
+    raise SolverError(
+        f"no periodic steady state after {max_beats} beats (cycle-to-cycle change {change:.2e} > tol {tol:.0e})"
+    )
+
+
+class SteadySensitivities(NamedTuple):
+    """Sensitivities of the periodic steady state at constant blood volume.
+
+    ``dx0`` (k, 14): d x*(0) / d direction_j; ``dys`` (n_t, k, n_out): d y(ts) / d direction_j
+    along the periodic orbit; ``ys`` (n_t, n_out) the orbit's outputs; ``steps``: accepted steps
+    of the sensitivity beat."""
+
+    ys: np.ndarray
+    dx0: np.ndarray
+    dys: np.ndarray
+    steps: int
+
+
+def steady_state_sensitivities(x_star, p, dp, ts, opts: SolverOptions = TIGHT) -> SteadySensitivities:
+    """Derivative of the periodic orbit with respect to parameter directions ``dp`` (k, n_par).
+
+    The orbit's initial state solves ``x* = Phi(x*, p)`` (``Phi`` the beat map) together with
+    ``V(x*, p) = V_0`` (blood volume fixed). Differentiating,
+
+        [ I - Phi_x ] dx*  =  [ Phi_p dp ]
+        [   V_x^T   ]         [ -V_p dp  ]
+
+    (15 x 14, consistent: ``V_x^T`` is a left null vector of ``I - Phi_x`` because the beat map
+    conserves V). ``Phi_x`` and ``Phi_p dp`` come from one sensitivity beat with 14 + k
+    directions, solved by least squares; then ``dy = dy/dx0 . dx* + dy/dp . dp``.
+    """
+    x_star = jnp.asarray(x_star, dtype=jnp.float64)
+    p = jnp.asarray(p, dtype=jnp.float64)
+    dp = jnp.asarray(dp, dtype=jnp.float64)
+    k, n_par = dp.shape
+    dx0 = jnp.concatenate([jnp.eye(14), jnp.zeros((k, 14))])
+    dps = jnp.concatenate([jnp.zeros((14, n_par)), dp])
+    r = beat_sensitivities(x_star, p, dx0, dps, jnp.asarray(ts), opts)
+    check(r.result, "steady-state sensitivity beat")
+    dx1 = np.asarray(r.dx1)  # (14 + k, 14)
+    phi_x = dx1[:14].T  # (14, 14): column i = d x(T) / d x0_i
+    phi_p = dx1[14:].T  # (14, k)
+    v_x, v_p = jax.grad(model.stressed_volume, argnums=(0, 1))(x_star, p)
+    v_x = np.asarray(v_x)
+    v_pdp = np.asarray(dp) @ np.asarray(v_p)  # (k,)
+    A = np.vstack([np.eye(14) - phi_x, v_x[None, :]])
+    b = np.vstack([phi_p, -v_pdp[None, :]])
+    dxs, *_ = np.linalg.lstsq(A, b, rcond=None)  # (14, k)
+    dys_x = np.asarray(r.dys[:, :14, :])  # (n_t, 14, n_out)
+    dys_p = np.asarray(r.dys[:, 14:, :])  # (n_t, k, n_out)
+    dys = np.einsum("tio,ik->tko", dys_x, dxs) + dys_p
+    return SteadySensitivities(np.asarray(r.ys), dxs.T, dys, int(r.steps))
