@@ -95,7 +95,7 @@ class Truth(_Strict):
 
     case: str
     dataset: str
-    seed: int | None
+    seed: int | None = None
     noise: bool
     parameters: dict[str, float] = Field(description="the full parameter vector, registry names")
     initial_state: dict[str, float] = Field(description="the periodic steady state at t = 0")
