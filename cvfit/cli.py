@@ -156,6 +156,59 @@ def synth(
 
 
 @app.command()
+def sensitivity(
+    source: Annotated[str, typer.Argument(help="Bundled case, case file, or patient file (- for stdin).")] = "healthy",
+    threshold: Annotated[float, typer.Option("--threshold", help="Share of mean LV pressure AND volume variation the subset must explain.")] = 0.99,
+    method: Annotated[str, typer.Option("--method", help="ad (forward sensitivities), fd (central differences) or both.")] = "ad",
+    mode: Annotated[str, typer.Option("--mode", help="steady: derivative of the periodic steady state; beat: of one beat from a fixed initial state.")] = "steady",
+    out: Annotated[str, typer.Option("--out", "-o", help="JSON results file, or - for stdout.")] = "-",
+    plot: Annotated[Optional[str], typer.Option("--plot", help="Bar plot (AD vs FD, pressure and volume) as PNG.")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Do not print the table to stderr.")] = False,
+):
+    """Sensitivity indices of mean LV pressure and volume (eq. 24-27) and the parameter subset."""
+
+    def work():
+        from .sensitivity import run_sensitivity
+
+        if method not in ("ad", "fd", "both"):
+            raise InputError(f"--method: unknown method {method!r}; choose ad, fd or both")
+        if mode not in ("steady", "beat"):
+            raise InputError(f"--mode: unknown mode {mode!r}; choose steady or beat")
+        if not 0.0 < threshold <= 1.0:
+            raise InputError(f"--threshold: must be in (0, 1], got {threshold}")
+        if plot is not None and not plot.lower().endswith(".png"):
+            raise InputError(f"--plot: {plot} must end in .png")
+        result = run_sensitivity(source_model(source), threshold=threshold, method=method, mode=mode)
+        if plot is not None:
+            from .report import plot_sensitivity
+
+            plot_sensitivity(result, plot)
+        write_output(dumps(result), out)
+        if not quiet:
+            from .report import print_sensitivity
+
+            print_sensitivity(result)
+
+    _run(work)
+
+
+def source_model(source: str):
+    """A bundled case name, a case file, or a patient file (``-`` = stdin) as a Case or Patient."""
+    from .schema import Patient, parse, read_text
+
+    if source in bundled_cases():
+        return load_case(source)
+    text, name = read_text(source)
+    try:
+        fmt = json.loads(text).get("format") if text.strip().startswith("{") else None
+    except json.JSONDecodeError:
+        fmt = None
+    if fmt == "cvfit.patient/1":
+        return parse(Patient, text, name)
+    return parse(Case, text, name)
+
+
+@app.command()
 def schema(
     which: Annotated[str, typer.Argument(help="patient or case")] = "patient",
 ):
