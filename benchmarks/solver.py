@@ -47,7 +47,7 @@ def measure(repeats: int) -> dict:
     import cvfit  # noqa: F401
     from cvfit import model, solve
     from cvfit import registry as reg
-    from cvfit.cli import load_case
+    from cvfit.schema import load_case
 
     case = load_case("healthy")
     p = case.parameter_vector()
@@ -55,15 +55,8 @@ def measure(repeats: int) -> dict:
     ss = solve.steady_state(case.state_vector(), p, ts)
     x0 = ss.x0
     names = list(reg.PAPER_SUBSET) + list(reg.PAPER_INITIAL_PRESSURES)
-    k = len(names)
-    dp = np.zeros((k, len(reg.NAMES)))
-    dx0 = np.zeros((k, 14))
-    for j, n in enumerate(names):
-        if n in reg.STATE_INDEX:
-            dx0[j, reg.STATE_INDEX[n]] = 1.0
-        else:
-            dp[j, reg.index(n)] = reg.BY_NAME[n].width
-    res = {"directions": k}
+    dx0, dp = solve.directions(names)
+    res = {"directions": len(names)}
     ref = np.asarray(solve.beat(x0, p, ts, solve.SolverOptions(rtol=1e-12, atol=1e-12)).ys)
     rows = []
     for rtol, atol in ((1e-4, 1e-6), (1e-5, 1e-7), (1e-6, 1e-6), (1e-7, 1e-7)):

@@ -9,14 +9,13 @@ from __future__ import annotations
 import json
 import re
 import sys
-from importlib import resources
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
 from . import __version__
-from .schema import DATASETS, Case, InputError, json_schema, load
+from .schema import DATASETS, Case, InputError, bundled_cases, json_schema, load_case
 
 app = typer.Typer(
     name="cvfit",
@@ -29,27 +28,6 @@ app = typer.Typer(
 
 # --------------------------------------------------------------------------------------------
 # Plain functions (also used by tests and benchmarks)
-
-
-def bundled_cases() -> dict[str, str]:
-    """Bundled case name -> JSON text."""
-    out = {}
-    for f in resources.files("cvfit.cases").iterdir():
-        if f.name.endswith(".json"):
-            out[f.name[:-5]] = f.read_text()
-    return out
-
-
-def load_case(case: str) -> Case:
-    """A bundled case by name, or a case file by path."""
-    from .schema import parse
-
-    cases = bundled_cases()
-    if case in cases:
-        return parse(Case, cases[case], f"case {case}")
-    if Path(case).exists() or case.endswith(".json") or "/" in case:
-        return load(Case, case)
-    raise InputError(f"case: unknown case {case!r}; bundled cases: {', '.join(sorted(cases))}, or give a case file path")
 
 
 def write_output(text: str, out: str) -> None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
@@ -257,6 +258,25 @@ def read_text(source: str, stdin=None) -> tuple[str, str]:
 def load(model: type[BaseModel], source: str):
     text, name = read_text(source)
     return parse(model, text, name)
+
+
+def bundled_cases() -> dict[str, str]:
+    """Bundled case name -> JSON text."""
+    out = {}
+    for f in resources.files("cvfit.cases").iterdir():
+        if f.name.endswith(".json"):
+            out[f.name[:-5]] = f.read_text()
+    return out
+
+
+def load_case(case: str) -> Case:
+    """A bundled case by name, or a case file by path."""
+    cases = bundled_cases()
+    if case in cases:
+        return parse(Case, cases[case], f"case {case}")
+    if Path(case).exists() or case.endswith(".json") or "/" in case:
+        return load(Case, case)
+    raise InputError(f"case: unknown case {case!r}; bundled cases: {', '.join(sorted(cases))}, or give a case file path")
 
 
 def json_schema(which: str) -> dict[str, Any]:

@@ -82,20 +82,13 @@ def alias_groups(names, dys, tol: float = 1e-8) -> tuple[tuple[str, ...], ...]:
     return tuple(groups)
 
 
-def _scaled_dp(names) -> np.ndarray:
-    dp = np.zeros((len(names), len(reg.NAMES)))
-    for j, n in enumerate(names):
-        dp[j, reg.index(n)] = reg.BY_NAME[n].width
-    return dp
-
-
 _P, _V = model.OUTPUT_INDEX["P_lv"], model.OUTPUT_INDEX["V_lv"]
 
 
 def ad_indices(x_star, p, ts, names=reg.TABLE_PARAMETERS, mode: str = "steady",
                opts: solve.SolverOptions = solve.TIGHT) -> Indices:
     """Indices by forward-mode AD: one sensitivity beat with len(names) (+ 14) directions."""
-    dp = _scaled_dp(names)
+    _, dp = solve.directions(names)
     if mode == "steady":
         r = solve.steady_state_sensitivities(x_star, p, dp, ts, opts)
         dys = r.dys
@@ -117,12 +110,11 @@ def fd_indices(x_star, p, ts, names=reg.TABLE_PARAMETERS, mode: str = "steady",
     x_star = np.asarray(x_star, dtype=float)
     p = np.asarray(p, dtype=float)
     v0 = float(model.stressed_volume(x_star, p))
-    dp = _scaled_dp(names)
+    _, dp = solve.directions(names)
 
     def means(q):
         if mode == "steady":
-            x = x_star.copy()
-            x[reg.STATE_INDEX["V_lv"]] += v0 - float(model.stressed_volume(x, q))
+            x = solve.with_blood_volume(x_star, q, v0)
             ys = np.asarray(solve.steady_state(x, q, ts, opts, tol=1e-6).trajectory.ys)
         else:
             tr = solve.beat(x_star, q, np.asarray(ts), opts)
@@ -231,7 +223,7 @@ def operating_point(src):
         p = reg.vector({k: v for k, v in src.truth.parameters.items()})
         x = np.array([src.truth.initial_state[s] for s in reg.STATES])
     else:
-        from .cli import load_case
+        from .schema import load_case
 
         p = reg.vector({**src.known_parameters, "T": T})
         x = load_case("healthy").state_vector()

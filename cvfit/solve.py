@@ -88,6 +88,31 @@ def sample_times(T: float, rate_hz: float = 100.0) -> np.ndarray:
     return np.arange(n, dtype=np.float64) / rate_hz
 
 
+def directions(names) -> tuple[np.ndarray, np.ndarray]:
+    """Tangent directions ``(dx0 (k, 14), dp (k, n_par))`` for parameter or state names.
+
+    Parameters move in min-max scaled units (eq. 21): direction j moves parameter j by its
+    registry bound width, so a sensitivity along it is d output / d theta*. A state name (an
+    initial condition) moves that state by one of its units (mL, mmHg or mL/s)."""
+    k = len(names)
+    dx0 = np.zeros((k, len(reg.STATES)))
+    dp = np.zeros((k, len(reg.NAMES)))
+    for j, n in enumerate(names):
+        if n in reg.STATE_INDEX:
+            dx0[j, reg.STATE_INDEX[n]] = 1.0
+        else:
+            dp[j, reg.index(n)] = reg.BY_NAME[n].width
+    return dx0, dp
+
+
+def with_blood_volume(x, p, volume: float) -> np.ndarray:
+    """``x`` with V_lv shifted so that the blood volume under ``p`` equals ``volume``: a starting
+    guess that leads to the periodic orbit of that volume (the volume is conserved)."""
+    x = np.array(x, dtype=np.float64, copy=True)
+    x[reg.STATE_INDEX["V_lv"]] += volume - float(model.stressed_volume(x, p))
+    return x
+
+
 def _controller(opts: SolverOptions):
     return diffrax.PIDController(rtol=opts.rtol, atol=opts.atol, pcoeff=opts.pcoeff, icoeff=opts.icoeff)
 

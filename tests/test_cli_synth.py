@@ -73,7 +73,7 @@ def test_disease_case_records_its_known_valve(tmp_path):
 
 
 def test_case_file_path_is_accepted(tmp_path):
-    from cvfit.cli import bundled_cases
+    from cvfit.schema import bundled_cases
 
     d = json.loads(bundled_cases()["healthy"])
     d["name"] = "faster"
@@ -88,7 +88,7 @@ def test_case_file_path_is_accepted(tmp_path):
 
 
 def _bad_case(tmp_path, mutate):
-    from cvfit.cli import bundled_cases
+    from cvfit.schema import bundled_cases
 
     d = json.loads(bundled_cases()["healthy"])
     mutate(d)

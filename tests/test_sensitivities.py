@@ -8,7 +8,7 @@ import pytest
 from cvfit import model, solve
 from cvfit import registry as reg
 
-from .conftest import FD_OPTS, central_difference, scaled_directions
+from .conftest import FD_OPTS, central_difference
 
 DIRECTIONS = list(reg.PAPER_SUBSET) + list(reg.PAPER_INITIAL_PRESSURES)
 #: Channels checked: every measurable channel and the inferred LV pressure.
@@ -34,7 +34,7 @@ def _perturbed(p):
 
 
 def _check(x0, p, ts):
-    dx0, dp = scaled_directions(DIRECTIONS)
+    dx0, dp = solve.directions(DIRECTIONS)
     r = solve.beat_sensitivities(x0, p, dx0, dp, ts)
     solve.check(r.result)
     dys = np.asarray(r.dys)
@@ -70,14 +70,13 @@ def test_steady_state_sensitivities_match_reconverged_steady_states(steady):
     """d(periodic orbit)/d(theta) at constant blood volume vs FD of re-converged orbits."""
     case, p, ts, ss = steady("healthy")
     names = ["E_lv_d", "C_AS", "C_SVN"]
-    _, dp = scaled_directions(names)
+    _, dp = solve.directions(names)
     r = solve.steady_state_sensitivities(ss.x0, p, dp, ts)
     v0 = float(model.stressed_volume(ss.x0, p))
     for j, n in enumerate(names):
         def orbit(h):
             q = p + h * dp[j]
-            x = np.array(ss.x0, copy=True)
-            x[reg.STATE_INDEX["V_lv"]] += v0 - float(model.stressed_volume(x, q))  # same blood volume
+            x = solve.with_blood_volume(ss.x0, q, v0)  # same blood volume
             return solve.steady_state(x, q, ts, tol=1e-7).trajectory.ys
 
         fd = central_difference(orbit, 1e-3)
