@@ -67,6 +67,7 @@ def test_disease_case_records_its_known_valve(tmp_path):
     out = tmp_path / "as.json"
     r = _synth("aortic_stenosis", "--dataset", "D2", "--seed", "0", "--out", str(out))
     assert r.exit_code == 0 and r.stdout == ""
+    assert out.stat().st_mode & 0o044  # readable by others as umask allows, not mkstemp's 0600
     pat = Patient.model_validate_json(out.read_text())
     assert pat.known_parameters == {"AR_ao_max": 0.222}
     assert pat.truth.physiology["LV_peak_pressure_mmHg"] > pat.truth.physiology["systolic_pressure_mmHg"] + 20
