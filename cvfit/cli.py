@@ -141,7 +141,7 @@ def sensitivity(
     source: Annotated[str, typer.Argument(help="Bundled case, case file, or patient file (- for stdin).")] = "healthy",
     threshold: Annotated[float, typer.Option("--threshold", help="Share of mean LV pressure AND volume variation the subset must explain.")] = 0.99,
     method: Annotated[str, typer.Option("--method", help="ad (forward sensitivities), fd (central differences) or both.")] = "ad",
-    mode: Annotated[str, typer.Option("--mode", help="steady: derivative of the periodic steady state; beat: of one beat from a fixed initial state.")] = "steady",
+    mode: Annotated[str, typer.Option("--mode", help="beat: derivatives of one steady-state beat from its initial state held fixed (what a one-beat fit sees); steady: of the periodic steady state at constant blood volume.")] = "beat",
     out: Annotated[str, typer.Option("--out", "-o", help="JSON results file, or - for stdout.")] = "-",
     plot: Annotated[Optional[str], typer.Option("--plot", help="Bar plot (AD vs FD, pressure and volume) as PNG.")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Do not print the table to stderr.")] = False,
@@ -169,6 +169,63 @@ def sensitivity(
             from .report import print_sensitivity
 
             print_sensitivity(result)
+
+    _run(work)
+
+
+@app.command()
+def estimate(
+    patient: Annotated[str, typer.Argument(help="Patient file (cvfit.patient/1), or - for stdin.")],
+    method: Annotated[str, typer.Option("--method", "-m", help="adam-lbfgs (50 Adam steps, then L-BFGS), adam (1000 steps), fd-adam (Adam on finite differences, the study's baseline) or lm (Levenberg-Marquardt).")] = "adam-lbfgs",
+    params: Annotated[Optional[str], typer.Option("--params", help="Parameters to estimate: 'default' (the cvfit sensitivity subset), 'paper' (eq. 28) or a comma-separated list. The four initial pressures P_PVN, P_SVN, P_PS, P_PAT are always estimated.")] = "default",
+    start: Annotated[str, typer.Option("--start", help="Starting point: mid (middle of every bound), nominal (registry values) or random (needs --seed).")] = "mid",
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed for --start random.")] = None,
+    rtol: Annotated[float, typer.Option("--rtol", help="ODE relative tolerance.")] = 1e-6,
+    atol: Annotated[float, typer.Option("--atol", help="ODE absolute tolerance.")] = 1e-6,
+    out: Annotated[str, typer.Option("--out", "-o", help="JSON results file, or - for stdout.")] = "-",
+    plot: Annotated[Optional[str], typer.Option("--plot", help="Measured vs fitted channels, inferred LV pressure and the PV loop, as PNG.")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table and no progress bar on stderr.")] = False,
+):
+    """Estimate LV elastances (and the other parameters) from one measured beat."""
+
+    def work():
+        from .estimate import default_parameters, run_estimate
+        from .schema import Patient, load
+        from .solve import SolverOptions
+
+        if plot is not None and not plot.lower().endswith(".png"):
+            raise InputError(f"--plot: {plot} must end in .png")
+        if seed is not None and seed < 0:
+            raise InputError(f"--seed: must be >= 0, got {seed}")
+        if start == "random" and seed is None:
+            raise InputError("--seed: required with --start random")
+        for name, v in (("--rtol", rtol), ("--atol", atol)):
+            if not 0 < v < 1e-2:
+                raise InputError(f"{name}: must be in (0, 0.01), got {v}")
+        if params in (None, "default"):
+            names = list(default_parameters())
+        elif params == "paper":
+            from .registry import PAPER_SUBSET
+
+            names = list(PAPER_SUBSET)
+        else:
+            names = [n.strip() for n in params.split(",") if n.strip()]
+            if not names:
+                raise InputError("--params: empty parameter list")
+        pat = load(Patient, patient)
+        from .report import estimate_progress
+
+        with estimate_progress(enabled=not quiet) as prog:
+            result = run_estimate(pat, names, method, start, seed, SolverOptions(rtol=rtol, atol=atol), prog)
+        if plot is not None:
+            from .report import plot_estimate
+
+            plot_estimate(result, plot)
+        write_output(dumps(result), out)
+        if not quiet:
+            from .report import print_estimate
+
+            print_estimate(result)
 
     _run(work)
 

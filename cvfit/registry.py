@@ -164,3 +164,20 @@ def bounds(names: tuple[str, ...] | list[str]) -> tuple[np.ndarray, np.ndarray]:
 def as_dict(vec) -> dict[str, float]:
     """Name -> value for a full parameter vector."""
     return {n: float(v) for n, v in zip(NAMES, np.asarray(vec))}
+
+
+#: Bounds of the four initial pressures estimated with the parameters (eq. 28) [mmHg]; they
+#: scale those unknowns like eq. 21 scales parameters. The study gives none: cvfit's choice,
+#: wide around the healthy steady state (P_PVN 13, P_SVN 17, P_PS and P_PAT 16 mmHg).
+INITIAL_PRESSURE_BOUNDS: dict[str, tuple[float, float]] = {
+    "P_PVN": (0.0, 40.0),
+    "P_SVN": (0.0, 40.0),
+    "P_PS": (0.0, 60.0),
+    "P_PAT": (0.0, 60.0),
+}
+
+
+def initial_pressure_bounds(names) -> tuple[np.ndarray, np.ndarray]:
+    lo = np.array([INITIAL_PRESSURE_BOUNDS[n][0] for n in names], dtype=np.float64)
+    hi = np.array([INITIAL_PRESSURE_BOUNDS[n][1] for n in names], dtype=np.float64)
+    return lo, hi

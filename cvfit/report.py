@@ -86,3 +86,106 @@ def plot_sensitivity(res: dict, path: str) -> None:
     import os
 
     os.replace(tmp, path)
+
+
+class estimate_progress:
+    """A rich progress line on stderr while a fit runs (only when stderr is a terminal)."""
+
+    def __init__(self, enabled: bool = True):
+        import sys
+
+        self.enabled = enabled and sys.stderr.isatty()
+        self._p = None
+
+    def __enter__(self):
+        if not self.enabled:
+            return None
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self._p = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("it {task.completed:.0f}"),
+                           TextColumn("cost {task.fields[cost]:.4g}"), TimeElapsedColumn(),
+                           console=Console(stderr=True), transient=True)
+        self._p.__enter__()
+        self._tasks = {}
+        return self
+
+    def __call__(self, phase: str, it: int, cost: float):
+        if phase not in self._tasks:
+            self._tasks[phase] = self._p.add_task(phase, total=None, cost=cost)
+        self._p.update(self._tasks[phase], completed=it, cost=cost)
+
+    def __exit__(self, *exc):
+        if self._p is not None:
+            self._p.__exit__(*exc)
+        return False
+
+
+def print_estimate(res: dict) -> None:
+    c = Console(stderr=True, width=max(110, Console(stderr=True).width))
+    has_truth = any("truth" in r for r in res["parameters"])
+    t = Table(title=f"{res['patient']}: {res['method']} from {res['start']} start")
+    for col in ("parameter", "unit", "estimate", "lower", "upper", "start"):
+        t.add_column(col, justify="left" if col in ("parameter", "unit") else "right")
+    if has_truth:
+        t.add_column("truth", justify="right")
+        t.add_column("APE %", justify="right")
+    for r in res["parameters"]:
+        row = [r["name"], r["unit"], f"{r['estimate']:.4g}" + (" (bound)" if r["at_bound"] else ""),
+               f"{r['lower']:.3g}", f"{r['upper']:.3g}", f"{r['start']:.3g}"]
+        if has_truth:
+            row += [f"{r['truth']:.4g}", f"{r['ape_percent']:.2f}" if r.get("ape_percent") is not None else "-"]
+        t.add_row(*row)
+    c.print(t)
+    e = res["elastances"]
+    head = f"[bold]E_lv_s = {e['E_lv_s']:.4g} mmHg/mL, E_lv_d = {e['E_lv_d']:.4g} mmHg/mL[/]"
+    if has_truth:
+        ape = {r["name"]: r["ape_percent"] for r in res["parameters"]}
+        head += f"  (APE {ape.get('E_lv_s', float('nan')):.2f} %, {ape.get('E_lv_d', float('nan')):.2f} %; MAPE {res['mape_percent']:.2f} %)"
+    c.print(head)
+    tm = res["timing_s"]
+    c.print(f"cost {res['cost']:.5g} (MSE {res['mse']:.3g}), {res['iterations']} iterations, "
+            f"{res['function_evaluations']} model solves; stopped: {res['stopped_by']}; "
+            f"time {tm['total']:.1f} s (compile {tm['compile']:.1f} s, run {tm['run']:.1f} s)", highlight=False)
+
+
+def plot_estimate(res: dict, path: str) -> None:
+    """Measured vs fitted channels, the inferred LV pressure, the LV pressure-volume loop."""
+    import os
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fit = res["fit"]
+    t = fit["t"]
+    chans = list(fit["channels"])
+    n = len(chans) + 2
+    cols = 3
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows))
+    axes = axes.ravel()
+    for ax, c in zip(axes, chans):
+        ax.plot(t, fit["channels"][c]["measured"], ".", ms=3, label="measured")
+        ax.plot(t, fit["channels"][c]["fitted"], "-", label="fitted")
+        ax.set_title(c)
+        ax.set_xlabel("t [s]")
+    axes[0].legend(fontsize=7)
+    ax = axes[len(chans)]
+    ax.plot(t, fit["P_lv"], "-", color="C3")
+    ax.set_title("P_lv (inferred, not measured)")
+    ax.set_xlabel("t [s]")
+    ax = axes[len(chans) + 1]
+    ax.plot(fit["V_lv"] + fit["V_lv"][:1], fit["P_lv"] + fit["P_lv"][:1], "-", color="C3")
+    ax.set_title("LV pressure-volume loop")
+    ax.set_xlabel("V_lv [mL]")
+    ax.set_ylabel("P_lv [mmHg]")
+    for ax in axes[n:]:
+        ax.axis("off")
+    e = res["elastances"]
+    fig.suptitle(f"{res['patient']} ({res['method']}): E_lv_s {e['E_lv_s']:.3g}, E_lv_d {e['E_lv_d']:.3g} mmHg/mL")
+    fig.tight_layout()
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)

@@ -7,9 +7,9 @@ For parameter i with bounds (lb_i, ub_i)::
     SP_P,i = 100 SI_P,i / sum_k SI_P,k,   SP_V,i likewise              (eq. 26-27)
 
 the means taken over the 100 Hz samples of one beat. cvfit evaluates the derivatives on the
-periodic steady state at constant blood volume (``mode="steady"``, the default), or -- as a
-single beat from a fixed initial state, which is what a one-beat fit sees -- with
-``mode="beat"``. ``method="ad"`` uses the forward sensitivities; ``"fd"`` central finite
+steady-state beat from its initial state held fixed (``mode="beat"``, the default: what a
+one-beat fit sees, and the reading that reproduces the study), or of the periodic steady state
+itself at constant blood volume (``mode="steady"``). ``method="ad"`` uses the forward sensitivities; ``"fd"`` central finite
 differences with step ``FD_STEP`` x (ub - lb), re-converging the steady state each time.
 
 **The subset** (:func:`select_subset`): the smallest set S of parameters with
@@ -230,7 +230,7 @@ def operating_point(src):
     return src.id, p, x, solve.sample_times(T)
 
 
-def run_sensitivity(src, threshold: float = 0.99, method: str = "ad", mode: str = "steady") -> dict:
+def run_sensitivity(src, threshold: float = 0.99, method: str = "ad", mode: str = "beat") -> dict:
     """The whole analysis as a JSON-ready dict (what ``cvfit sensitivity`` writes)."""
     import time
 

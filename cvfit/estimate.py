@@ -1,0 +1,346 @@
+"""Parameter estimation from one measured beat (paper sec. 2.2.2-2.3), pure JAX at its core.
+
+**Unknowns.** ``z`` in [0, 1]^k: the estimated parameters and initial pressures min-max scaled
+by their bounds (eq. 21), ``theta = lb + z (ub - lb)``. Adam works on ``z`` with projection onto
+the box; L-BFGS and Levenberg-Marquardt (unconstrained solvers) work on ``u = logit(z)``, so
+their iterates stay strictly inside the bounds.
+
+**Residuals** (eq. 19-22): for each measured channel c, ``(y_c(t_i; theta) - yhat_c(t_i)) /
+(max yhat_c - min yhat_c)``, the simulated beat started from the initial state built from the
+data (:func:`initial_state`). Cost = sum of squares (= the study's sum of per-channel SSE of the
+min-max scaled channels); MSE = cost / number of residuals.
+
+**Derivatives.** :func:`residuals` is a ``jax.custom_jvp`` whose rule runs one forward-
+sensitivity solve (:func:`cvfit.solve.beat_sensitivities`) along all k directions and returns
+``J dz``; ``J`` depends only on the primal point, so ``jax.jacfwd``, ``jax.grad``, optax and
+optimistix all get the error-controlled sensitivities instead of differentiating through the
+adaptive solver.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import model, solve
+from . import registry as reg
+from .schema import InputError, Patient
+
+#: Starting values of the four estimated initial pressures: eq. 29's last four entries.
+INITIAL_PRESSURE_START = {"P_PVN": 10.0, "P_SVN": 10.0, "P_PS": 25.0, "P_PAT": 25.0}
+
+
+class Problem(eqx.Module):
+    """Everything the residual needs: arrays (shapes fix the compiled program) and the static
+    solver options."""
+
+    p_base: jax.Array  # (n_par,) full parameter vector: nominal + known + T
+    x_base: jax.Array  # (14,) initial state from the data
+    p_index: jax.Array  # (k_p,) positions of estimated parameters in p
+    x_index: jax.Array  # (k_x,) positions of estimated initial states in x
+    lower: jax.Array  # (k,) bounds of all estimated entries (parameters, then states)
+    upper: jax.Array
+    ts: jax.Array  # (n_t,) sample times
+    out_index: jax.Array  # (d,) output index of each channel
+    data: jax.Array  # (d, n_t)
+    scale: jax.Array  # (d,) max - min of each measured channel
+    opts: solve.SolverOptions = eqx.field(static=True, default=solve.SolverOptions())
+
+
+def unknown_names(params) -> tuple[str, ...]:
+    return tuple(params) + reg.PAPER_INITIAL_PRESSURES
+
+
+def point(z, pr: Problem):
+    """(p, x0) for scaled unknowns ``z``."""
+    theta = pr.lower + z * (pr.upper - pr.lower)
+    kp = pr.p_index.shape[0]
+    p = pr.p_base.at[pr.p_index].set(theta[:kp])
+    x0 = pr.x_base.at[pr.x_index].set(theta[kp:])
+    return p, x0
+
+
+def _scaled_residuals(ys, pr: Problem):
+    sim = ys[:, pr.out_index].T  # (d, n_t)
+    return ((sim - pr.data) / pr.scale[:, None]).ravel()
+
+
+def _directions(pr: Problem):
+    k = pr.lower.shape[0]
+    kp = pr.p_index.shape[0]
+    width = pr.upper - pr.lower
+    dp = jnp.zeros((k, pr.p_base.shape[0])).at[jnp.arange(kp), pr.p_index].set(width[:kp])
+    dx0 = jnp.zeros((k, 14)).at[jnp.arange(kp, k), pr.x_index].set(width[kp:])
+    return dx0, dp
+
+
+def _ok(result, r):
+    """Residuals, or inf where the solve failed (so line searches reject the point)."""
+    return jnp.where(result == 0, r, jnp.inf)
+
+
+@jax.custom_jvp
+def residuals(z, pr: Problem):
+    """Scaled residual vector (d * n_t,) at scaled unknowns ``z``."""
+    p, x0 = point(z, pr)
+    tr = solve.beat(x0, p, pr.ts, pr.opts)
+    return _ok(tr.result, _scaled_residuals(tr.ys, pr))
+
+
+def residuals_and_jacobian(z, pr: Problem):
+    """(r, J): residuals and their Jacobian d r / d z (d * n_t, k) from one sensitivity solve."""
+    p, x0 = point(z, pr)
+    dx0, dp = _directions(pr)
+    sr = solve.beat_sensitivities(x0, p, dx0, dp, pr.ts, pr.opts)
+    r = _ok(sr.result, _scaled_residuals(sr.ys, pr))
+    J = (sr.dys[:, :, pr.out_index] / pr.scale).transpose(2, 0, 1).reshape(-1, dx0.shape[0])
+    return r, jnp.where(sr.result == 0, J, 0.0)
+
+
+@residuals.defjvp
+def _residuals_jvp(primals, tangents):
+    z, pr = primals
+    dz, _ = tangents  # the problem data are never differentiated
+    r, J = residuals_and_jacobian(z, pr)
+    return r, J @ dz
+
+
+def cost(z, pr: Problem):
+    r = residuals(z, pr)
+    return jnp.sum(r * r)
+
+
+# --------------------------------------------------------------------------------------------
+# Building the problem from a patient file (the edge: plain numpy and clear errors)
+
+
+class InitialState(NamedTuple):
+    x0: np.ndarray
+    source: dict[str, str]  # state -> where its value came from
+
+
+def initial_state(patient: Patient) -> InitialState:
+    """Initial conditions from the measurements (paper sec. 2.2.2).
+
+    Chamber volumes: first sample of their channel, else the scalar at t = 0. P_AS = P_SAT =
+    first arterial pressure sample. Q_AS, Q_PS: first aortic / pulmonary valve flow sample, else
+    0 (t = 0 is end-diastole: the semilunar valves are closed). Q_SAT = SV_lv / T and
+    Q_PAT = SV_rv / T, SV from the scalar, else the integral of the valve flow channel, else the
+    ventricular volume channel's range. The four venous/pulmonary initial pressures are
+    estimated; their starting values are eq. 29's (10, 10, 25, 25 mmHg)."""
+    ch, sc, T = patient.channels, patient.scalars, patient.heart_period
+    x = {}
+    src = {}
+
+    def first(name):
+        return float(ch[name].values[0])
+
+    if "P_SAT" not in ch:
+        raise InputError("channels: P_SAT (arterial pressure) is required: it sets P_AS and P_SAT at t = 0")
+    x["P_SAT"] = x["P_AS"] = first("P_SAT")
+    src["P_SAT"] = src["P_AS"] = "channels.P_SAT[0]"
+    for state, scalar in (("V_lv", "EDV_lv"), ("V_la", "V_la_ed"), ("V_rv", "EDV_rv"), ("V_ra", "V_ra_ed")):
+        if state in ch:
+            x[state], src[state] = first(state), f"channels.{state}[0]"
+        elif scalar in sc:
+            x[state], src[state] = float(sc[scalar]), f"scalars.{scalar}"
+        else:
+            raise InputError(f"scalars: {scalar} is required (no {state} channel to take {state}(0) from)")
+    for state, valve in (("Q_AS", "Q_ao"), ("Q_PS", "Q_po")):
+        if valve in ch:
+            x[state], src[state] = first(valve), f"channels.{valve}[0]"
+        else:
+            x[state], src[state] = 0.0, f"0 (no {valve} channel; valve closed at end-diastole)"
+    for state, scalar, valve, vol in (("Q_SAT", "SV_lv", "Q_ao", "V_lv"), ("Q_PAT", "SV_rv", "Q_po", "V_rv")):
+        if scalar in sc:
+            sv, how = float(sc[scalar]), f"scalars.{scalar} / T"
+        elif valve in ch:
+            c = ch[valve]
+            sv, how = float(np.sum(c.values) * (T / len(c.values))), f"integral of channels.{valve} / T"
+        elif vol in ch:
+            sv, how = float(np.ptp(ch[vol].values)), f"range of channels.{vol} / T"
+        else:
+            raise InputError(f"scalars: {scalar} is required (no {valve} or {vol} channel to derive it from)")
+        x[state], src[state] = sv / T, how
+    for state, v in INITIAL_PRESSURE_START.items():
+        x[state], src[state] = v, "estimated (start: eq. 29)"
+    return InitialState(np.array([x[s] for s in reg.STATES]), src)
+
+
+def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.SolverOptions()) -> tuple[Problem, InitialState]:
+    names = list(patient.channels)
+    t0 = patient.channels[names[0]].t
+    for n in names[1:]:
+        if patient.channels[n].t != t0:
+            raise InputError(f"channels.{n}.t: all channels must share one set of sample times (those of {names[0]})")
+    for n in params:
+        if n not in reg.BY_NAME:
+            raise InputError(f"--params: unknown parameter {n!r}")
+        if n in patient.known_parameters:
+            raise InputError(f"--params: {n} is in the patient's known_parameters and cannot be estimated")
+        if n == "T":
+            raise InputError("--params: T is the measured heart period, not an estimated parameter")
+    if len(set(params)) != len(params):
+        raise InputError("--params: a parameter is listed twice")
+    data = np.array([patient.channels[n].values for n in names], dtype=float)
+    scale = data.max(axis=1) - data.min(axis=1)
+    for n, s in zip(names, scale):
+        if not s > 0:
+            raise InputError(f"channels.{n}.values: constant channel (max = min) cannot be min-max scaled")
+    ic = initial_state(patient)
+    p = reg.vector({**patient.known_parameters, "T": patient.heart_period})
+    lo_p, hi_p = reg.bounds(params)
+    lo_x, hi_x = reg.initial_pressure_bounds(reg.PAPER_INITIAL_PRESSURES)
+    pr = Problem(
+        p_base=jnp.asarray(p),
+        x_base=jnp.asarray(ic.x0),
+        p_index=jnp.asarray([reg.index(n) for n in params], dtype=jnp.int32),
+        x_index=jnp.asarray([reg.STATE_INDEX[n] for n in reg.PAPER_INITIAL_PRESSURES], dtype=jnp.int32),
+        lower=jnp.asarray(np.concatenate([lo_p, lo_x])),
+        upper=jnp.asarray(np.concatenate([hi_p, hi_x])),
+        ts=jnp.asarray(t0, dtype=jnp.float64),
+        out_index=jnp.asarray([model.OUTPUT_INDEX[n] for n in names], dtype=jnp.int32),
+        data=jnp.asarray(data),
+        scale=jnp.asarray(scale),
+        opts=opts,
+    )
+    return pr, ic
+
+
+def start_point(pr: Problem, params, how: str, seed: int | None) -> np.ndarray:
+    """Scaled starting point: ``nominal`` (registry values; eq. 29's initial pressures), ``mid``
+    (the middle of every bound), or ``random`` (uniform in [0.2, 0.8] per entry, seeded)."""
+    lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
+    k = lo.size
+    if how == "nominal":
+        theta = np.array([reg.BY_NAME[n].nominal for n in params]
+                         + [INITIAL_PRESSURE_START[n] for n in reg.PAPER_INITIAL_PRESSURES])
+        z = (theta - lo) / (hi - lo)
+    elif how == "mid":
+        z = np.full(k, 0.5)
+    elif how == "random":
+        z = np.random.default_rng(seed).uniform(0.2, 0.8, size=k)
+    else:
+        raise InputError(f"--start: unknown start {how!r}; choose nominal, mid or random")
+    return np.clip(z, Z_EPS, 1 - Z_EPS)
+
+
+#: Scaled unknowns are kept in [Z_EPS, 1 - Z_EPS] so that logit(z) is finite.
+Z_EPS = 1e-6
+
+
+# --------------------------------------------------------------------------------------------
+# The whole estimate, as a JSON-ready dict (what ``cvfit estimate`` writes)
+
+
+def default_parameters() -> tuple[str, ...]:
+    """The subset ``cvfit sensitivity`` selects for the healthy nominal case (its default run),
+    stored in ``cvfit/default_subset.json`` by ``python -m cvfit.estimate --write-default-subset``
+    and checked against a fresh analysis by the tests."""
+    import json
+    from importlib import resources
+
+    return tuple(json.loads(resources.files("cvfit").joinpath("default_subset.json").read_text())["subset"])
+
+
+def run_estimate(patient: Patient, params, method: str, start: str = "nominal", seed: int | None = None,
+                 opts: solve.SolverOptions = solve.SolverOptions(), progress=None) -> dict:
+    import time
+
+    from . import fit as F
+
+    if method not in F.METHODS:
+        raise InputError(f"--method: unknown method {method!r}; choose one of {', '.join(F.METHODS)}")
+    t_all = time.perf_counter()
+    params = list(params)
+    pr, ic = build_problem(patient, params, opts)
+    z0 = start_point(pr, params, start, seed)
+    res = F.fit(pr, z0, method, progress)
+    z = res.z
+    lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
+    theta = lo + z * (hi - lo)
+    theta0 = lo + z0 * (hi - lo)
+    # final solve: fitted channels, the inferred LV pressure and volume
+    p, x0 = point(jnp.asarray(z), pr)
+    tr = solve.beat(x0, p, pr.ts, opts)
+    solve.check(tr.result, "final model solve at the estimate")
+    ys = np.asarray(tr.ys)
+    truth = patient.truth
+    rows = []
+    names = unknown_names(params)
+    for i, n in enumerate(names):
+        is_par = i < len(params)
+        row = {
+            "name": n,
+            "kind": "parameter" if is_par else "initial pressure",
+            "unit": reg.BY_NAME[n].unit if is_par else reg.STATE_UNITS[n],
+            "estimate": float(theta[i]),
+            "start": float(theta0[i]),
+            "lower": float(lo[i]),
+            "upper": float(hi[i]),
+            "at_bound": bool(z[i] < 1e-4 or z[i] > 1 - 1e-4),
+        }
+        if truth is not None:
+            tv = truth.parameters[n] if is_par else truth.initial_state[n]
+            row["truth"] = float(tv)
+            row["ape_percent"] = float(100 * abs(theta[i] - tv) / abs(tv)) if tv != 0 else None
+        rows.append(row)
+    apes = [r["ape_percent"] for r in rows if r.get("ape_percent") is not None]
+    n_res = int(pr.data.size)
+    channels = list(patient.channels)
+    out = {
+        "patient": patient.id,
+        "method": method,
+        "start": start,
+        "seed": seed,
+        "estimated": list(names),
+        "elastances": {n: float(theta[names.index(n)]) if n in names else float(p[reg.index(n)])
+                       for n in ("E_lv_s", "E_lv_d")},
+        "parameters": rows,
+        "mape_percent": float(np.mean(apes)) if apes else None,
+        "cost": float(res.history[-1]) if res.history else None,
+        "mse": float(res.history[-1] / n_res) if res.history else None,
+        "cost_history": [float(c) for c in res.history],
+        "phases": [ph._asdict() for ph in res.phases],
+        "iterations": int(sum(ph.iterations for ph in res.phases)),
+        "function_evaluations": int(sum(ph.evaluations for ph in res.phases)),
+        "stopped_by": res.phases[-1].stopped_by,
+        "timing_s": {
+            "compile": float(sum(ph.compile_s for ph in res.phases)),
+            "run": float(sum(ph.run_s for ph in res.phases)),
+        },
+        "initial_state": {s: float(v) for s, v in zip(reg.STATES, np.asarray(x0))},
+        "initial_state_source": ic.source,
+        "known_parameters": dict(patient.known_parameters),
+        "solver": {"rtol": opts.rtol, "atol": opts.atol},
+        "fit": {
+            "t": [float(t) for t in np.asarray(pr.ts)],
+            "channels": {c: {"measured": [float(v) for v in patient.channels[c].values],
+                             "fitted": [float(v) for v in ys[:, model.OUTPUT_INDEX[c]]]} for c in channels},
+            "P_lv": [float(v) for v in ys[:, model.OUTPUT_INDEX["P_lv"]]],
+            "V_lv": [float(v) for v in ys[:, model.OUTPUT_INDEX["V_lv"]]],
+        },
+    }
+    out["timing_s"]["total"] = time.perf_counter() - t_all
+    return out
+
+
+if __name__ == "__main__":  # pragma: no cover - maintenance entry point
+    import json
+    import sys
+    from pathlib import Path
+
+    if sys.argv[1:] == ["--write-default-subset"]:
+        from .schema import load_case
+        from .sensitivity import run_sensitivity
+
+        r = run_sensitivity(load_case("healthy"))
+        keep = {k: r[k] for k in ("source", "mode", "method", "threshold", "subset", "subset_merged",
+                                  "subset_share_P_percent", "subset_share_V_percent")}
+        keep["command"] = "python -m cvfit.estimate --write-default-subset (= cvfit sensitivity healthy)"
+        Path(__file__).with_name("default_subset.json").write_text(json.dumps(keep, indent=1) + "\n")
+        print(keep["subset"])
