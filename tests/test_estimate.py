@@ -1,0 +1,194 @@
+"""cvfit estimate: derivatives, recovery of known parameters, validation, the command."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cvfit import estimate as E
+from cvfit import fit as F
+from cvfit import registry as reg
+from cvfit import solve
+from cvfit.cli import app
+from cvfit.schema import Patient
+
+runner = CliRunner()
+PARAMS = list(reg.PAPER_SUBSET)
+
+
+def _synth(*args) -> Patient:
+    r = runner.invoke(app, ["synth", *args, "-q"])
+    assert r.exit_code == 0, r.output
+    return Patient.model_validate_json(r.stdout)
+
+
+@pytest.fixture(scope="module")
+def noisy_d2():
+    return _synth("healthy", "--dataset", "D2", "--seed", "0")
+
+
+@pytest.fixture(scope="module")
+def clean_d3():
+    return _synth("healthy", "--dataset", "D3", "--noise-free")
+
+
+def _truth_z(pat, pr, params):
+    t = np.array([pat.truth.parameters[n] for n in params] + [pat.truth.initial_state[n] for n in reg.PAPER_INITIAL_PRESSURES])
+    return (t - np.asarray(pr.lower)) / np.asarray(pr.upper - pr.lower)
+
+
+def test_gradient_and_jacobian_match_finite_differences(noisy_d2):
+    pr, _ = E.build_problem(noisy_d2, PARAMS)
+    tight, _ = E.build_problem(noisy_d2, PARAMS, solve.SolverOptions(rtol=1e-11, atol=1e-11))
+    z = jnp.asarray(E.start_point(pr, PARAMS, "random", 3))
+    g = np.asarray(jax.jit(jax.grad(E.cost))(z, pr))
+    c = jax.jit(E.cost)
+    k = z.shape[0]
+    fd = np.array([(c(z + 1e-4 * np.eye(k)[j], tight) - c(z - 1e-4 * np.eye(k)[j], tight)) / 2e-4 for j in range(k)])
+    assert np.max(np.abs(g - fd)) <= 1e-3 * np.max(np.abs(fd)), (g, fd)
+    r, J = jax.jit(E.residuals_and_jacobian)(z, pr)
+    np.testing.assert_allclose(np.asarray(jax.jit(jax.jacfwd(E.residuals))(z, pr)), np.asarray(J))
+    assert np.all(np.isfinite(np.asarray(J)))
+    # the study's FD baseline computes the same gradient (on a tight-tolerance problem)
+    _, gfd = jax.jit(F._fd_value_and_grad)(z, tight)
+    np.testing.assert_allclose(np.asarray(gfd), fd, rtol=1e-3, atol=1e-3 * np.max(np.abs(fd)))
+
+
+def test_initial_state_from_channels_and_scalars(noisy_d2, clean_d3):
+    ic = E.initial_state(clean_d3)
+    tr = clean_d3.truth.initial_state
+    for s in ("V_lv", "V_la", "V_rv", "V_ra", "P_SAT"):
+        assert ic.x0[reg.STATE_INDEX[s]] == pytest.approx(tr[s], rel=1e-9), s
+    assert ic.source["V_lv"] == "channels.V_lv[0]"
+    ic2 = E.initial_state(noisy_d2)  # D2: no volume channels -> scalars
+    assert ic2.source["V_lv"] == "scalars.EDV_lv" and ic2.source["Q_SAT"] == "scalars.SV_lv / T"
+    assert ic2.x0[reg.STATE_INDEX["V_lv"]] == noisy_d2.scalars["EDV_lv"]
+    d = noisy_d2.model_dump()
+    d["scalars"].pop("EDV_lv")
+    with pytest.raises(E.InputError, match="scalars: EDV_lv is required"):
+        E.initial_state(Patient.model_validate(d))
+
+
+@pytest.mark.parametrize("method", ["lm", "adam-lbfgs"])
+def test_noise_free_data_recovers_the_elastances(clean_d3, method):
+    pr, _ = E.build_problem(clean_d3, PARAMS)
+    zt = _truth_z(clean_d3, pr, PARAMS)
+    z0 = np.clip(zt + np.random.default_rng(0).uniform(-0.05, 0.05, zt.size), 0.01, 0.99)
+    res = F.fit(pr, z0, method)
+    theta = np.asarray(pr.lower) + res.z * np.asarray(pr.upper - pr.lower)
+    for i, n in enumerate(("E_lv_s", "E_lv_d")):
+        true = clean_d3.truth.parameters[n]
+        assert abs(theta[i] - true) / true < 0.005, (method, n, theta[i], true)
+    assert res.history[-1] < 1e-3 * res.history[0]
+
+
+def test_estimate_default_subset_is_what_sensitivity_selects():
+    r = runner.invoke(app, ["sensitivity", "healthy", "-q"])
+    assert r.exit_code == 0
+    assert tuple(json.loads(r.stdout)["subset"]) == E.default_parameters()
+
+
+def test_pipe_synth_into_estimate(tmp_path):
+    synth = subprocess.run([sys.executable, "-m", "cvfit", "synth", "healthy", "--dataset", "D2", "--seed", "0", "-q"],
+                           capture_output=True, text=True, check=True)
+    out = tmp_path / "fit.json"
+    png = tmp_path / "fit.png"
+    r = subprocess.run([sys.executable, "-m", "cvfit", "estimate", "-", "--method", "lm", "--params", "paper",
+                        "--start", "nominal", "-o", str(out), "--plot", str(png)],
+                       input=synth.stdout, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    assert res["patient"] == "healthy-D2-seed0" and res["method"] == "lm"
+    assert set(res["elastances"]) == {"E_lv_s", "E_lv_d"}
+    assert len(res["parameters"]) == 16 and res["mape_percent"] is not None
+    assert res["stopped_by"] and res["function_evaluations"] >= res["iterations"] >= 1
+    assert res["timing_s"]["compile"] > 0 and res["timing_s"]["run"] > 0
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    assert "E_lv_s =" in r.stderr  # the table went to stderr
+
+
+def _mutate(pat: Patient, f):
+    d = pat.model_dump(mode="json", exclude_none=True)
+    f(d)
+    return json.dumps(d)
+
+
+def _set_val(d, ch, i, v):
+    d["channels"][ch]["values"][i] = v
+
+
+BAD_PATIENTS = [
+    (lambda d: d["channels"].update(P_XYZ=d["channels"]["P_SAT"]), "channels: unknown channel 'P_XYZ'"),
+    (lambda d: d["channels"]["P_SAT"].update(unit="kPa"), "P_SAT.unit is 'kPa', expected 'mmHg'"),
+    (lambda d: d["channels"]["Q_ao"]["values"].pop(), "t has 100 samples but values has 99"),
+    (lambda d: d["channels"]["Q_ao"]["t"].reverse(), "t must be strictly increasing"),
+    (lambda d: d["channels"]["Q_ao"]["t"].__setitem__(-1, 1.5), "not inside one heart period"),
+    (lambda d: d["channels"].pop("P_SAT"), "channels: P_SAT (arterial pressure) is required"),
+    (lambda d: d["scalars"].pop("EDV_lv"), "scalars: EDV_lv is required"),
+    (lambda d: d["scalars"].update(EF=0.6), "scalars: unknown scalar 'EF'"),
+    (lambda d: d["scalars"].update(SV_lv=-3.0), "SV_lv must be a finite positive number"),
+    (lambda d: d["known_parameters"].update(C_XX=1.0), "known_parameters: unknown parameter 'C_XX'"),
+    (lambda d: d.update(heart_period=5.0), "heart_period: Input should be less than or equal to 3"),
+    (lambda d: d.update(extra=1), "extra: Extra inputs are not permitted"),
+    (lambda d: d["channels"]["Q_ao"].update(t=[x + 0.001 for x in d["channels"]["Q_ao"]["t"]]),
+     "channels.Q_ao.t: all channels must share one set of sample times"),
+]
+
+
+@pytest.mark.parametrize("mutate,needle", BAD_PATIENTS)
+def test_bad_patient_file_exit_2_one_line_no_output(tmp_path, noisy_d2, mutate, needle):
+    f = tmp_path / "bad.json"
+    f.write_text(_mutate(noisy_d2, mutate))
+    out = tmp_path / "out.json"
+    r = runner.invoke(app, ["estimate", str(f), "--out", str(out), "-q"])
+    assert r.exit_code == 2, r.output
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], r.stderr
+    assert not out.exists()
+
+
+def test_non_finite_and_negative_volume(tmp_path):
+    pat = _synth("healthy", "--dataset", "D1", "--seed", "0")
+    for f, needle in ((lambda d: _set_val(d, "V_lv", 3, -1.0), "V_lv.values must be > 0"),):
+        p = tmp_path / "bad.json"
+        p.write_text(_mutate(pat, f))
+        r = runner.invoke(app, ["estimate", str(p), "-q"])
+        assert r.exit_code == 2 and needle in r.stderr
+    text = _mutate(pat, lambda d: None).replace('"values": [', '"values": [NaN, ', 1)
+    p = tmp_path / "nan.json"
+    p.write_text(text)
+    r = runner.invoke(app, ["estimate", str(p), "-q"])
+    assert r.exit_code == 2 and "is not finite" in r.stderr
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--method", "sgd"], "--method: unknown method 'sgd'"),
+    (["--params", "E_lv_s,E_zz"], "--params: unknown parameter 'E_zz'"),
+    (["--params", "E_lv_s,E_lv_s"], "--params: a parameter is listed twice"),
+    (["--start", "random"], "--seed: required with --start random"),
+    (["--start", "far"], "--start: unknown start 'far'"),
+    (["--rtol", "0.5"], "--rtol: must be in (0, 0.01)"),
+    (["--plot", "x.jpg"], "--plot: x.jpg must end in .png"),
+])
+def test_bad_options_exit_2(tmp_path, noisy_d2, args, needle):
+    f = tmp_path / "p.json"
+    f.write_text(noisy_d2.model_dump_json(exclude_none=True))
+    out = tmp_path / "out.json"
+    r = runner.invoke(app, ["estimate", str(f), *args, "--out", str(out), "-q"])
+    assert r.exit_code == 2, r.output
+    assert needle in r.stderr and not out.exists()
+
+
+def test_known_parameter_cannot_be_estimated(tmp_path):
+    pat = _synth("aortic_stenosis", "--dataset", "D2", "--seed", "0")
+    f = tmp_path / "as.json"
+    f.write_text(pat.model_dump_json(exclude_none=True))
+    r = runner.invoke(app, ["estimate", str(f), "--params", "E_lv_s,AR_ao_max", "-q"])
+    assert r.exit_code == 2 and "AR_ao_max is in the patient's known_parameters" in r.stderr
