@@ -170,3 +170,12 @@ def test_console_script_pipes_to_stdout():
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert Patient.model_validate_json(r.stdout).id == "healthy-D2-seed0"
+
+
+@pytest.mark.parametrize("name,case", [("healthy_D2_seed0", "healthy"), ("aortic_stenosis_D2_seed0", "aortic_stenosis")])
+def test_bundled_patient_files_are_what_synth_writes(name, case):
+    """cases/patients/*.json (the README's first command reads one) stay reproducible."""
+    from pathlib import Path
+
+    bundled = (Path(__file__).resolve().parents[1] / "cases" / "patients" / f"{name}.json").read_text()
+    assert _synth(case, "--dataset", "D2", "--seed", "0").stdout == bundled
