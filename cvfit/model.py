@@ -34,6 +34,7 @@ Chamber volumes: ``dV_lv = Q_mi - Q_ao``, ``dV_la = Q_PVN - Q_mi``, ``dV_rv = Q_
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from . import registry as reg
 
@@ -91,81 +92,86 @@ def valve_flow(p_in, p_ex, cq, ar_max, ar_min):
     return cq * ar * signed_sqrt(dp)
 
 
+# Index tables: the model is evaluated on small vectors (4 chambers, 4 valves, 10 flows), which
+# XLA compiles to ~11 fused kernels instead of ~30 for one scalar expression per equation; the
+# solver's per-step cost is dominated by kernel launches (docs/model.md, "Vectorised kernels").
+_CH = ("lv", "la", "rv", "ra")
+_CH_V = np.array([_S["V_lv"], _S["V_la"], _S["V_rv"], _S["V_ra"]])
+_CH_LO = np.array([_I[n] for n in ("E_lv_d", "E_la_min", "E_rv_d", "E_ra_min")])  # diastolic / minimal
+_CH_HI = np.array([_I[n] for n in ("E_lv_s", "E_la_max", "E_rv_s", "E_ra_max")])  # systolic / maximal
+_CH_V0 = np.array([_I[n] for n in ("V_lv0", "V_la0", "V_rv0", "V_ra0")])
+_VALVES = ("mi", "ao", "ti", "po")
+_CQ = np.array([_I[f"CQ_{v}"] for v in _VALVES])
+_AR_MAX = np.array([_I[f"AR_{v}_max"] for v in _VALVES])
+_AR_MIN = np.array([_I[f"AR_{v}_min"] for v in _VALVES])
+# pressures pv = [P_lv, P_la, P_rv, P_ra, P_AS, P_PS]; valve inlet / outlet positions in pv
+_SINUS = np.array([_S["P_AS"], _S["P_PS"]])
+_V_IN = np.array([1, 0, 3, 2])  # mi: la->lv, ao: lv->AS, ti: ra->rv, po: rv->PS
+_V_EX = np.array([0, 4, 2, 5])
+_VEINS = np.array([_S["P_SVN"], _S["P_PVN"]])
+_VEIN_SINK = np.array([3, 1])  # systemic veins drain into ra, pulmonary veins into la
+_VEIN_R = np.array([_I["R_SVN"], _I["R_PVN"]])
+# inertial vessels: sinus and artery of each loop (eq. 11, 13)
+_L_Q = np.array([_S["Q_AS"], _S["Q_SAT"], _S["Q_PS"], _S["Q_PAT"]])
+_L_UP = np.array([_S["P_AS"], _S["P_SAT"], _S["P_PS"], _S["P_PAT"]])
+_L_DN = np.array([_S["P_SAT"], _S["P_SVN"], _S["P_PAT"], _S["P_PVN"]])
+_L_L = np.array([_I[n] for n in ("L_AS", "L_SAT", "L_PS", "L_PAT")])
+# flows F = [Q_mi, Q_ao, Q_ti, Q_po, Q_SVN, Q_PVN, Q_AS, Q_SAT, Q_PS, Q_PAT]
+_C_P = np.array([_S[n] for n in ("P_AS", "P_SAT", "P_SVN", "P_PS", "P_PAT", "P_PVN")])
+_C_C = np.array([_I[n] for n in ("C_AS", "C_SAT", "C_SVN", "C_PS", "C_PAT", "C_PVN")])
+_C_IN = np.array([1, 6, 7, 3, 8, 9])  # into AS: Q_ao, SAT: Q_AS, SVN: Q_SAT, PS: Q_po, PAT: Q_PS, PVN: Q_PAT
+_C_OUT = np.array([6, 7, 4, 8, 9, 5])  # out of AS: Q_AS, SAT: Q_SAT, SVN: Q_SVN, PS: Q_PS, PAT: Q_PAT, PVN: Q_PVN
+_CH_IN = np.array([0, 5, 2, 4])  # into lv: Q_mi, la: Q_PVN, rv: Q_ti, ra: Q_SVN
+_CH_OUT = np.array([1, 0, 3, 2])  # out of lv: Q_ao, la: Q_mi, rv: Q_po, ra: Q_ti
+_STATE_ORDER = np.argsort(np.concatenate([_CH_V, _L_Q, _C_P]))
+# outputs: positions of OUTPUTS in the vector [P_ch (4), x (14), F (10)]
+_ALL = ([f"P_{c}" for c in _CH] + list(reg.STATES)
+        + ["Q_mi", "Q_ao", "Q_ti", "Q_po", "Q_SVN", "Q_PVN", "Q_AS_flow", "Q_SAT_flow", "Q_PS_flow", "Q_PAT_flow"])
+_OUT = np.array([_ALL.index(o) for o in OUTPUTS])
+
+
 def elastances(t, p):
-    """Time-varying elastances (e_lv, e_la, e_rv, e_ra) at time t [mmHg/mL]."""
+    """Time-varying elastances [e_lv, e_la, e_rv, e_ra] at time t [mmHg/mL] (eq. 3, 5)."""
     T = p[_I["T"]]
     f = ventricular_activation(t, T, p[_I["T1_frac"]], p[_I["T2_frac"]])
     fa = atrial_activation(t, T, p[_I["Ta_frac"]], p[_I["D"]])
-
-    def ventricle(d, s):
-        return p[_I[d]] + 0.5 * (p[_I[s]] - p[_I[d]]) * f
-
-    def atrium(lo, hi):
-        return p[_I[lo]] + 0.5 * (p[_I[hi]] - p[_I[lo]]) * fa
-
-    return (
-        ventricle("E_lv_d", "E_lv_s"),
-        atrium("E_la_min", "E_la_max"),
-        ventricle("E_rv_d", "E_rv_s"),
-        atrium("E_ra_min", "E_ra_max"),
-    )
+    lo = p[_CH_LO]
+    return lo + 0.5 * (p[_CH_HI] - lo) * jnp.stack([f, fa, f, fa])
 
 
-def algebraic(t, x, p):
-    """Every algebraic quantity at (t, x): chamber pressures and all flows, as a dict."""
-    e_lv, e_la, e_rv, e_ra = elastances(t, p)
-    P0 = p[_I["P_0"]]
-    V_lv, V_la, V_rv, V_ra = x[_S["V_lv"]], x[_S["V_la"]], x[_S["V_rv"]], x[_S["V_ra"]]
-    P_lv = P0 + e_lv * (V_lv - p[_I["V_lv0"]])
-    P_la = P0 + e_la * (V_la - p[_I["V_la0"]])
-    P_rv = P0 + e_rv * (V_rv - p[_I["V_rv0"]])
-    P_ra = P0 + e_ra * (V_ra - p[_I["V_ra0"]])
-    P_AS, P_SVN, P_PS, P_PVN = x[_S["P_AS"]], x[_S["P_SVN"]], x[_S["P_PS"]], x[_S["P_PVN"]]
+def pressures_and_flows(t, x, p):
+    """Chamber pressures ``[P_lv, P_la, P_rv, P_ra]`` (eq. 1) and the ten flows
+    ``[Q_mi, Q_ao, Q_ti, Q_po, Q_SVN, Q_PVN, Q_AS, Q_SAT, Q_PS, Q_PAT]`` (valves eq. 8-10,
+    veins eq. 17, and the four inertial flows, which are states)."""
+    P_ch = p[_I["P_0"]] + elastances(t, p) * (x[_CH_V] - p[_CH_V0])
+    pv = jnp.concatenate([P_ch, x[_SINUS]])
+    Q_valve = valve_flow(pv[_V_IN], pv[_V_EX], p[_CQ], p[_AR_MAX], p[_AR_MIN])
+    Q_vein = (x[_VEINS] - P_ch[_VEIN_SINK]) / p[_VEIN_R]
+    return P_ch, jnp.concatenate([Q_valve, Q_vein, x[_L_Q]])
 
-    def valve(name, p_in, p_ex):
-        return valve_flow(p_in, p_ex, p[_I[f"CQ_{name}"]], p[_I[f"AR_{name}_max"]], p[_I[f"AR_{name}_min"]])
 
-    return {
-        "P_lv": P_lv, "P_la": P_la, "P_rv": P_rv, "P_ra": P_ra,
-        "Q_mi": valve("mi", P_la, P_lv),
-        "Q_ao": valve("ao", P_lv, P_AS),
-        "Q_ti": valve("ti", P_ra, P_rv),
-        "Q_po": valve("po", P_rv, P_PS),
-        "Q_SVN": (P_SVN - P_ra) / p[_I["R_SVN"]],
-        "Q_PVN": (P_PVN - P_la) / p[_I["R_PVN"]],
-    }
+def _series_resistance(p):
+    """R of each inertial vessel: sinus R_AS / R_PS; artery + arterioles + capillaries."""
+    P = lambda n: p[_I[n]]  # noqa: E731
+    return jnp.stack([P("R_AS"), P("R_SAT") + P("R_SAR") + P("R_SCP"), P("R_PS"), P("R_PAT") + P("R_PAR") + P("R_PCP")])
 
 
 def vector_field(t, x, p):
-    """Right-hand side dx/dt of the 14 model ODEs (diffrax signature ``f(t, y, args)``)."""
-    a = algebraic(t, x, p)
-    q = {s: x[i] for s, i in _S.items()}
-    P = lambda n: p[_I[n]]  # noqa: E731
-    dx = {
-        "V_lv": a["Q_mi"] - a["Q_ao"],
-        "V_la": a["Q_PVN"] - a["Q_mi"],
-        "P_AS": (a["Q_ao"] - q["Q_AS"]) / P("C_AS"),
-        "Q_AS": (q["P_AS"] - q["P_SAT"] - P("R_AS") * q["Q_AS"]) / P("L_AS"),
-        "P_SAT": (q["Q_AS"] - q["Q_SAT"]) / P("C_SAT"),
-        "Q_SAT": (q["P_SAT"] - q["P_SVN"] - (P("R_SAT") + P("R_SAR") + P("R_SCP")) * q["Q_SAT"]) / P("L_SAT"),
-        "P_SVN": (q["Q_SAT"] - a["Q_SVN"]) / P("C_SVN"),
-        "V_rv": a["Q_ti"] - a["Q_po"],
-        "V_ra": a["Q_SVN"] - a["Q_ti"],
-        "P_PS": (a["Q_po"] - q["Q_PS"]) / P("C_PS"),
-        "Q_PS": (q["P_PS"] - q["P_PAT"] - P("R_PS") * q["Q_PS"]) / P("L_PS"),
-        "P_PAT": (q["Q_PS"] - q["Q_PAT"]) / P("C_PAT"),
-        "Q_PAT": (q["P_PAT"] - q["P_PVN"] - (P("R_PAT") + P("R_PAR") + P("R_PCP")) * q["Q_PAT"]) / P("L_PAT"),
-        "P_PVN": (q["Q_PAT"] - a["Q_PVN"]) / P("C_PVN"),
-    }
-    return jnp.stack([dx[s] for s in reg.STATES])
+    """Right-hand side dx/dt of the 14 model ODEs (diffrax signature ``f(t, y, args)``).
+
+    Chambers ``dV = Q_in - Q_out``; inertial vessels ``L dQ = P_up - P_down - R Q``;
+    compliances ``C dP = Q_in - Q_out`` (module docstring)."""
+    _, F = pressures_and_flows(t, x, p)
+    dV = F[_CH_IN] - F[_CH_OUT]
+    dQ = (x[_L_UP] - x[_L_DN] - _series_resistance(p) * x[_L_Q]) / p[_L_L]
+    dP = (F[_C_IN] - F[_C_OUT]) / p[_C_C]
+    return jnp.concatenate([dV, dQ, dP])[_STATE_ORDER]
 
 
 def outputs(t, x, p):
     """All observables (:data:`OUTPUTS`) at one time as a vector."""
-    a = algebraic(t, x, p)
-    q = {s: x[i] for s, i in _S.items()}
-    allv = {**q, **a}
-    return jnp.stack([allv[o] for o in OUTPUTS])
+    P_ch, F = pressures_and_flows(t, x, p)
+    return jnp.concatenate([P_ch, x, F])[_OUT]
 
 
 def stressed_volume(x, p):

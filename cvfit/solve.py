@@ -113,8 +113,21 @@ def with_blood_volume(x, p, volume: float) -> np.ndarray:
     return x
 
 
-def _controller(opts: SolverOptions):
-    return diffrax.PIDController(rtol=opts.rtol, atol=opts.atol, pcoeff=opts.pcoeff, icoeff=opts.icoeff)
+def activation_kinks(p):
+    """Times in one beat where the activation functions' derivatives jump (eq. 4, 7):
+    T1, T2 (ventricles), D and Ta + D (atria, modulo T)."""
+    T = p[reg.index("T")]
+    D = p[reg.index("D")]
+    return jnp.stack([p[reg.index("T1_frac")] * T, p[reg.index("T2_frac")] * T, jnp.mod(D, T),
+                      jnp.mod(p[reg.index("Ta_frac")] * T + D, T)])
+
+
+def _controller(opts: SolverOptions, p):
+    """PID step control, with steps clipped to land on the activation kinks: the right-hand
+    side is only piecewise smooth in t there, and a step across a kink is both inaccurate and
+    non-smooth in the parameters (it made finite differences at t = 0.84 s noisy)."""
+    pid = diffrax.PIDController(rtol=opts.rtol, atol=opts.atol, pcoeff=opts.pcoeff, icoeff=opts.icoeff)
+    return diffrax.ClipStepSizeController(pid, jump_ts=activation_kinks(p))
 
 
 def _augmented_field(t, y, args):
@@ -140,7 +153,7 @@ def _solve(field, y0, args, T, ts, opts):
         y0=y0,
         args=args,
         saveat=diffrax.SaveAt(ts=ts, t1=True),
-        stepsize_controller=_controller(opts),
+        stepsize_controller=_controller(opts, args[0] if isinstance(args, tuple) else args),
         adjoint=diffrax.ForwardMode(),
         max_steps=opts.max_steps,
         throw=False,
