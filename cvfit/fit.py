@@ -29,6 +29,9 @@ ADAM_ITERS = 1000  # the study's Adam-only and FD runs
 #: Adam stops early when the cost has fallen by less than this fraction over ADAM_WINDOW steps.
 ADAM_FTOL, ADAM_WINDOW = 1e-6, 50
 QN_RTOL, QN_ATOL, QN_MAX = 1e-7, 1e-9, 500  # L-BFGS and LM termination (optimistix Cauchy test)
+#: L-BFGS memory. With optimistix's default of 10 pairs the healthy D2 fit from `mid` took 411
+#: iterations; with 30 (more than the 16-21 unknowns, so effectively full memory) 211, same cost.
+LBFGS_HISTORY = 30
 FD_STEP = 1e-5  # fd-adam central-difference step in scaled units
 
 
@@ -133,7 +136,7 @@ def _optimistix(pr: Problem, z0, solver, fn, f_struct, value_of, name: str, prog
 
 def _lbfgs(pr, z0, progress):
     fn = lambda u, pr: (cost(jax.nn.sigmoid(u), pr), None)  # noqa: E731
-    return _optimistix(pr, z0, optx.LBFGS(rtol=QN_RTOL, atol=QN_ATOL), fn, jax.ShapeDtypeStruct((), jnp.float64),
+    return _optimistix(pr, z0, optx.LBFGS(rtol=QN_RTOL, atol=QN_ATOL, history_length=LBFGS_HISTORY), fn, jax.ShapeDtypeStruct((), jnp.float64),
                        lambda s: s.f_info.f, "L-BFGS", progress)
 
 
