@@ -247,6 +247,25 @@ def default_parameters() -> tuple[str, ...]:
     return tuple(json.loads(resources.files("cvfit").joinpath("default_subset.json").read_text())["subset"])
 
 
+def _finite_or_none(v):
+    v = float(v)
+    return v if np.isfinite(v) else None
+
+
+def _uncertainty(patient: Patient, pr: Problem, names, theta, z):
+    """Confidence intervals and identifiability at the estimate (:mod:`cvfit.uncertainty`)."""
+    from . import uncertainty
+
+    r, J = jax.jit(residuals_and_jacobian)(jnp.asarray(z), pr)
+    d, n_t = pr.data.shape
+    chans = list(patient.channels)
+    stated = None
+    if all(patient.channels[c].noise_sd is not None for c in chans):
+        stated = np.array([patient.channels[c].noise_sd for c in chans]) / np.asarray(pr.scale)
+    return uncertainty.analyse(list(names), np.asarray(theta), np.asarray(pr.lower), np.asarray(pr.upper),
+                               np.asarray(z), np.asarray(J), np.asarray(r), np.repeat(np.arange(d), n_t), stated)
+
+
 def run_estimate(patient: Patient, params, method: str, start: str = "nominal", seed: int | None = None,
                  opts: solve.SolverOptions = solve.SolverOptions(), progress=None) -> dict:
     import time
@@ -270,8 +289,9 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     solve.check(tr.result, "final model solve at the estimate")
     ys = np.asarray(tr.ys)
     truth = patient.truth
-    rows = []
     names = unknown_names(params)
+    unc = _uncertainty(patient, pr, names, theta, z)
+    rows = []
     for i, n in enumerate(names):
         is_par = i < len(params)
         row = {
@@ -283,6 +303,11 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             "lower": float(lo[i]),
             "upper": float(hi[i]),
             "at_bound": bool(z[i] < 1e-4 or z[i] > 1 - 1e-4),
+            "sd": _finite_or_none(unc.sd[i]),
+            "ci95": [float(unc.ci_low[i]), float(unc.ci_high[i])],
+            "bound_active": bool(unc.bound_active[i]),
+            "identifiable": not unc.flags[i],
+            "flags": unc.flags[i],
         }
         if truth is not None:
             tv = truth.parameters[n] if is_par else truth.initial_state[n]
@@ -302,6 +327,9 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
                        for n in ("E_lv_s", "E_lv_d")},
         "parameters": rows,
         "mape_percent": float(np.mean(apes)) if apes else None,
+        "noise_model": unc.noise_model,
+        "correlation": {"names": list(names),
+                        "matrix": [[_finite_or_none(v) for v in row] for row in unc.correlation]},
         "cost": float(res.history[-1]) if res.history else None,
         "mse": float(res.history[-1] / n_res) if res.history else None,
         "cost_history": [float(c) for c in res.history],

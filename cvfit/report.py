@@ -124,18 +124,28 @@ def print_estimate(res: dict) -> None:
     c = Console(stderr=True, width=max(110, Console(stderr=True).width))
     has_truth = any("truth" in r for r in res["parameters"])
     t = Table(title=f"{res['patient']}: {res['method']} from {res['start']} start")
-    for col in ("parameter", "unit", "estimate", "lower", "upper", "start"):
+    for col in ("parameter", "unit", "estimate", "95 % CI", "lower", "upper", "start"):
         t.add_column(col, justify="left" if col in ("parameter", "unit") else "right")
     if has_truth:
         t.add_column("truth", justify="right")
         t.add_column("APE %", justify="right")
     for r in res["parameters"]:
-        row = [r["name"], r["unit"], f"{r['estimate']:.4g}" + (" (bound)" if r["at_bound"] else ""),
+        ci = r.get("ci95")
+        ci_txt = "-" if ci is None else f"{ci[0]:.3g} – {ci[1]:.3g}" + (" *" if r.get("bound_active") else "")
+        if r.get("identifiable") is False:
+            ci_txt += " !"
+        row = [r["name"], r["unit"], f"{r['estimate']:.4g}" + (" (bound)" if r["at_bound"] else ""), ci_txt,
                f"{r['lower']:.3g}", f"{r['upper']:.3g}", f"{r['start']:.3g}"]
         if has_truth:
             row += [f"{r['truth']:.4g}", f"{r['ape_percent']:.2f}" if r.get("ape_percent") is not None else "-"]
         t.add_row(*row)
     c.print(t)
+    flagged = [r for r in res["parameters"] if r.get("flags")]
+    if flagged:
+        c.print(f"[bold]Identifiability[/] (95 % intervals: {res.get('noise_model', '')}; * = interval reaches a bound; "
+                "! = flagged):")
+        for r in flagged:
+            c.print(f"  ! {r['name']}: " + "; ".join(r["flags"]), highlight=False)
     e = res["elastances"]
     head = f"[bold]E_lv_s = {e['E_lv_s']:.4g} mmHg/mL, E_lv_d = {e['E_lv_d']:.4g} mmHg/mL[/]"
     if has_truth:
@@ -160,7 +170,8 @@ def plot_estimate(res: dict, path: str) -> None:
     fit = res["fit"]
     t = fit["t"]
     chans = list(fit["channels"])
-    n = len(chans) + 2
+    corr = res.get("correlation")
+    n = len(chans) + 2 + (1 if corr else 0)
     cols = 3
     rows = -(-n // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows))
@@ -180,6 +191,16 @@ def plot_estimate(res: dict, path: str) -> None:
     ax.set_title("LV pressure-volume loop")
     ax.set_xlabel("V_lv [mL]")
     ax.set_ylabel("P_lv [mmHg]")
+    if corr:
+        import numpy as np
+
+        ax = axes[len(chans) + 2]
+        m = np.array([[np.nan if v is None else v for v in row] for row in corr["matrix"]])
+        im = ax.imshow(m, vmin=-1, vmax=1, cmap="RdBu_r")
+        ax.set_xticks(range(len(corr["names"])), corr["names"], rotation=90, fontsize=6)
+        ax.set_yticks(range(len(corr["names"])), corr["names"], fontsize=6)
+        ax.set_title("correlation of the estimates")
+        fig.colorbar(im, ax=ax, fraction=0.046)
     for ax in axes[n:]:
         ax.axis("off")
     e = res["elastances"]

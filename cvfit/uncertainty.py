@@ -1,0 +1,104 @@
+"""Confidence intervals and identifiability at an estimate (Gauss-Newton / Fisher information).
+
+At the optimum ``z`` of the scaled least-squares problem, with residual Jacobian ``J``
+(n x k, from the forward-sensitivity solve) and channel noise variances ``sigma_c^2`` (in the
+scaled residual units), the covariance of ``z`` is the sandwich
+
+    Cov_z = (J^T J)^+ J^T S J (J^T J)^+,      S = diag(sigma_c(i)^2)
+
+which is ``sigma^2 (J^T J)^-1`` when every channel has the same noise. The cost is an
+unweighted sum of squares over channels of different noise, hence the sandwich rather than the
+inverse Fisher matrix of a weighted fit. ``sigma_c`` is the channel's stated ``noise_sd`` divided
+by its scale when every channel states one, else estimated from the residuals,
+``sigma_c^2 = SSE_c / (n_c - k n_c / n)``. The pseudo-inverse is taken by SVD with relative
+cut-off ``RCOND``: directions the data do not constrain get an infinite variance.
+
+Physical units: ``sd_theta = sd_z (ub - lb)``; the 95 % interval ``theta +- 1.96 sd`` is clipped
+to the bounds, and a bound inside the interval (or an estimate on a bound) is reported.
+
+**Identifiability.** A parameter is flagged when its interval's half-width exceeds
+``REL_WIDTH`` of its value, or when its correlation with another estimate exceeds
+``CORR`` in absolute value, or when it lies in the null space of J.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+Z95 = 1.959963984540054
+RCOND = 1e-10
+REL_WIDTH = 0.5
+CORR = 0.95
+
+
+class Uncertainty(NamedTuple):
+    sd: np.ndarray  # (k,) physical units (inf where not identifiable)
+    ci_low: np.ndarray
+    ci_high: np.ndarray
+    bound_active: np.ndarray  # (k,) bool
+    correlation: np.ndarray  # (k, k), nan where undefined
+    flags: list  # per unknown: list of strings, empty when identifiable
+    noise_model: str
+
+
+def covariance(J: np.ndarray, sigma2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sandwich covariance of the unknowns and a mask of directions outside J's range.
+
+    ``J`` (n, k), ``sigma2`` (n,) noise variance of each residual."""
+    U, s, Vt = np.linalg.svd(J, full_matrices=False)
+    keep = s > RCOND * s[0] if s.size and s[0] > 0 else np.zeros_like(s, dtype=bool)
+    inv = np.where(keep, 1.0 / np.where(keep, s, 1.0), 0.0)
+    # (J^T J)^+ J^T = V diag(1/s) U^T
+    A = (Vt.T * inv) @ U.T  # (k, n)
+    cov = (A * sigma2) @ A.T
+    null = Vt[~keep]  # unconstrained directions
+    unresolved = np.any(np.abs(null) > 1e-6, axis=0) if null.size else np.zeros(J.shape[1], dtype=bool)
+    return cov, unresolved
+
+
+def noise_variances(r: np.ndarray, channel_of: np.ndarray, k: int, stated: np.ndarray | None):
+    """Per-residual noise variance (scaled units) and the model used."""
+    n = r.size
+    d = int(channel_of.max()) + 1
+    if stated is not None:
+        return stated[channel_of] ** 2, "stated noise_sd of every channel"
+    var = np.empty(d)
+    for c in range(d):
+        rc = r[channel_of == c]
+        dof = max(rc.size - k * rc.size / n, 1.0)
+        var[c] = float(rc @ rc) / dof
+    return var[channel_of], "estimated per channel from the residuals"
+
+
+def analyse(names, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, z: np.ndarray, J: np.ndarray,
+            r: np.ndarray, channel_of: np.ndarray, stated_sd_scaled: np.ndarray | None,
+            rel_width: float = REL_WIDTH, corr_limit: float = CORR) -> Uncertainty:
+    """Intervals and identifiability flags for estimates ``theta`` (physical units)."""
+    k = theta.size
+    sigma2, how = noise_variances(r, channel_of, k, stated_sd_scaled)
+    cov_z, unresolved = covariance(J, sigma2)
+    width = upper - lower
+    sd = np.sqrt(np.maximum(np.diag(cov_z), 0.0)) * width
+    sd = np.where(unresolved, np.inf, sd)
+    lo = np.maximum(theta - Z95 * sd, lower)
+    hi = np.minimum(theta + Z95 * sd, upper)
+    at_bound = (z < 1e-4) | (z > 1 - 1e-4)
+    bound_active = at_bound | (theta - Z95 * sd < lower) | (theta + Z95 * sd > upper)
+    dz = np.sqrt(np.maximum(np.diag(cov_z), 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov_z / np.outer(dz, dz)
+    corr[np.ix_(unresolved, unresolved)] = np.nan
+    flags = []
+    for i in range(k):
+        f = []
+        if unresolved[i]:
+            f.append("not identifiable from these channels (in the null space of the Jacobian)")
+        elif theta[i] != 0 and Z95 * sd[i] > rel_width * abs(theta[i]):
+            f.append(f"95 % interval half-width {100 * Z95 * sd[i] / abs(theta[i]):.0f} % of the estimate")
+        partners = [j for j in range(k) if j != i and np.isfinite(corr[i, j]) and abs(corr[i, j]) > corr_limit]
+        if partners:
+            f.append("correlated with " + ", ".join(f"{names[j]} ({corr[i, j]:+.3f})" for j in partners))
+        flags.append(f)
+    return Uncertainty(sd, lo, hi, bound_active, corr, flags, how)

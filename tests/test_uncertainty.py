@@ -1,0 +1,85 @@
+"""Confidence intervals and identifiability: analytic toy problems and a built-in alias."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cvfit import estimate as E
+from cvfit import uncertainty as U
+from cvfit.schema import Patient
+
+
+def test_linear_problem_matches_analytic_intervals():
+    """r = (A z - b) with i.i.d. noise of known SD: Cov = sigma^2 (A^T A)^-1 exactly."""
+    rng = np.random.default_rng(0)
+    n, k, sigma = 200, 3, 0.05
+    A = rng.normal(size=(n, k))
+    z_true = np.array([0.3, 0.5, 0.7])
+    b = A @ z_true + rng.normal(0, sigma, n)
+    z = np.linalg.lstsq(A, b, rcond=None)[0]
+    r = A @ z - b
+    lower, upper = np.zeros(k), np.full(k, 10.0)  # theta = 10 z
+    theta = lower + z * (upper - lower)
+    ch = np.zeros(n, dtype=int)
+    u = U.analyse(["a", "b", "c"], theta, lower, upper, z, A, r, ch, np.array([sigma]))
+    sd_analytic = sigma * np.sqrt(np.diag(np.linalg.inv(A.T @ A))) * 10.0
+    np.testing.assert_allclose(u.sd, sd_analytic, rtol=1e-10)
+    np.testing.assert_allclose(u.ci_high - theta, U.Z95 * sd_analytic, rtol=1e-10)
+    assert u.noise_model.startswith("stated")
+    # estimated noise: SSE / (n - k)
+    u2 = U.analyse(["a", "b", "c"], theta, lower, upper, z, A, r, ch, None)
+    np.testing.assert_allclose(u2.sd, np.sqrt(r @ r / (n - k)) * np.sqrt(np.diag(np.linalg.inv(A.T @ A))) * 10.0)
+    assert all(not f for f in u.flags)
+
+
+def test_heteroscedastic_channels_use_the_sandwich():
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(100, 2))
+    s = np.r_[np.full(50, 0.01), np.full(50, 0.1)]
+    ch = np.r_[np.zeros(50, int), np.ones(50, int)]
+    z = np.array([0.4, 0.6])
+    u = U.analyse(["a", "b"], z, np.zeros(2), np.ones(2), z, A, np.zeros(100), ch, np.array([0.01, 0.1]))
+    P = np.linalg.inv(A.T @ A)
+    cov = P @ A.T @ np.diag(s**2) @ A @ P
+    np.testing.assert_allclose(u.sd, np.sqrt(np.diag(cov)), rtol=1e-10)
+
+
+def test_collinear_and_null_directions_are_flagged():
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(80, 1))
+    J = np.hstack([a, 2 * a, rng.normal(size=(80, 1))])  # columns 0 and 1 see only a + 2b
+    z = np.array([0.5, 0.5, 0.5])
+    u = U.analyse(["x", "y", "w"], z, np.zeros(3), np.ones(3), z, J, rng.normal(0, 0.01, 80), np.zeros(80, int), None)
+    assert u.flags[0] and u.flags[1] and not u.flags[2]
+    assert "not identifiable" in u.flags[0][0] and np.isinf(u.sd[0])
+    # nearly collinear (not exactly): finite but flagged by correlation
+    J2 = np.hstack([a, 2 * a + 1e-3 * rng.normal(size=(80, 1)), rng.normal(size=(80, 1))])
+    u2 = U.analyse(["x", "y", "w"], z, np.zeros(3), np.ones(3), z, J2, rng.normal(0, 0.01, 80), np.zeros(80, int), None)
+    assert any("correlated with y" in f for f in u2.flags[0]) and np.isfinite(u2.sd[0])
+
+
+def test_intervals_are_clipped_at_bounds():
+    A = np.ones((10, 1))
+    u = U.analyse(["a"], np.array([0.05]), np.zeros(1), np.ones(1), np.array([0.05]), A, np.zeros(10),
+                  np.zeros(10, int), np.array([1.0]))
+    assert u.ci_low[0] == 0.0 and u.bound_active[0]
+
+
+def test_series_resistances_are_not_identifiable():
+    """R_SAT and R_SAR enter the model only as a sum (eq. 13): estimating both is flagged."""
+    from typer.testing import CliRunner
+
+    from cvfit.cli import app
+
+    pat = Patient.model_validate_json(
+        CliRunner().invoke(app, ["synth", "healthy", "--dataset", "D2", "--seed", "0", "-q"]).stdout)
+    params = ["E_lv_s", "R_SAT", "R_SAR"]
+    pr, _ = E.build_problem(pat, params)
+    t = np.array([pat.truth.parameters[n] for n in params] + [pat.truth.initial_state[n] for n in E.reg.PAPER_INITIAL_PRESSURES])
+    z = (t - np.asarray(pr.lower)) / np.asarray(pr.upper - pr.lower)
+    u = E._uncertainty(pat, pr, E.unknown_names(params), t, z)
+    assert u.flags[1] and u.flags[2] and not u.flags[0], u.flags
+    assert u.noise_model.startswith("stated")
