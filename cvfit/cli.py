@@ -179,7 +179,9 @@ def estimate(
     method: Annotated[str, typer.Option("--method", "-m", help="adam-lbfgs (50 Adam steps, then L-BFGS), adam (1000 steps), fd-adam (Adam on finite differences, the study's baseline) or lm (Levenberg-Marquardt).")] = "adam-lbfgs",
     params: Annotated[Optional[str], typer.Option("--params", help="Parameters to estimate: 'default' (the cvfit sensitivity subset), 'paper' (eq. 28) or a comma-separated list. The four initial pressures P_PVN, P_SVN, P_PS, P_PAT are always estimated.")] = "default",
     start: Annotated[str, typer.Option("--start", help="Starting point: mid (middle of every bound), nominal (registry values) or random (needs --seed).")] = "mid",
-    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed for --start random.")] = None,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed for --start random and for the extra --starts.")] = None,
+    starts: Annotated[int, typer.Option("--starts", help="Number of starts: --start, then a seeded Latin hypercube; all fitted in one batched (vmap) run; the best is reported.")] = 1,
+    batch: Annotated[str, typer.Option("--batch", help="How --starts run: sequential (fastest on a CPU) or vmap (one batched run; for accelerators).")] = "sequential",
     rtol: Annotated[float, typer.Option("--rtol", help="ODE relative tolerance.")] = 1e-6,
     atol: Annotated[float, typer.Option("--atol", help="ODE absolute tolerance.")] = 1e-6,
     out: Annotated[str, typer.Option("--out", "-o", help="JSON results file, or - for stdout.")] = "-",
@@ -197,6 +199,10 @@ def estimate(
             raise InputError(f"--plot: {plot} must end in .png")
         if seed is not None and seed < 0:
             raise InputError(f"--seed: must be >= 0, got {seed}")
+        if starts < 1 or starts > 256:
+            raise InputError(f"--starts: must be in 1..256, got {starts}")
+        if batch not in ("sequential", "vmap"):
+            raise InputError(f"--batch: unknown mode {batch!r}; choose sequential or vmap")
         if start == "random" and seed is None:
             raise InputError("--seed: required with --start random")
         for name, v in (("--rtol", rtol), ("--atol", atol)):
@@ -216,7 +222,7 @@ def estimate(
         from .report import estimate_progress
 
         with estimate_progress(enabled=not quiet) as prog:
-            result = run_estimate(pat, names, method, start, seed, SolverOptions(rtol=rtol, atol=atol), prog)
+            result = run_estimate(pat, names, method, start, seed, SolverOptions(rtol=rtol, atol=atol), prog, starts, batch)
         if plot is not None:
             from .report import plot_estimate
 

@@ -266,8 +266,26 @@ def _uncertainty(patient: Patient, pr: Problem, names, theta, z):
                                np.asarray(z), np.asarray(J), np.asarray(r), np.repeat(np.arange(d), n_t), stated)
 
 
+def starting_points(pr: Problem, params, start: str, seed: int | None, starts: int) -> np.ndarray:
+    """(starts, k) scaled starting points: ``start`` first, then a seeded Latin hypercube over
+    [0.05, 0.95]^k (scipy.stats.qmc)."""
+    z0 = start_point(pr, params, start, seed)
+    if starts == 1:
+        return z0[None]
+    from scipy.stats import qmc
+
+    lhs = qmc.LatinHypercube(d=z0.size, seed=0 if seed is None else seed).random(starts - 1)
+    return np.vstack([z0, 0.05 + 0.9 * lhs])
+
+
+#: Two starts reached "the same minimum" when their costs agree to this relative tolerance and
+#: their scaled estimates to SAME_Z.
+SAME_COST, SAME_Z = 1e-3, 0.02
+
+
 def run_estimate(patient: Patient, params, method: str, start: str = "nominal", seed: int | None = None,
-                 opts: solve.SolverOptions = solve.SolverOptions(), progress=None) -> dict:
+                 opts: solve.SolverOptions = solve.SolverOptions(), progress=None, starts: int = 1,
+                 batch: str = "sequential") -> dict:
     import time
 
     from . import fit as F
@@ -276,10 +294,16 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         raise InputError(f"--method: unknown method {method!r}; choose one of {', '.join(F.METHODS)}")
     t_all = time.perf_counter()
     params = list(params)
+    if starts < 1:
+        raise InputError(f"--starts: must be >= 1, got {starts}")
     pr, ic = build_problem(patient, params, opts)
-    z0 = start_point(pr, params, start, seed)
-    res = F.fit(pr, z0, method, progress)
-    z = res.z
+    Z0 = starting_points(pr, params, start, seed, starts)
+    res = F.fit_starts(pr, Z0, method, progress, batch)
+    final = res.history[-1] if len(res.history) else np.full(starts, np.nan)
+    best = int(np.nanargmin(final))
+    z, z0 = res.z[best], Z0[best]
+    same = [j for j in range(starts) if abs(final[j] - final[best]) <= SAME_COST * final[best]
+            and np.max(np.abs(res.z[j] - z)) <= SAME_Z]
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
     theta = lo + z * (hi - lo)
     theta0 = lo + z0 * (hi - lo)
@@ -330,13 +354,24 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         "noise_model": unc.noise_model,
         "correlation": {"names": list(names),
                         "matrix": [[_finite_or_none(v) for v in row] for row in unc.correlation]},
-        "cost": float(res.history[-1]) if res.history else None,
-        "mse": float(res.history[-1] / n_res) if res.history else None,
-        "cost_history": [float(c) for c in res.history],
-        "phases": [ph._asdict() for ph in res.phases],
-        "iterations": int(sum(ph.iterations for ph in res.phases)),
-        "function_evaluations": int(sum(ph.evaluations for ph in res.phases)),
-        "stopped_by": res.phases[-1].stopped_by,
+        "cost": float(final[best]),
+        "mse": float(final[best] / n_res),
+        "cost_history": [float(c) for c in res.history[:, best]],
+        "phases": [{"name": ph.name, "iterations": int(ph.iterations[best]), "evaluations": int(ph.evaluations[best]),
+                    "stopped_by": ph.stopped_by[best], "compile_s": ph.compile_s, "run_s": ph.run_s}
+                   for ph in res.phases],
+        "iterations": int(sum(ph.iterations[best] for ph in res.phases)),
+        "function_evaluations": int(sum(ph.evaluations[best] for ph in res.phases)),
+        "stopped_by": res.phases[-1].stopped_by[best],
+        "multistart": {
+            "starts": starts,
+            "batch": batch,
+            "best": best,
+            "reached_best_minimum": len(same),
+            "same_minimum_rule": f"cost within {SAME_COST:g} relative and scaled estimates within {SAME_Z:g}",
+            "final_costs": [_finite_or_none(c) for c in final],
+            "scaled_starts": [[float(v) for v in row] for row in Z0],
+        },
         "timing_s": {
             "compile": float(sum(ph.compile_s for ph in res.phases)),
             "run": float(sum(ph.run_s for ph in res.phases)),

@@ -152,6 +152,10 @@ def print_estimate(res: dict) -> None:
         ape = {r["name"]: r["ape_percent"] for r in res["parameters"]}
         head += f"  (APE {ape.get('E_lv_s', float('nan')):.2f} %, {ape.get('E_lv_d', float('nan')):.2f} %; MAPE {res['mape_percent']:.2f} %)"
     c.print(head)
+    ms = res.get("multistart")
+    if ms and ms["starts"] > 1:
+        c.print(f"{ms['starts']} starts: best is #{ms['best']}; {ms['reached_best_minimum']} of {ms['starts']} reached "
+                f"the same minimum ({ms['same_minimum_rule']})", highlight=False)
     tm = res["timing_s"]
     c.print(f"cost {res['cost']:.5g} (MSE {res['mse']:.3g}), {res['iterations']} iterations, "
             f"{res['function_evaluations']} model solves; stopped: {res['stopped_by']}; "

@@ -82,11 +82,12 @@ def test_noise_free_data_recovers_the_elastances(clean_d3, method):
     zt = _truth_z(clean_d3, pr, PARAMS)
     z0 = np.clip(zt + np.random.default_rng(0).uniform(-0.05, 0.05, zt.size), 0.01, 0.99)
     res = F.fit(pr, z0, method)
-    theta = np.asarray(pr.lower) + res.z * np.asarray(pr.upper - pr.lower)
+    assert res.z.shape == (1, z0.size) and res.history.shape[1] == 1
+    theta = np.asarray(pr.lower) + res.z[0] * np.asarray(pr.upper - pr.lower)
     for i, n in enumerate(("E_lv_s", "E_lv_d")):
         true = clean_d3.truth.parameters[n]
         assert abs(theta[i] - true) / true < 0.005, (method, n, theta[i], true)
-    assert res.history[-1] < 1e-3 * res.history[0]
+    assert res.history[-1, 0] < 1e-3 * res.history[0, 0]
 
 
 def test_estimate_default_subset_is_what_sensitivity_selects():
@@ -192,3 +193,20 @@ def test_known_parameter_cannot_be_estimated(tmp_path):
     f.write_text(pat.model_dump_json(exclude_none=True))
     r = runner.invoke(app, ["estimate", str(f), "--params", "E_lv_s,AR_ao_max", "-q"])
     assert r.exit_code == 2 and "AR_ao_max is in the patient's known_parameters" in r.stderr
+
+
+@pytest.mark.parametrize("batch", ["sequential", "vmap"])
+def test_multistart_finds_the_best_minimum(noisy_d2, batch):
+    """Four LM starts, one after the other or in one vmapped run: the reported start has the
+    lowest final cost, and start 0 reproduces the same start fitted alone."""
+    starts = 4 if batch == "sequential" else 2  # a vmapped batch is slow on a CPU: keep it small
+    r4 = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=starts, batch=batch)
+    ms = r4["multistart"]
+    costs = np.array(ms["final_costs"])
+    assert ms["starts"] == starts and ms["best"] == int(np.argmin(costs)) and r4["cost"] == pytest.approx(costs.min())
+    assert 1 <= ms["reached_best_minimum"] <= starts
+    r1 = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1)
+    assert r1["multistart"]["final_costs"][0] == pytest.approx(costs[0], rel=1e-3)
+    pr, _ = E.build_problem(noisy_d2, PARAMS)
+    Z = E.starting_points(pr, PARAMS, "mid", 1, 4)
+    assert Z.shape == (4, 16) and np.all(Z[0] == 0.5) and np.all((Z[1:] >= 0.05) & (Z[1:] <= 0.95))
