@@ -40,8 +40,8 @@ class SolverOptions(NamedTuple):
     """Integrator settings.
 
     The default is rtol = atol = 1e-6, not the study's rtol 1e-4 / atol 1e-6: at 1e-4 the
-    sampled valve flows are off by up to 6 % of their range near valve closure (Q_ao), 25x
-    the 3 % measurement noise; at 1e-6 by < 0.1 % (docs/model.md, benchmarks/solver.py).
+    sampled valve flows are off by up to 14 % of their range near valve closure (Q_ao), tens
+    of times the 3 % measurement noise; at 1e-6 by < 0.4 % (docs/model.md, benchmarks/solver.py).
     """
 
     rtol: float = 1e-6
