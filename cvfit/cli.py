@@ -30,6 +30,30 @@ app = typer.Typer(
 # Plain functions (also used by tests and benchmarks)
 
 
+def check_outputs(out: str, plot: str | None = None) -> None:
+    """Validate output paths before any work, so a bad path costs nothing and leaves nothing."""
+    for flag, path in (("--out", out), ("--plot", plot)):
+        if path is None or path == "-":
+            continue
+        p = Path(path)
+        if p.is_dir():
+            raise InputError(f"{flag}: {path} is a directory")
+        parent = p.parent if str(p.parent) else Path(".")
+        if not parent.is_dir():
+            raise InputError(f"{flag}: directory {parent} does not exist")
+    if plot is not None and not plot.lower().endswith(".png"):
+        raise InputError(f"--plot: {plot} must end in .png")
+
+
+def emit(result: dict, out: str, plot: str | None, quiet: bool, plot_fn, print_fn) -> None:
+    """Write the JSON result, then the plot, then the table on stderr."""
+    write_output(dumps(result), out)
+    if plot is not None:
+        plot_fn(result, plot)
+    if not quiet:
+        print_fn(result)
+
+
 def write_output(text: str, out: str) -> None:
     """Write ``text`` to ``out`` (``-`` = stdout) atomically: a temporary file, then rename."""
     if out == "-":
@@ -39,12 +63,9 @@ def write_output(text: str, out: str) -> None:
     import os
     import tempfile
 
+    check_outputs(out)
     path = Path(out)
-    if path.is_dir():
-        raise InputError(f"--out: {out} is a directory")
     parent = path.parent if str(path.parent) else Path(".")
-    if not parent.exists():
-        raise InputError(f"--out: directory {parent} does not exist")
     fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "w") as f:
@@ -124,6 +145,7 @@ def synth(
             raise InputError(f"--dataset: unknown dataset {dataset!r}; choose one of {', '.join(DATASETS)}")
         if seed is not None and seed < 0:
             raise InputError(f"--seed: must be >= 0, got {seed}")
+        check_outputs(out)
         c = load_case(case)
         patient = synthesize(c, dataset, None if noise_free else seed, noise=not noise_free)
         text = dumps(patient.model_dump(mode="json", exclude_none=True))
@@ -157,18 +179,11 @@ def sensitivity(
             raise InputError(f"--mode: unknown mode {mode!r}; choose steady or beat")
         if not 0.0 < threshold <= 1.0:
             raise InputError(f"--threshold: must be in (0, 1], got {threshold}")
-        if plot is not None and not plot.lower().endswith(".png"):
-            raise InputError(f"--plot: {plot} must end in .png")
+        check_outputs(out, plot)
         result = run_sensitivity(source_model(source), threshold=threshold, method=method, mode=mode)
-        if plot is not None:
-            from .report import plot_sensitivity
+        from .report import plot_sensitivity, print_sensitivity
 
-            plot_sensitivity(result, plot)
-        write_output(dumps(result), out)
-        if not quiet:
-            from .report import print_sensitivity
-
-            print_sensitivity(result)
+        emit(result, out, plot, quiet, plot_sensitivity, print_sensitivity)
 
     _run(work)
 
@@ -195,8 +210,7 @@ def estimate(
         from .schema import Patient, load
         from .solve import SolverOptions
 
-        if plot is not None and not plot.lower().endswith(".png"):
-            raise InputError(f"--plot: {plot} must end in .png")
+        check_outputs(out, plot)
         if seed is not None and seed < 0:
             raise InputError(f"--seed: must be >= 0, got {seed}")
         if starts < 1 or starts > 256:
@@ -223,15 +237,9 @@ def estimate(
 
         with estimate_progress(enabled=not quiet) as prog:
             result = run_estimate(pat, names, method, start, seed, SolverOptions(rtol=rtol, atol=atol), prog, starts, batch)
-        if plot is not None:
-            from .report import plot_estimate
+        from .report import plot_estimate, print_estimate
 
-            plot_estimate(result, plot)
-        write_output(dumps(result), out)
-        if not quiet:
-            from .report import print_estimate
-
-            print_estimate(result)
+        emit(result, out, plot, quiet, plot_estimate, print_estimate)
 
     _run(work)
 

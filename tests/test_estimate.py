@@ -177,6 +177,7 @@ def test_non_finite_and_negative_volume(tmp_path):
     (["--start", "far"], "--start: unknown start 'far'"),
     (["--rtol", "0.5"], "--rtol: must be in (0, 0.01)"),
     (["--plot", "x.jpg"], "--plot: x.jpg must end in .png"),
+    (["--plot", "/nonexistent/dir/x.png"], "--plot: directory /nonexistent/dir does not exist"),
 ])
 def test_bad_options_exit_2(tmp_path, noisy_d2, args, needle):
     f = tmp_path / "p.json"
@@ -185,6 +186,15 @@ def test_bad_options_exit_2(tmp_path, noisy_d2, args, needle):
     r = runner.invoke(app, ["estimate", str(f), *args, "--out", str(out), "-q"])
     assert r.exit_code == 2, r.output
     assert needle in r.stderr and not out.exists()
+
+
+def test_bad_out_path_fails_before_any_work(tmp_path, noisy_d2):
+    f = tmp_path / "p.json"
+    f.write_text(noisy_d2.model_dump_json(exclude_none=True))
+    png = tmp_path / "fit.png"
+    r = runner.invoke(app, ["estimate", str(f), "--out", str(tmp_path / "missing" / "o.json"), "--plot", str(png), "-q"])
+    assert r.exit_code == 2 and "--out: directory" in r.stderr
+    assert not png.exists()
 
 
 def test_known_parameter_cannot_be_estimated(tmp_path):
