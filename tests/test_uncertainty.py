@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from cvfit import estimate as E
 from cvfit import uncertainty as U
