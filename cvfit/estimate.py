@@ -121,6 +121,9 @@ def cost(z, pr: Problem):
 class InitialState(NamedTuple):
     x0: np.ndarray
     source: dict[str, str]  # state -> where its value came from
+    #: measurement errors of the data-derived states: (direction in state space, SD); a source
+    #: without a stated SD (channel ``noise_sd`` / ``scalar_noise_sd``) is not listed.
+    errors: list
 
 
 def initial_state(patient: Patient) -> InitialState:
@@ -133,42 +136,56 @@ def initial_state(patient: Patient) -> InitialState:
     ventricular volume channel's range. The four venous/pulmonary initial pressures are
     estimated; their starting values are eq. 29's (10, 10, 25, 25 mmHg)."""
     ch, sc, T = patient.channels, patient.scalars, patient.heart_period
-    x = {}
-    src = {}
+    ssd = patient.scalar_noise_sd
+    x, src, errors = {}, {}, []
 
     def first(name):
         return float(ch[name].values[0])
+
+    def error(states, sd):
+        if sd is not None:
+            d = np.zeros(len(reg.STATES))
+            d[[reg.STATE_INDEX[s] for s in states]] = 1.0
+            errors.append((d, float(sd)))
 
     if "P_SAT" not in ch:
         raise InputError("channels: P_SAT (arterial pressure) is required: it sets P_AS and P_SAT at t = 0")
     x["P_SAT"] = x["P_AS"] = first("P_SAT")
     src["P_SAT"] = src["P_AS"] = "channels.P_SAT[0]"
+    error(("P_SAT", "P_AS"), ch["P_SAT"].noise_sd)
     for state, scalar in (("V_lv", "EDV_lv"), ("V_la", "V_la_ed"), ("V_rv", "EDV_rv"), ("V_ra", "V_ra_ed")):
         if state in ch:
             x[state], src[state] = first(state), f"channels.{state}[0]"
+            error((state,), ch[state].noise_sd)
         elif scalar in sc:
             x[state], src[state] = float(sc[scalar]), f"scalars.{scalar}"
+            error((state,), ssd.get(scalar))
         else:
             raise InputError(f"scalars: {scalar} is required (no {state} channel to take {state}(0) from)")
     for state, valve in (("Q_AS", "Q_ao"), ("Q_PS", "Q_po")):
         if valve in ch:
             x[state], src[state] = first(valve), f"channels.{valve}[0]"
+            error((state,), ch[valve].noise_sd)
         else:
             x[state], src[state] = 0.0, f"0 (no {valve} channel; valve closed at end-diastole)"
     for state, scalar, valve, vol in (("Q_SAT", "SV_lv", "Q_ao", "V_lv"), ("Q_PAT", "SV_rv", "Q_po", "V_rv")):
         if scalar in sc:
             sv, how = float(sc[scalar]), f"scalars.{scalar} / T"
+            sd = ssd.get(scalar)
         elif valve in ch:
             c = ch[valve]
             sv, how = float(np.sum(c.values) * (T / len(c.values))), f"integral of channels.{valve} / T"
+            sd = None if c.noise_sd is None else c.noise_sd * T / np.sqrt(len(c.values))
         elif vol in ch:
             sv, how = float(np.ptp(ch[vol].values)), f"range of channels.{vol} / T"
+            sd = None if ch[vol].noise_sd is None else np.sqrt(2.0) * ch[vol].noise_sd
         else:
             raise InputError(f"scalars: {scalar} is required (no {valve} or {vol} channel to derive it from)")
         x[state], src[state] = sv / T, how
+        error((state,), None if sd is None else sd / T)
     for state, v in INITIAL_PRESSURE_START.items():
         x[state], src[state] = v, "estimated (start: eq. 29)"
-    return InitialState(np.array([x[s] for s in reg.STATES]), src)
+    return InitialState(np.array([x[s] for s in reg.STATES]), src, errors)
 
 
 def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.SolverOptions()) -> tuple[Problem, InitialState]:
@@ -252,18 +269,32 @@ def _finite_or_none(v):
     return v if np.isfinite(v) else None
 
 
-def _uncertainty(patient: Patient, pr: Problem, names, theta, z):
-    """Confidence intervals and identifiability at the estimate (:mod:`cvfit.uncertainty`)."""
+def initial_state_jacobian(z, pr: Problem, dirs):
+    """d residuals / d (fixed initial state along ``dirs`` (m, 14)), at scaled unknowns z."""
+    p, x0 = point(z, pr)
+    sr = solve.beat_sensitivities(x0, p, dirs, jnp.zeros((dirs.shape[0], pr.p_base.shape[0])), pr.ts, pr.opts)
+    return (sr.dys[:, :, pr.out_index] / pr.scale).transpose(2, 0, 1).reshape(-1, dirs.shape[0])
+
+
+def _uncertainty(patient: Patient, pr: Problem, names, theta, z, ic: InitialState | None = None):
+    """Confidence intervals and identifiability at the estimate (:mod:`cvfit.uncertainty`),
+    including the error of the measured initial state when its SDs are known."""
     from . import uncertainty
 
     r, J = jax.jit(residuals_and_jacobian)(jnp.asarray(z), pr)
+    J_ic = sd_ic = None
+    if ic is not None and ic.errors:
+        dirs = jnp.asarray(np.array([d for d, _ in ic.errors]))
+        J_ic = np.asarray(jax.jit(initial_state_jacobian)(jnp.asarray(z), pr, dirs))
+        sd_ic = np.array([sd for _, sd in ic.errors])
     d, n_t = pr.data.shape
     chans = list(patient.channels)
     stated = None
     if all(patient.channels[c].noise_sd is not None for c in chans):
         stated = np.array([patient.channels[c].noise_sd for c in chans]) / np.asarray(pr.scale)
     return uncertainty.analyse(list(names), np.asarray(theta), np.asarray(pr.lower), np.asarray(pr.upper),
-                               np.asarray(z), np.asarray(J), np.asarray(r), np.repeat(np.arange(d), n_t), stated)
+                               np.asarray(z), np.asarray(J), np.asarray(r), np.repeat(np.arange(d), n_t), stated,
+                               J_nuisance=J_ic, sd_nuisance=sd_ic)
 
 
 def starting_points(pr: Problem, params, start: str, seed: int | None, starts: int) -> np.ndarray:
@@ -314,7 +345,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     ys = np.asarray(tr.ys)
     truth = patient.truth
     names = unknown_names(params)
-    unc = _uncertainty(patient, pr, names, theta, z)
+    unc = _uncertainty(patient, pr, names, theta, z, ic)
     rows = []
     for i, n in enumerate(names):
         is_par = i < len(params)

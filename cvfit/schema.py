@@ -112,6 +112,8 @@ class Patient(_Strict):
     heart_period: float = Field(gt=0.2, le=3.0, description="heart period T [s] (60 / heart rate)")
     channels: dict[str, Channel] = Field(min_length=1)
     scalars: dict[str, float] = Field(default_factory=dict, description="scalar measurements, see SCALARS")
+    scalar_noise_sd: dict[str, float] = Field(
+        default_factory=dict, description="measurement SD of scalars (same units), optional; used for intervals")
     known_parameters: dict[str, float] = Field(
         default_factory=dict, description="parameters known for this patient (registry names), fixed in fits")
     truth: Truth | None = None
@@ -142,6 +144,16 @@ class Patient(_Strict):
     @classmethod
     def _known(cls, v: dict[str, float]):
         return _check_parameters(v)
+
+    @field_validator("scalar_noise_sd")
+    @classmethod
+    def _scalar_sd(cls, v: dict[str, float]):
+        for name, val in v.items():
+            if name not in SCALARS:
+                raise ValueError(f"unknown scalar {name!r}; known: {', '.join(SCALARS)}")
+            if not math.isfinite(val) or val <= 0:
+                raise ValueError(f"{name} must be a finite positive number, got {val}")
+        return v
 
     @model_validator(mode="after")
     def _times(self):

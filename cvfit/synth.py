@@ -80,9 +80,11 @@ def synthesize(case: Case, dataset: str, seed: int | None, noise: bool = True,
         if name in DATASETS[dataset]:
             channels[name] = Channel(unit=CHANNEL_UNITS[name], t=[float(t) for t in ts],
                                      values=[float(v) for v in vals], noise_sd=sd if noise else None)
-    scalars = {}
+    scalars, scalar_sd = {}, {}
     for name, val in clean_scalars.items():
         scalars[name] = float(val + rng.normal(0.0, NOISE_FRACTION["V"] * val)) if noise else val
+        if noise:
+            scalar_sd[name] = NOISE_FRACTION["V"] * val
     truth = Truth(
         case=case.name, dataset=dataset, seed=seed, noise=noise,
         parameters=reg.as_dict(p),
@@ -96,6 +98,7 @@ def synthesize(case: Case, dataset: str, seed: int | None, noise: bool = True,
         heart_period=T,
         channels=channels,
         scalars=scalars,
+        scalar_noise_sd=scalar_sd,
         known_parameters={n: float(p[reg.index(n)]) for n in case.known_parameters},
         truth=truth,
     )

@@ -6,7 +6,9 @@ scaled residual units), the covariance of ``z`` is the sandwich
 
     Cov_z = (J^T J)^+ J^T S J (J^T J)^+,      S = diag(sigma_c(i)^2)
 
-which is ``sigma^2 (J^T J)^-1`` when every channel has the same noise. The cost is an
+which is ``sigma^2 (J^T J)^-1`` when every channel has the same noise, plus the part due to the
+initial state, which is taken from single noisy samples and held fixed in the fit:
+``G diag(sd_ic^2) G^T`` with ``G = -(J^T J)^+ J^T J_ic`` (how the estimate moves with it). The cost is an
 unweighted sum of squares over channels of different noise, hence the sandwich rather than the
 inverse Fisher matrix of a weighted fit. ``sigma_c`` is the channel's stated ``noise_sd`` divided
 by its scale when every channel states one, else estimated from the residuals,
@@ -43,16 +45,23 @@ class Uncertainty(NamedTuple):
     noise_model: str
 
 
-def covariance(J: np.ndarray, sigma2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def covariance(J: np.ndarray, sigma2: np.ndarray, J_nuisance: np.ndarray | None = None,
+               sd_nuisance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Sandwich covariance of the unknowns and a mask of directions outside J's range.
 
-    ``J`` (n, k), ``sigma2`` (n,) noise variance of each residual."""
+    ``J`` (n, k), ``sigma2`` (n,) noise variance of each residual. ``J_nuisance`` (n, m): the
+    residuals' sensitivity to m inputs held fixed in the fit but measured with error of SD
+    ``sd_nuisance`` (the initial state taken from single samples); the estimate moves with them
+    by ``G = -(J^T J)^+ J^T J_nuisance`` (implicit function theorem), adding ``G diag(sd^2) G^T``."""
     U, s, Vt = np.linalg.svd(J, full_matrices=False)
     keep = s > RCOND * s[0] if s.size and s[0] > 0 else np.zeros_like(s, dtype=bool)
     inv = np.where(keep, 1.0 / np.where(keep, s, 1.0), 0.0)
     # (J^T J)^+ J^T = V diag(1/s) U^T
     A = (Vt.T * inv) @ U.T  # (k, n)
     cov = (A * sigma2) @ A.T
+    if J_nuisance is not None and J_nuisance.size:
+        G = -A @ J_nuisance
+        cov = cov + (G * sd_nuisance**2) @ G.T
     null = Vt[~keep]  # unconstrained directions
     unresolved = np.any(np.abs(null) > 1e-6, axis=0) if null.size else np.zeros(J.shape[1], dtype=bool)
     return cov, unresolved
@@ -74,11 +83,13 @@ def noise_variances(r: np.ndarray, channel_of: np.ndarray, k: int, stated: np.nd
 
 def analyse(names, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, z: np.ndarray, J: np.ndarray,
             r: np.ndarray, channel_of: np.ndarray, stated_sd_scaled: np.ndarray | None,
-            rel_width: float = REL_WIDTH, corr_limit: float = CORR) -> Uncertainty:
+            rel_width: float = REL_WIDTH, corr_limit: float = CORR, J_nuisance=None, sd_nuisance=None) -> Uncertainty:
     """Intervals and identifiability flags for estimates ``theta`` (physical units)."""
     k = theta.size
     sigma2, how = noise_variances(r, channel_of, k, stated_sd_scaled)
-    cov_z, unresolved = covariance(J, sigma2)
+    cov_z, unresolved = covariance(J, sigma2, J_nuisance, sd_nuisance)
+    if J_nuisance is not None and J_nuisance.size:
+        how += f"; error of {J_nuisance.shape[1]} measured initial-state inputs propagated"
     width = upper - lower
     sd = np.sqrt(np.maximum(np.diag(cov_z), 0.0)) * width
     sd = np.where(unresolved, np.inf, sd)

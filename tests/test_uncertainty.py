@@ -77,6 +77,24 @@ def test_series_resistances_are_not_identifiable():
     pr, _ = E.build_problem(pat, params)
     t = np.array([pat.truth.parameters[n] for n in params] + [pat.truth.initial_state[n] for n in E.reg.PAPER_INITIAL_PRESSURES])
     z = (t - np.asarray(pr.lower)) / np.asarray(pr.upper - pr.lower)
-    u = E._uncertainty(pat, pr, E.unknown_names(params), t, z)
+    u = E._uncertainty(pat, pr, E.unknown_names(params), t, z, E.initial_state(pat))
     assert u.flags[1] and u.flags[2] and not u.flags[0], u.flags
     assert u.noise_model.startswith("stated")
+
+
+def test_fixed_noisy_inputs_widen_the_intervals_as_analytic():
+    """r = A z + B w - b with w held at a noisy measurement: Cov = P A^T S A P + G Sw G^T,
+    G = -P A^T B (P = (A^T A)^-1)."""
+    rng = np.random.default_rng(4)
+    n, k, m = 120, 2, 3
+    A, B = rng.normal(size=(n, k)), rng.normal(size=(n, m))
+    sigma, sw = 0.02, np.array([0.1, 0.05, 0.2])
+    z = np.array([0.3, 0.6])
+    u0 = U.analyse(["a", "b"], z, np.zeros(k), np.ones(k), z, A, np.zeros(n), np.zeros(n, int), np.array([sigma]))
+    u = U.analyse(["a", "b"], z, np.zeros(k), np.ones(k), z, A, np.zeros(n), np.zeros(n, int), np.array([sigma]),
+                  J_nuisance=B, sd_nuisance=sw)
+    P = np.linalg.inv(A.T @ A)
+    G = -P @ A.T @ B
+    cov = sigma**2 * P + G @ np.diag(sw**2) @ G.T
+    np.testing.assert_allclose(u.sd, np.sqrt(np.diag(cov)), rtol=1e-10)
+    assert np.all(u.sd > u0.sd) and "propagated" in u.noise_model
