@@ -90,8 +90,9 @@ def dumps(obj) -> str:
 
 def _fail(msg: str, code: int):
     from rich.console import Console
+    from rich.markup import escape
 
-    Console(stderr=True, soft_wrap=True).print(f"[bold red]error[/]: {msg}", highlight=False, markup=True)
+    Console(stderr=True, soft_wrap=True).print(f"[bold red]error[/]: {escape(msg)}", highlight=False, markup=True)
     raise typer.Exit(code)
 
 
