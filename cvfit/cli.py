@@ -191,27 +191,36 @@ def sensitivity(
 
 @app.command()
 def estimate(
-    patient: Annotated[str, typer.Argument(help="Patient file (cvfit.patient/1), or - for stdin.")],
+    patients: Annotated[list[str], typer.Argument(help="Patient file(s) (cvfit.patient/1), or - for stdin. Several files are fitted one after the other with the same compiled programs; --out is then a directory.")],
     method: Annotated[str, typer.Option("--method", "-m", help="adam-lbfgs (50 Adam steps, then L-BFGS), adam (1000 steps), fd-adam (Adam on finite differences, the study's baseline) or lm (Levenberg-Marquardt).")] = "adam-lbfgs",
     params: Annotated[Optional[str], typer.Option("--params", help="Parameters to estimate: 'default' (the cvfit sensitivity subset), 'paper' (eq. 28) or a comma-separated list. The four initial pressures P_PVN, P_SVN, P_PS, P_PAT are always estimated.")] = "default",
     start: Annotated[str, typer.Option("--start", help="Starting point: mid (middle of every bound), nominal (registry values) or random (needs --seed).")] = "mid",
     seed: Annotated[Optional[int], typer.Option("--seed", help="Seed for --start random and for the extra --starts.")] = None,
-    starts: Annotated[int, typer.Option("--starts", help="Number of starts: --start, then a seeded Latin hypercube; all fitted in one batched (vmap) run; the best is reported.")] = 1,
+    starts: Annotated[int, typer.Option("--starts", help="Number of starts: --start, then a seeded Latin hypercube, run as --batch says; the best is reported.")] = 1,
     batch: Annotated[str, typer.Option("--batch", help="How --starts run: sequential (fastest on a CPU) or vmap (one batched run; for accelerators).")] = "sequential",
     rtol: Annotated[float, typer.Option("--rtol", help="ODE relative tolerance.")] = 1e-6,
     atol: Annotated[float, typer.Option("--atol", help="ODE absolute tolerance.")] = 1e-6,
-    out: Annotated[str, typer.Option("--out", "-o", help="JSON results file, or - for stdout.")] = "-",
-    plot: Annotated[Optional[str], typer.Option("--plot", help="Measured vs fitted channels, inferred LV pressure and the PV loop, as PNG.")] = None,
+    out: Annotated[str, typer.Option("--out", "-o", help="JSON results file, or - for stdout; with several patients an existing directory (one <id>.json each + summary.json) or -.")] = "-",
+    plot: Annotated[Optional[str], typer.Option("--plot", help="Measured vs fitted channels, inferred LV pressure, the PV loop and the correlation matrix, as PNG (one patient only).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table and no progress bar on stderr.")] = False,
 ):
-    """Estimate LV elastances (and the other parameters) from one measured beat."""
+    """Estimate LV elastances (and the other parameters) from one measured beat per patient."""
 
     def work():
         from .estimate import default_parameters, run_estimate
         from .schema import Patient, load
         from .solve import SolverOptions
 
-        check_outputs(out, plot)
+        several = len(patients) > 1
+        if several:
+            if plot is not None:
+                raise InputError("--plot: only with one patient file")
+            if out != "-" and not Path(out).is_dir():
+                raise InputError(f"--out: with several patients, {out} must be an existing directory (or -)")
+            if patients.count("-") > 0:
+                raise InputError("PATIENT: - (stdin) can only be given alone")
+        else:
+            check_outputs(out, plot)
         if seed is not None and seed < 0:
             raise InputError(f"--seed: must be >= 0, got {seed}")
         if starts < 1 or starts > 256:
@@ -233,16 +242,44 @@ def estimate(
             names = [n.strip() for n in params.split(",") if n.strip()]
             if not names:
                 raise InputError("--params: empty parameter list")
-        pat = load(Patient, patient)
-        from .report import estimate_progress
+        pats = [load(Patient, f) for f in patients]  # every file validated before any fit
+        from .report import estimate_progress, plot_estimate, print_estimate, print_summary
 
-        with estimate_progress(enabled=not quiet) as prog:
-            result = run_estimate(pat, names, method, start, seed, SolverOptions(rtol=rtol, atol=atol), prog, starts, batch)
-        from .report import plot_estimate, print_estimate
-
-        emit(result, out, plot, quiet, plot_estimate, print_estimate)
+        results = []
+        for pat in pats:
+            with estimate_progress(enabled=not quiet) as prog:
+                results.append(run_estimate(pat, names, method, start, seed, SolverOptions(rtol=rtol, atol=atol),
+                                            prog, starts, batch))
+        if not several:
+            emit(results[0], out, plot, quiet, plot_estimate, print_estimate)
+            return
+        summary = [summary_row(r) for r in results]
+        if out == "-":
+            write_output(dumps({"patients": results, "summary": summary}), "-")
+        else:
+            stems = [Path(f).stem for f in patients]
+            if len(set(stems)) != len(stems):
+                stems = [f"{i:03d}_{s}" for i, s in enumerate(stems)]
+            for stem, r in zip(stems, results):
+                write_output(dumps(r), str(Path(out) / f"{stem}.json"))
+            write_output(dumps({"summary": summary}), str(Path(out) / "summary.json"))
+        if not quiet:
+            print_summary(summary)
 
     _run(work)
+
+
+def summary_row(r: dict) -> dict:
+    """One line of the several-patients summary: the elastances with their intervals."""
+    rows = {x["name"]: x for x in r["parameters"]}
+    row = {"patient": r["patient"], "cost": r["cost"], "mape_percent": r["mape_percent"],
+           "wall_s": r["timing_s"]["total"], "stopped_by": r["stopped_by"]}
+    for n in ("E_lv_s", "E_lv_d"):
+        row[n] = r["elastances"][n]
+        if n in rows:
+            row[f"{n}_ci95"] = rows[n]["ci95"]
+            row[f"{n}_ape_percent"] = rows[n].get("ape_percent")
+    return row
 
 
 def source_model(source: str):

@@ -214,3 +214,20 @@ def plot_estimate(res: dict, path: str) -> None:
     fig.savefig(tmp, dpi=100)
     plt.close(fig)
     os.replace(tmp, path)
+
+
+def print_summary(rows: list) -> None:
+    """Several patients: the LV elastances with their 95 % intervals, one line each."""
+    t = Table(title=f"cvfit estimate: {len(rows)} patients")
+    for col in ("patient", "E_lv_s", "95 % CI", "E_lv_d", "95 % CI", "cost", "MAPE %", "s"):
+        t.add_column(col, justify="left" if col == "patient" else "right")
+
+    def ci(row, n):
+        c = row.get(f"{n}_ci95")
+        return "-" if c is None else f"{c[0]:.3g} – {c[1]:.3g}"
+
+    for row in rows:
+        mape = row.get("mape_percent")
+        t.add_row(row["patient"], f"{row['E_lv_s']:.4g}", ci(row, "E_lv_s"), f"{row['E_lv_d']:.4g}", ci(row, "E_lv_d"),
+                  f"{row['cost']:.4g}", "-" if mape is None else f"{mape:.2f}", f"{row['wall_s']:.1f}")
+    Console(stderr=True, width=max(110, Console(stderr=True).width)).print(t)

@@ -220,3 +220,36 @@ def test_multistart_finds_the_best_minimum(noisy_d2, batch):
     pr, _ = E.build_problem(noisy_d2, PARAMS)
     Z = E.starting_points(pr, PARAMS, "mid", 1, 4)
     assert Z.shape == (4, 16) and np.all(Z[0] == 0.5) and np.all((Z[1:] >= 0.05) & (Z[1:] <= 0.95))
+
+
+def test_several_patients_write_one_result_each_and_a_summary(tmp_path):
+    files = []
+    for case in ("healthy", "aortic_stenosis"):
+        f = tmp_path / f"{case}.json"
+        f.write_text(_synth(case, "--dataset", "D2", "--seed", "2").model_dump_json(exclude_none=True))
+        files.append(str(f))
+    outdir = tmp_path / "results"
+    outdir.mkdir()
+    r = runner.invoke(app, ["estimate", *files, "--method", "lm", "--params", "paper", "--start", "nominal",
+                            "--out", str(outdir)])
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in outdir.iterdir()) == ["aortic_stenosis.json", "healthy.json", "summary.json"]
+    summary = json.loads((outdir / "summary.json").read_text())["summary"]
+    assert [s["patient"] for s in summary] == ["healthy-D2-seed2", "aortic_stenosis-D2-seed2"]
+    assert all(s["E_lv_s_ci95"][0] <= s["E_lv_s"] <= s["E_lv_s_ci95"][1] for s in summary)
+    second = json.loads((outdir / "aortic_stenosis.json").read_text())
+    assert second["timing_s"]["compile"] < 0.5  # same shapes: the first patient's programs are reused
+    assert "2 patients" in r.stderr
+
+
+def test_several_patients_bad_file_fails_before_any_fit(tmp_path, noisy_d2):
+    good = tmp_path / "good.json"
+    good.write_text(noisy_d2.model_dump_json(exclude_none=True))
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    outdir = tmp_path / "o"
+    outdir.mkdir()
+    r = runner.invoke(app, ["estimate", str(good), str(bad), "--out", str(outdir), "-q"])
+    assert r.exit_code == 2 and "bad.json" in r.stderr and list(outdir.iterdir()) == []
+    r = runner.invoke(app, ["estimate", str(good), str(good), "--out", str(good), "-q"])
+    assert r.exit_code == 2 and "must be an existing directory" in r.stderr
