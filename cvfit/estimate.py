@@ -269,32 +269,40 @@ def _finite_or_none(v):
     return v if np.isfinite(v) else None
 
 
-def initial_state_jacobian(z, pr: Problem, dirs):
-    """d residuals / d (fixed initial state along ``dirs`` (m, 14)), at scaled unknowns z."""
+def jacobians_at(z, pr: Problem, ic_dirs):
+    """One sensitivity solve at the estimate along the k unknowns *and* m fixed initial-state
+    directions ``ic_dirs`` (m, 14): the sampled outputs, the residuals, ``J`` (n, k) and
+    ``J_ic`` (n, m), and the solver's result code."""
     p, x0 = point(z, pr)
-    sr = solve.beat_sensitivities(x0, p, dirs, jnp.zeros((dirs.shape[0], pr.p_base.shape[0])), pr.ts, pr.opts)
-    return (sr.dys[:, :, pr.out_index] / pr.scale).transpose(2, 0, 1).reshape(-1, dirs.shape[0])
+    dx0, dp = _directions(pr)
+    k, m = dx0.shape[0], ic_dirs.shape[0]
+    DX0 = jnp.concatenate([dx0, ic_dirs])
+    DP = jnp.concatenate([dp, jnp.zeros((m, pr.p_base.shape[0]))])
+    sr = solve.beat_sensitivities(x0, p, DX0, DP, pr.ts, pr.opts)
+    r = _ok(sr.result, _scaled_residuals(sr.ys, pr))
+    J = (sr.dys[:, :, pr.out_index] / pr.scale).transpose(2, 0, 1).reshape(-1, k + m)
+    return sr.ys, r, J[:, :k], J[:, k:], sr.result
 
 
-def _uncertainty(patient: Patient, pr: Problem, names, theta, z, ic: InitialState | None = None):
-    """Confidence intervals and identifiability at the estimate (:mod:`cvfit.uncertainty`),
-    including the error of the measured initial state when its SDs are known."""
+def at_estimate(patient: Patient, pr: Problem, names, theta, z, ic: InitialState):
+    """Outputs at the estimate and its confidence intervals / identifiability
+    (:mod:`cvfit.uncertainty`), including the error of the measured initial state where its SDs
+    are known -- all from one sensitivity solve. Returns (ys (n_t, n_out), Uncertainty)."""
     from . import uncertainty
 
-    r, J = jax.jit(residuals_and_jacobian)(jnp.asarray(z), pr)
-    J_ic = sd_ic = None
-    if ic is not None and ic.errors:
-        dirs = jnp.asarray(np.array([d for d, _ in ic.errors]))
-        J_ic = np.asarray(jax.jit(initial_state_jacobian)(jnp.asarray(z), pr, dirs))
-        sd_ic = np.array([sd for _, sd in ic.errors])
+    dirs = np.array([d for d, _ in ic.errors]).reshape(-1, len(reg.STATES))
+    ys, r, J, J_ic, result = jax.jit(jacobians_at)(jnp.asarray(z), pr, jnp.asarray(dirs))
+    solve.check(result, "model solve at the estimate")
+    sd_ic = np.array([sd for _, sd in ic.errors])
     d, n_t = pr.data.shape
     chans = list(patient.channels)
     stated = None
     if all(patient.channels[c].noise_sd is not None for c in chans):
         stated = np.array([patient.channels[c].noise_sd for c in chans]) / np.asarray(pr.scale)
-    return uncertainty.analyse(list(names), np.asarray(theta), np.asarray(pr.lower), np.asarray(pr.upper),
-                               np.asarray(z), np.asarray(J), np.asarray(r), np.repeat(np.arange(d), n_t), stated,
-                               J_nuisance=J_ic, sd_nuisance=sd_ic)
+    unc = uncertainty.analyse(list(names), np.asarray(theta), np.asarray(pr.lower), np.asarray(pr.upper),
+                              np.asarray(z), np.asarray(J), np.asarray(r), np.repeat(np.arange(d), n_t), stated,
+                              J_nuisance=np.asarray(J_ic), sd_nuisance=sd_ic)
+    return np.asarray(ys), unc
 
 
 def starting_points(pr: Problem, params, start: str, seed: int | None, starts: int) -> np.ndarray:
@@ -338,14 +346,11 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
     theta = lo + z * (hi - lo)
     theta0 = lo + z0 * (hi - lo)
-    # final solve: fitted channels, the inferred LV pressure and volume
+    # at the estimate: fitted channels, inferred LV pressure, intervals (one sensitivity solve)
     p, x0 = point(jnp.asarray(z), pr)
-    tr = solve.beat(x0, p, pr.ts, opts)
-    solve.check(tr.result, "final model solve at the estimate")
-    ys = np.asarray(tr.ys)
     truth = patient.truth
     names = unknown_names(params)
-    unc = _uncertainty(patient, pr, names, theta, z, ic)
+    ys, unc = at_estimate(patient, pr, names, theta, z, ic)
     rows = []
     for i, n in enumerate(names):
         is_par = i < len(params)

@@ -77,7 +77,7 @@ def test_series_resistances_are_not_identifiable():
     pr, _ = E.build_problem(pat, params)
     t = np.array([pat.truth.parameters[n] for n in params] + [pat.truth.initial_state[n] for n in E.reg.PAPER_INITIAL_PRESSURES])
     z = (t - np.asarray(pr.lower)) / np.asarray(pr.upper - pr.lower)
-    u = E._uncertainty(pat, pr, E.unknown_names(params), t, z, E.initial_state(pat))
+    _, u = E.at_estimate(pat, pr, E.unknown_names(params), t, z, E.initial_state(pat))
     assert u.flags[1] and u.flags[2] and not u.flags[0], u.flags
     assert u.noise_model.startswith("stated")
 
