@@ -29,9 +29,10 @@ ADAM_ITERS = 1000  # the study's Adam-only and FD runs
 #: Adam stops early when the cost has fallen by less than this fraction over ADAM_WINDOW steps.
 ADAM_FTOL, ADAM_WINDOW = 1e-6, 50
 QN_RTOL, QN_ATOL, QN_MAX = 1e-7, 1e-9, 500  # L-BFGS and LM termination (optimistix Cauchy test)
-#: L-BFGS memory. With optimistix's default of 10 pairs the healthy D2 fit from `mid` took 411
-#: iterations; with 30 (more than the 16-21 unknowns, so effectively full memory) 211, same cost.
-LBFGS_HISTORY = 30
+#: L-BFGS memory: optimistix's default of 10 pairs. 30 was tried (benchmarks/design_measurements.py):
+#: on the healthy D2 fit from `mid` it took 257 iterations instead of 268 but stopped in a worse
+#: local minimum (cost 0.110 vs 0.0796), so it bought nothing.
+LBFGS_HISTORY = 10
 FD_STEP = 1e-5  # fd-adam central-difference step in scaled units
 
 
@@ -228,9 +229,10 @@ def fit(pr: Problem, Z0, method: str, progress: Progress | None = None) -> FitRe
 def fit_starts(pr: Problem, Z0, method: str, progress: Progress | None = None, batch: str = "sequential") -> FitResult:
     """Several starts: ``vmap`` fits them in one batched run (every model solve a batched
     diffrax solve); ``sequential`` fits them one after the other with the same compiled steps.
-    On this 2-core CPU a batched sensitivity solve of 4 starts took 5.6x one solve and 16 took
-    21x (the batch steps in lockstep, each element's valve events forcing small steps on all),
-    so ``sequential`` is the default here (benchmarks/multistart.py)."""
+    On this 2-core CPU a vmapped sensitivity solve of 4 starts took 3.7x one solve and 16 took
+    15.4x (benchmarks/design_measurements.py), and 4 LM starts 29 s batched against 12 s one
+    after another (benchmarks/multistart.py): the batch steps in lockstep, each element's valve
+    events forcing small steps on all. So ``sequential`` is the default here."""
     Z0 = np.atleast_2d(np.asarray(Z0, dtype=float))
     if batch == "vmap" or Z0.shape[0] == 1:
         return fit(pr, Z0, method, progress)
