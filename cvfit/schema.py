@@ -130,9 +130,10 @@ class Patient(_Strict):
                 raise ValueError(f"{name}.values must be > 0 (a volume)")
         return v
 
-    @field_validator("scalars")
+    @field_validator("scalars", "scalar_noise_sd")
     @classmethod
     def _scalars(cls, v: dict[str, float]):
+        """Known scalar names, finite positive values (for the values and their SDs alike)."""
         for name, val in v.items():
             if name not in SCALARS:
                 raise ValueError(f"unknown scalar {name!r}; known: {', '.join(SCALARS)}")
@@ -144,16 +145,6 @@ class Patient(_Strict):
     @classmethod
     def _known(cls, v: dict[str, float]):
         return _check_parameters(v)
-
-    @field_validator("scalar_noise_sd")
-    @classmethod
-    def _scalar_sd(cls, v: dict[str, float]):
-        for name, val in v.items():
-            if name not in SCALARS:
-                raise ValueError(f"unknown scalar {name!r}; known: {', '.join(SCALARS)}")
-            if not math.isfinite(val) or val <= 0:
-                raise ValueError(f"{name} must be a finite positive number, got {val}")
-        return v
 
     @model_validator(mode="after")
     def _times(self):
