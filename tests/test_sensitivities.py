@@ -18,8 +18,8 @@ CHANNELS = ["P_SAT", "V_lv", "V_la", "V_rv", "V_ra", "Q_ao", "Q_mi", "Q_po", "Q_
 #: an error of 2e-3 of the range per full bound width sits below the noise (the 3 % SD on a
 #: flow is ~2.5e-3 of its range) even for a parameter moved across its whole range.
 REL, FLOOR = 0.01, 2e-3
-#: FD step in scaled units. At the healthy steady state the tricuspid valve is 0.013 mmHg from
-#: closing at t = 0, so outputs are strongly curved in E_rv_d: FD with H = 1e-3 is off by 50x
+#: FD step in scaled units. At the healthy steady state the tricuspid valve is within 0.05 mmHg of
+#: closing at t = 0 (test below), so outputs are strongly curved in E_rv_d: FD with H = 1e-3 failed by far more than
 #: the range, H = 1e-5 converged (measured in docs/model.md, "Sensitivities").
 H = 1e-5
 
@@ -84,3 +84,12 @@ def test_steady_state_sensitivities_match_reconverged_steady_states(steady):
             o = model.OUTPUT_INDEX[c]
             ad_mean, fd_mean = r.dys[:, j, o].mean(), fd[:, o].mean()
             assert ad_mean == pytest.approx(fd_mean, rel=1e-3, abs=1e-3), (n, c)
+
+
+def test_tricuspid_valve_is_at_closure_at_t0(steady):
+    """Why the FD oracle needs a small step: at the healthy steady state the tricuspid valve is
+    within hundredths of a mmHg of closing at t = 0 (the onset of ventricular systole)."""
+    case, p, ts, ss = steady("healthy")
+    y0 = np.asarray(ss.trajectory.ys)[0]
+    dp = y0[model.OUTPUT_INDEX["P_ra"]] - y0[model.OUTPUT_INDEX["P_rv"]]
+    assert 0.0 < dp < 0.05, dp
