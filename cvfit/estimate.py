@@ -92,13 +92,10 @@ def residuals(z, pr: Problem):
 
 
 def residuals_and_jacobian(z, pr: Problem):
-    """(r, J): residuals and their Jacobian d r / d z (d * n_t, k) from one sensitivity solve."""
-    p, x0 = point(z, pr)
-    dx0, dp = _directions(pr)
-    sr = solve.beat_sensitivities(x0, p, dx0, dp, pr.ts, pr.opts)
-    r = _ok(sr.result, _scaled_residuals(sr.ys, pr))
-    J = (sr.dys[:, :, pr.out_index] / pr.scale).transpose(2, 0, 1).reshape(-1, dx0.shape[0])
-    return r, jnp.where(sr.result == 0, J, 0.0)
+    """(r, J): residuals and their Jacobian d r / d z (d * n_t, k) from one sensitivity solve
+    (:func:`jacobians_at` with no extra directions); J is zero where the solve failed."""
+    _, r, J, _, result = jacobians_at(z, pr, jnp.zeros((0, len(reg.STATES))))
+    return r, jnp.where(result == 0, J, 0.0)
 
 
 @residuals.defjvp
