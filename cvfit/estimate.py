@@ -49,18 +49,30 @@ class Problem(eqx.Module):
     data: jax.Array  # (d, n_t)
     scale: jax.Array  # (d,) max - min of each measured channel
     opts: solve.SolverOptions = eqx.field(static=True, default=solve.SolverOptions())
+    #: how Q_SAT(0), Q_PAT(0) are set: see :data:`INITIAL_FLOWS`
+    flows: str = eqx.field(static=True, default="quasi-steady")
+
+
+#: Rules for the arterial flows at t = 0. ``quasi-steady`` (default): from the momentum equation
+#: with dQ/dt = 0 at the current unknowns (:func:`cvfit.model.quasi_steady_arterial_flows`).
+#: ``paper``: mean flows SV / T (sec. 2.2.2), which at the healthy steady state are 26 % (Q_SAT)
+#: and 215 % (Q_PAT) above the true t = 0 flows.
+INITIAL_FLOWS = ("quasi-steady", "paper")
 
 
 def unknown_names(params) -> tuple[str, ...]:
     return tuple(params) + reg.PAPER_INITIAL_PRESSURES
 
 
-def point(z, pr: Problem):
-    """(p, x0) for scaled unknowns ``z``."""
+def point(z, pr: Problem, x_base=None):
+    """(p, x0) for scaled unknowns ``z`` (and the data-derived initial state ``x_base``, by
+    default the problem's)."""
     theta = pr.lower + z * (pr.upper - pr.lower)
     kp = pr.p_index.shape[0]
     p = pr.p_base.at[pr.p_index].set(theta[:kp])
-    x0 = pr.x_base.at[pr.x_index].set(theta[kp:])
+    x0 = (pr.x_base if x_base is None else x_base).at[pr.x_index].set(theta[kp:])
+    if pr.flows == "quasi-steady":
+        x0 = model.quasi_steady_arterial_flows(x0, p)
     return p, x0
 
 
@@ -69,13 +81,11 @@ def _scaled_residuals(ys, pr: Problem):
     return ((sim - pr.data) / pr.scale[:, None]).ravel()
 
 
-def _directions(pr: Problem):
-    k = pr.lower.shape[0]
-    kp = pr.p_index.shape[0]
-    width = pr.upper - pr.lower
-    dp = jnp.zeros((k, pr.p_base.shape[0])).at[jnp.arange(kp), pr.p_index].set(width[:kp])
-    dx0 = jnp.zeros((k, 14)).at[jnp.arange(kp, k), pr.x_index].set(width[kp:])
-    return dx0, dp
+def _directions(z, pr: Problem):
+    """Tangents (dx0 (k, 14), dp (k, n_par)) of the unknowns: the Jacobian of :func:`point`
+    (the initial state can depend on parameters, through the quasi-steady flows)."""
+    dp, dx0 = jax.jacfwd(point)(z, pr)
+    return dx0.T, dp.T
 
 
 def _ok(result, r):
@@ -123,15 +133,19 @@ class InitialState(NamedTuple):
     errors: list
 
 
-def initial_state(patient: Patient) -> InitialState:
+def initial_state(patient: Patient, flows: str = "quasi-steady") -> InitialState:
     """Initial conditions from the measurements (paper sec. 2.2.2).
 
     Chamber volumes: first sample of their channel, else the scalar at t = 0. P_AS = P_SAT =
     first arterial pressure sample. Q_AS, Q_PS: first aortic / pulmonary valve flow sample, else
-    0 (t = 0 is end-diastole: the semilunar valves are closed). Q_SAT = SV_lv / T and
-    Q_PAT = SV_rv / T, SV from the scalar, else the integral of the valve flow channel, else the
-    ventricular volume channel's range. The four venous/pulmonary initial pressures are
-    estimated; their starting values are eq. 29's (10, 10, 25, 25 mmHg)."""
+    0 (t = 0 is end-diastole: the semilunar valves are closed). Q_SAT, Q_PAT: with ``flows =
+    "quasi-steady"`` they follow the unknowns (:func:`point`) and need no input here; with
+    ``"paper"`` Q_SAT = SV_lv / T and Q_PAT = SV_rv / T, SV from the scalar, else the integral of
+    the valve flow channel, else the ventricular volume channel's range. The four
+    venous/pulmonary initial pressures are estimated; their starting values are eq. 29's (10,
+    10, 25, 25 mmHg)."""
+    if flows not in INITIAL_FLOWS:
+        raise InputError(f"--initial-flows: unknown rule {flows!r}; choose one of {', '.join(INITIAL_FLOWS)}")
     ch, sc, T = patient.channels, patient.scalars, patient.heart_period
     ssd = patient.scalar_noise_sd
     x, src, errors = {}, {}, []
@@ -166,6 +180,10 @@ def initial_state(patient: Patient) -> InitialState:
         else:
             x[state], src[state] = 0.0, f"0 (no {valve} channel; valve closed at end-diastole)"
     for state, scalar, valve, vol in (("Q_SAT", "SV_lv", "Q_ao", "V_lv"), ("Q_PAT", "SV_rv", "Q_po", "V_rv")):
+        if flows == "quasi-steady":
+            up, dn, rs = ("P_SAT", "P_SVN", "R_SAT + R_SAR + R_SCP") if state == "Q_SAT" else ("P_PAT", "P_PVN", "R_PAT + R_PAR + R_PCP")
+            x[state], src[state] = 0.0, f"quasi-steady: ({up} - {dn}) / ({rs}) at the unknowns"
+            continue
         if scalar in sc:
             sv, how = float(sc[scalar]), f"scalars.{scalar} / T"
             sd = ssd.get(scalar)
@@ -185,7 +203,8 @@ def initial_state(patient: Patient) -> InitialState:
     return InitialState(np.array([x[s] for s in reg.STATES]), src, errors)
 
 
-def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.SolverOptions()) -> tuple[Problem, InitialState]:
+def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.SolverOptions(),
+                  flows: str = "quasi-steady") -> tuple[Problem, InitialState]:
     names = list(patient.channels)
     t0 = patient.channels[names[0]].t
     for n in names[1:]:
@@ -205,7 +224,7 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
     for n, s in zip(names, scale):
         if not s > 0:
             raise InputError(f"channels.{n}.values: constant channel (max = min) cannot be min-max scaled")
-    ic = initial_state(patient)
+    ic = initial_state(patient, flows)
     p = reg.vector({**patient.known_parameters, "T": patient.heart_period})
     lo_p, hi_p = reg.bounds(params)
     lo_x, hi_x = reg.initial_pressure_bounds(reg.PAPER_INITIAL_PRESSURES)
@@ -221,6 +240,7 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
         data=jnp.asarray(data),
         scale=jnp.asarray(scale),
         opts=opts,
+        flows=flows,
     )
     return pr, ic
 
@@ -271,7 +291,9 @@ def jacobians_at(z, pr: Problem, ic_dirs):
     directions ``ic_dirs`` (m, 14): the sampled outputs, the residuals, ``J`` (n, k) and
     ``J_ic`` (n, m), and the solver's result code."""
     p, x0 = point(z, pr)
-    dx0, dp = _directions(pr)
+    dx0, dp = _directions(z, pr)
+    # a fixed input's error moves x0 directly and through the quasi-steady flows
+    ic_dirs = jax.vmap(lambda d: jax.jvp(lambda xb: point(z, pr, xb)[1], (pr.x_base,), (d,))[1])(ic_dirs)
     k, m = dx0.shape[0], ic_dirs.shape[0]
     DX0 = jnp.concatenate([dx0, ic_dirs])
     DP = jnp.concatenate([dp, jnp.zeros((m, pr.p_base.shape[0]))])
@@ -321,7 +343,7 @@ SAME_COST, SAME_Z = 1e-3, 0.02
 
 def run_estimate(patient: Patient, params, method: str, start: str = "nominal", seed: int | None = None,
                  opts: solve.SolverOptions = solve.SolverOptions(), progress=None, starts: int = 1,
-                 batch: str = "sequential") -> dict:
+                 batch: str = "sequential", flows: str = "quasi-steady") -> dict:
     import time
 
     from . import fit as F
@@ -332,7 +354,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     params = list(params)
     if starts < 1:
         raise InputError(f"--starts: must be >= 1, got {starts}")
-    pr, ic = build_problem(patient, params, opts)
+    pr, ic = build_problem(patient, params, opts, flows)
     Z0 = starting_points(pr, params, start, seed, starts)
     res = F.fit_starts(pr, Z0, method, progress, batch)
     final = res.history[-1] if len(res.history) else np.full(starts, np.nan)
@@ -411,6 +433,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         },
         "initial_state": {s: float(v) for s, v in zip(reg.STATES, np.asarray(x0))},
         "initial_state_source": ic.source,
+        "initial_flows": flows,
         "known_parameters": dict(patient.known_parameters),
         "solver": {"rtol": opts.rtol, "atol": opts.atol},
         "fit": {

@@ -187,3 +187,19 @@ def stressed_volume(x, p):
         + P("C_AS") * q["P_AS"] + P("C_SAT") * q["P_SAT"] + P("C_SVN") * q["P_SVN"]
         + P("C_PS") * q["P_PS"] + P("C_PAT") * q["P_PAT"] + P("C_PVN") * q["P_PVN"]
     )
+
+
+_ARTERIAL_Q = np.array([_S["Q_SAT"], _S["Q_PAT"]])
+
+
+def quasi_steady_arterial_flows(x, p):
+    """``x`` with the arterial flows at their quasi-steady values (momentum eq. with dQ/dt = 0)::
+
+        Q_SAT = (P_SAT - P_SVN) / (R_SAT + R_SAR + R_SCP)
+        Q_PAT = (P_PAT - P_PVN) / (R_PAT + R_PAR + R_PCP)
+
+    The inertial time constants L/R are 1.6 ms (systemic) and 15 ms (pulmonary) at nominal
+    values, so these flows track the pressure drop; at the healthy steady state's t = 0 the
+    formula is within 0.1 % (Q_SAT) and 0.8 % (Q_PAT) of the true state (tests/test_estimate.py)."""
+    R = _series_resistance(p)[np.array([1, 3])]
+    return x.at[_ARTERIAL_Q].set((x[_L_UP[np.array([1, 3])]] - x[_L_DN[np.array([1, 3])]]) / R)

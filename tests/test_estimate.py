@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 
 from cvfit import estimate as E
 from cvfit import fit as F
+from cvfit import model
 from cvfit import registry as reg
 from cvfit import solve
 from cvfit.cli import app
@@ -67,13 +68,34 @@ def test_initial_state_from_channels_and_scalars(noisy_d2, clean_d3):
     for s in ("V_lv", "V_la", "V_rv", "V_ra", "P_SAT"):
         assert ic.x0[reg.STATE_INDEX[s]] == pytest.approx(tr[s], rel=1e-9), s
     assert ic.source["V_lv"] == "channels.V_lv[0]"
-    ic2 = E.initial_state(noisy_d2)  # D2: no volume channels -> scalars
+    ic2 = E.initial_state(noisy_d2, flows="paper")  # D2: no volume channels -> scalars
     assert ic2.source["V_lv"] == "scalars.EDV_lv" and ic2.source["Q_SAT"] == "scalars.SV_lv / T"
+    assert E.initial_state(noisy_d2).source["Q_SAT"].startswith("quasi-steady")
     assert ic2.x0[reg.STATE_INDEX["V_lv"]] == noisy_d2.scalars["EDV_lv"]
     d = noisy_d2.model_dump()
     d["scalars"].pop("EDV_lv")
     with pytest.raises(E.InputError, match="scalars: EDV_lv is required"):
         E.initial_state(Patient.model_validate(d))
+
+
+def test_quasi_steady_arterial_flows_match_the_steady_state(clean_d3):
+    """At the healthy steady state's t = 0 the momentum equation's dQ/dt = 0 value of Q_SAT and
+    Q_PAT is the true flow (0.1 % / 0.8 %), while the study's SV / T is far off (26 % / 215 %)."""
+    tr = clean_d3.truth
+    x = jnp.asarray([tr.initial_state[s] for s in reg.STATES])
+    p = jnp.asarray(reg.vector(tr.parameters))
+    xq = model.quasi_steady_arterial_flows(x.at[reg.STATE_INDEX["Q_SAT"]].set(0.0).at[reg.STATE_INDEX["Q_PAT"]].set(0.0), p)
+    for s, tol in (("Q_SAT", 2e-3), ("Q_PAT", 1e-2)):
+        assert float(xq[reg.STATE_INDEX[s]]) == pytest.approx(tr.initial_state[s], rel=tol), s
+    paper = E.initial_state(clean_d3, flows="paper").x0
+    assert abs(paper[reg.STATE_INDEX["Q_PAT"]] / tr.initial_state["Q_PAT"] - 1) > 1.0
+    # with exact data, the truth's residuals are at the solver's error only under the quasi-steady rule
+    zs = {}
+    for flows in E.INITIAL_FLOWS:
+        pr, _ = E.build_problem(clean_d3, PARAMS, flows=flows)
+        th = np.array([tr.parameters[n] for n in PARAMS] + [tr.initial_state[n] for n in reg.PAPER_INITIAL_PRESSURES])
+        zs[flows] = float(E.cost(jnp.asarray((th - np.asarray(pr.lower)) / np.asarray(pr.upper - pr.lower)), pr))
+    assert zs["quasi-steady"] < 1e-4 < zs["paper"]
 
 
 @pytest.mark.parametrize("method", ["lm", "adam-lbfgs"])

@@ -1,0 +1,462 @@
+"""The study's protocol end to end: tables 4 and 5, elastance errors, run times, MSE histories.
+
+    python benchmarks/paper_tables.py --quick          # one seed, fewer cells: a few minutes
+    python benchmarks/paper_tables.py                  # the full protocol (hours on 2 cores)
+    python benchmarks/paper_tables.py --seeds 3 --methods adam-lbfgs,lm --workers 2
+
+Protocol (paper sec. 2.5 and 3.2): cases healthy / aortic_stenosis / mitral_regurgitation ×
+datasets D1, D2, D3 × methods, over noise seeds 0..N-1 (the study used one draw), every fit from
+the same initial vector (``--start``, default ``mid``: eq. 29 cannot be mapped onto eq. 28, see
+docs/model.md choice 19), estimating eq. 28's 16 unknowns (``paper``); ``--subsets paper,default``
+adds cvfit's own sensitivity subset beside it. A method written ``lm/4`` runs 4 starts (``--start``
+then a Latin hypercube seeded 0, the same for every cell) and keeps the best.
+
+Every fit goes through :func:`cvfit.estimate.run_estimate`, the code ``cvfit estimate`` runs.
+Besides the APEs, each fit records the evidence needed to say *why* a cell misses the study:
+- ``cost_truth``: the cost at the true parameters and initial pressures (the rest of the initial
+  state from the data, as in the fit). A fit whose cost is at or below it found a point the data
+  prefer to the truth: its error is the data's (noise, identifiability), not the optimiser's;
+  a cost above it is a local minimum or an unfinished fit.
+- ``sd_rel``: the fit's own standard error of each unknown (cvfit's intervals / 1.96) relative to
+  the truth; 0.674 x that is the median APE an unbiased estimator would have with these data.
+- ``--noise-free`` adds one fit per (case, dataset, method) on noise-free data: with no noise the
+  truth is the global minimum (cost 0), so a large APE there is a local minimum or a flat valley.
+
+Results per fit are appended to ``benchmarks/results/paper_tables.cells.jsonl`` (so an interrupted
+or extended run resumes; ``--fresh`` starts over); the tables go to ``paper_tables.md`` and
+``paper_tables.json``, the MSE histories (seed 0) to ``paper_tables_history_<case>.png``. The only
+typed numbers are the study's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "benchmarks" / "results"
+
+CASES = ("healthy", "aortic_stenosis", "mitral_regurgitation")
+DATASETS = ("D1", "D2", "D3")
+METHODS = ("adam", "adam-lbfgs", "fd-adam", "lm")
+#: The study's table-4 rows: eq. 28 without P_PAT (docs/model.md choice 19).
+TABLE4_ROWS = ("E_lv_s", "E_lv_d", "E_rv_s", "E_rv_d", "E_la_max", "E_la_min", "V_lv0", "C_AS", "R_AS",
+               "C_SAT", "R_SAT", "R_PAT", "P_PVN", "P_SVN", "P_PS")
+STUDY_METHOD = {"adam": "ADAM", "adam-lbfgs": "LBFGS", "fd-adam": "FDM"}
+
+# ---- the study's numbers (paper tables 4 and 5, sec. 3.2): the only typed numbers here ----------
+_T4_COLS = [(d, m) for d in DATASETS for m in ("ADAM", "LBFGS", "FDM")]
+_T4 = {
+    "E_lv_s": [3.01, 0.83, 2.84, 9.79, 0.06, 7.46, 6.37, 0.23, 2.34],
+    "E_lv_d": [7.11, 4.67, 12.60, 8.25, 3.05, 1.37, 4.22, 5.17, 4.26],
+    "E_rv_s": [6.68, 5.71, 15.24, 1.06, 1.79, 3.42, 0.89, 2.54, 31.66],
+    "E_rv_d": [0.48, 0.52, 0.39, 0.32, 8.37, 12.04, 0.29, 0.77, 2.02],
+    "E_la_max": [8.01, 5.10, 9.39, 8.58, 5.05, 19.29, 5.86, 6.03, 5.51],
+    "E_la_min": [6.65, 7.29, 8.13, 6.30, 3.41, 15.11, 4.70, 7.56, 7.68],
+    "V_lv0": [18.78, 33.74, 61.13, 5.89, 39.26, 23.83, 35.22, 38.41, 63.23],
+    "C_AS": [54.17, 27.45, 81.37, 178.93, 2.90, 71.83, 1.66, 4.55, 87.34],
+    "R_AS": [77.08, 42.60, 188.27, 113.63, 3.89, 57.03, 96.30, 6.73, 44.96],
+    "C_SAT": [8.59, 7.91, 15.60, 21.02, 7.16, 16.69, 8.93, 7.54, 7.95],
+    "R_SAT": [7.74, 8.49, 13.17, 15.03, 10.95, 15.43, 8.34, 9.51, 3.90],
+    "R_PAT": [24.09, 1.70, 29.46, 6.79, 4.17, 14.28, 12.53, 3.32, 33.36],
+    "P_PVN": [2.81, 2.78, 2.99, 2.41, 5.80, 5.80, 2.95, 2.86, 5.73],
+    "P_SVN": [3.62, 9.28, 5.50, 4.50, 2.86, 0.64, 2.03, 2.81, 5.84],
+    "P_PS": [9.12, 7.83, 21.93, 0.50, 4.97, 7.10, 1.69, 2.03, 30.84],
+    "MAPE": [15.86, 11.06, 31.20, 25.53, 6.91, 18.09, 12.80, 6.67, 22.44],
+}
+#: STUDY_T4[param][(dataset, study method)] = APE %
+STUDY_T4 = {p: dict(zip(_T4_COLS, v)) for p, v in _T4.items()}
+#: Table 5 (cases 2 and 3, D2 and D3) plus table 4's MAPE row for case 1: STUDY_MAPE[(case, ds, method)].
+STUDY_MAPE = {("healthy", d, m): STUDY_T4["MAPE"][(d, m)] for d, m in _T4_COLS}
+for _case, _vals in (("aortic_stenosis", {"D2": (17.50, 7.68, 17.09), "D3": (18.95, 14.14, 21.03)}),
+                     ("mitral_regurgitation", {"D2": (8.01, 6.79, 88.14), "D3": (7.05, 6.16, 76.17)})):
+    for _d, (_a, _l, _f) in _vals.items():
+        STUDY_MAPE.update({(_case, _d, "ADAM"): _a, (_case, _d, "LBFGS"): _l, (_case, _d, "FDM"): _f})
+#: Sec. 3.2, 2020 MacBook Pro M1: (iterations, wall s).
+STUDY_TIME = {"FDM": (1000, 230.0), "ADAM": (1000, 71.0), "LBFGS": (200, 40.0)}
+#: The issue's bar for the LV elastances: median APE (%) per dataset.
+ELASTANCE_BAR = {"D2": 2.0, "D3": 5.0}
+
+
+# ---- one fit (runs in a worker process) ----------------------------------------------------------
+
+def _worker_init() -> None:
+    # one XLA thread per worker: the workers share the cores instead of fighting over them
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
+                               " intra_op_parallelism_threads=1").strip()
+
+
+def parse_method(spec: str) -> tuple[str, int]:
+    m, _, n = spec.partition("/")
+    return m, int(n) if n else 1
+
+
+def run_cell(task: dict) -> dict:
+    import jax.numpy as jnp
+
+    from cvfit import estimate as E
+    from cvfit import registry as reg
+    from cvfit.schema import load_case
+    from cvfit.synth import synthesize
+
+    method, starts = parse_method(task["method"])
+    params = list(reg.PAPER_SUBSET) if task["subset"] == "paper" else list(E.default_parameters())
+    seed = task["seed"]
+    pat = synthesize(load_case(task["case"]), task["dataset"], None if seed is None else seed, noise=seed is not None)
+    t = time.perf_counter()
+    r = E.run_estimate(pat, params, method, start=task["start"], seed=0, starts=starts, flows=task["flows"])
+    wall = time.perf_counter() - t
+    pr, _ = E.build_problem(pat, params, flows=task["flows"])
+    names = E.unknown_names(params)
+    truth = np.array([pat.truth.parameters[n] for n in params] + [pat.truth.initial_state[n] for n in reg.PAPER_INITIAL_PRESSURES])
+    lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
+    cost_truth = float(E.cost(jnp.asarray((truth - lo) / (hi - lo)), pr))
+    rows = {row["name"]: row for row in r["parameters"]}
+    ape = {n: rows[n]["ape_percent"] for n in names}
+    sd_rel = {n: (None if rows[n]["sd"] is None else 100.0 * rows[n]["sd"] / abs(truth[i])) for i, n in enumerate(names)}
+    t4 = [ape[n] for n in TABLE4_ROWS if n in ape]
+    return {**task, "wall_s": wall, "iterations": r["iterations"], "evaluations": r["function_evaluations"],
+            "compile_s": r["timing_s"]["compile"], "run_s": r["timing_s"]["run"], "cost": r["cost"],
+            "mse": r["mse"], "cost_truth": cost_truth, "n_residuals": int(pr.data.size),
+            "ape": ape, "sd_rel": sd_rel, "mape_table4": float(np.mean(t4)), "mape_all": r["mape_percent"],
+            "reached_best": r["multistart"]["reached_best_minimum"],
+            "stopped_by": [ph["stopped_by"] for ph in r["phases"]],
+            "history_mse": [c / pr.data.size for c in r["cost_history"]] if seed in (0, None) else None,
+            "commit": task["commit"]}
+
+
+def key(t: dict) -> tuple:
+    return (t["case"], t["dataset"], t["method"], t["subset"], t["start"], t["flows"], t["seed"])
+
+
+# ---- tables ---------------------------------------------------------------------------------------
+
+def _fmt(v, nd=2):
+    return "-" if v is None or not np.isfinite(v) else f"{v:.{nd}f}"
+
+
+def _ms(vals):
+    v = [x for x in vals if x is not None]
+    if not v:
+        return "-"
+    return f"{np.mean(v):.2f}" if len(v) == 1 else f"{np.mean(v):.2f} ± {np.std(v):.2f}"
+
+
+def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[str, dict]:
+    noisy = [r for r in recs if r["seed"] is not None]
+    clean = [r for r in recs if r["seed"] is None]
+    cases = [c for c in CASES if any(r["case"] == c for r in recs)]
+    dsets = [d for d in DATASETS if any(r["dataset"] == d for r in recs)]
+    methods = list(dict.fromkeys(r["method"] for r in recs))
+    subsets = list(dict.fromkeys(r["subset"] for r in recs))
+    seeds = sorted({r["seed"] for r in noisy})
+
+    def sel(rs=noisy, **kw):
+        return [r for r in rs if all(r[k] == v for k, v in kw.items())]
+
+    def study(case, ds, m, what="MAPE"):
+        sm = STUDY_METHOD.get(m)
+        if sm is None:
+            return None
+        if what == "MAPE":
+            return STUDY_MAPE.get((case, ds, sm))
+        return STUDY_T4.get(what, {}).get((ds, sm)) if case == "healthy" else None
+
+    cmds = list(dict.fromkeys(r["command"] for r in recs))
+    L = ["# The study's tables 4 and 5, reproduced", "",
+         "Commands (each stored fit names the one that ran it; the tables cover all of them): "
+         + "; ".join(f"`{c}`" for c in cmds) + f" · commit{'s' if len(commits) > 1 else ''} {', '.join(commits)} · "
+         f"{platform.machine()} {os.cpu_count()} cores, {a.workers} worker process(es) · "
+         f"{datetime.date.today().isoformat()} · this run's wall time {wall_total / 60:.1f} min "
+         f"(fits reused from earlier runs of the same cells are not timed again).", "",
+         f"Cells: mean ± SD over the noise seeds stored for the cell (seeds {seeds[0]}..{seeds[-1]}; how many "
+         "each cell has is the denominator of `cost ≤ truth` below) of the absolute "
+         f"percentage error (eq. 30), every fit from start `{a.start}`, arterial flows at t = 0 "
+         f"`{a.initial_flows}` (docs/model.md), unknowns: eq. 28 (`paper`, 16; "
+         "MAPE over table 4's 15 rows, P_PAT left out as the study did). `(x)` = the study's number "
+         "(one draw). Method `m/N` = N starts, best kept.", ""]
+    res = {"commits": commits, "commands": cmds, "seeds": seeds, "start": a.start, "initial_flows": a.initial_flows,
+           "cells": []}
+
+    # table 4 layout
+    if "healthy" in cases:
+        cols = [(d, m) for d in dsets for m in methods if sel(case="healthy", dataset=d, method=m, subset="paper")]
+        L += ["## Table 4 layout: case 1 (healthy), APE % per parameter", "",
+              "| parameter | " + " | ".join(f"{d} {m}" for d, m in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+        for p in TABLE4_ROWS + ("P_PAT", "MAPE"):
+            cells = []
+            for d, m in cols:
+                rs = sel(case="healthy", dataset=d, method=m, subset="paper")
+                v = _ms([r["mape_table4"] if p == "MAPE" else r["ape"].get(p) for r in rs])
+                s = study("healthy", d, m, p)
+                cells.append(v + (f" ({s:g})" if s is not None else ""))
+            L.append(f"| {'**MAPE**' if p == 'MAPE' else p} | " + " | ".join(cells) + " |")
+        L.append("")
+
+    # table 5 layout
+    L += ["## Table 5 layout: MAPE % per (case, dataset, method)", "",
+          "| case | dataset | " + " | ".join(methods) + " |", "|---|---" + "|---" * len(methods) + "|"]
+    for c in cases:
+        for d in dsets:
+            cells = []
+            for m in methods:
+                rs = sel(case=c, dataset=d, method=m, subset="paper")
+                s = study(c, d, m)
+                cells.append(_ms([r["mape_table4"] for r in rs]) + (f" ({s:g})" if s is not None else ""))
+            L.append(f"| {c} | {d} | " + " | ".join(cells) + " |")
+    L.append("")
+
+    # elastances
+    L += ["## LV elastances: APE % (median; mean ± SD) and the bar (median ≤ 2 % on D2, ≤ 5 % on D3)", "",
+          "| case | dataset | method | E_lv_s median | E_lv_s mean ± SD | E_lv_d median | E_lv_d mean ± SD | bar |",
+          "|---|---|---|---|---|---|---|---|"]
+    for c in cases:
+        for d in dsets:
+            for m in methods:
+                rs = sel(case=c, dataset=d, method=m, subset="paper")
+                if not rs:
+                    continue
+                med = [float(np.median([r["ape"][p] for r in rs])) for p in ("E_lv_s", "E_lv_d")]
+                bar = ELASTANCE_BAR.get(d)
+                ok = "-" if bar is None else ("met" if max(med) <= bar else "missed")
+                L.append(f"| {c} | {d} | {m} | {med[0]:.2f} | {_ms([r['ape']['E_lv_s'] for r in rs])} | {med[1]:.2f} | "
+                         f"{_ms([r['ape']['E_lv_d'] for r in rs])} | {ok} |")
+    L.append("")
+
+    # run time
+    L += ["## Run time per fit (mean over all cells of the method)", "",
+          "| method | fits | wall s | compile s | iterations | model solves | study: iterations, wall s (M1) |",
+          "|---|---|---|---|---|---|---|"]
+    for m in methods:
+        rs = sel(method=m, subset="paper")
+        if not rs:
+            continue
+        sm = STUDY_TIME.get(STUDY_METHOD.get(m, ""))
+        L.append(f"| {m} | {len(rs)} | {np.mean([r['wall_s'] for r in rs]):.1f} | {np.mean([r['compile_s'] for r in rs]):.1f} | "
+                 f"{np.mean([r['iterations'] for r in rs]):.0f} | {np.mean([r['evaluations'] for r in rs]):.0f} | "
+                 f"{'-' if sm is None else f'{sm[0]}, {sm[1]:g}'} |")
+    L += ["", f"Timings are per fit with {a.workers} fit(s) running at once on the {os.cpu_count()} cores; "
+          "`model solves` counts one sensitivity solve (or, for fd-adam, one batch of 2k + 1 plain solves) per "
+          "evaluation.", ""]
+
+    # evidence
+    L += ["## Why a cell misses: optimiser or data?", "",
+          "Per (case, dataset, method): in how many seeds the fit's cost is at or below the cost at the truth "
+          "(`≤ truth`: the optimiser found a point the data prefer to the truth, so the remaining error is "
+          "the data's); the median MSE and the truth's; the MAPE an unbiased estimator would have with "
+          "these data (median over seeds of the mean over table-4 rows of 0.674 × the fit's own standard "
+          "error, `predicted`); and the MAPE of the noise-free fit (the truth is then the global minimum, "
+          "cost 0).", "",
+          "| case | dataset | method | cost ≤ truth | MSE fit | MSE truth | MAPE | predicted MAPE | noise-free MAPE | noise-free MSE | verdict |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for c in cases:
+        for d in dsets:
+            for m in methods:
+                rs = sel(case=c, dataset=d, method=m, subset="paper")
+                if not rs:
+                    continue
+                below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
+                mape = float(np.mean([r["mape_table4"] for r in rs]))
+                pred = float(np.median([np.mean([0.674 * (r["sd_rel"][p] if r["sd_rel"][p] is not None else np.inf)
+                                                 for p in TABLE4_ROWS]) for r in rs]))
+                nf = sel(clean, case=c, dataset=d, method=m, subset="paper")
+                nf_mape = nf[0]["mape_table4"] if nf else None
+                nf_mse = nf[0]["mse"] if nf else None
+                s = study(c, d, m)
+                if below == len(rs):
+                    verdict = "data: every fit is at least as good as the truth"
+                else:
+                    verdict = f"optimiser: {len(rs) - below} of {len(rs)} fits above the truth's cost (local minimum or unfinished)"
+                if s is not None and pred > s:
+                    verdict += f"; the study's {s:g} is below what these data allow an unbiased estimator ({pred:.1f})"
+                L.append(f"| {c} | {d} | {m} | {below}/{len(rs)} | {np.median([r['mse'] for r in rs]):.2e} | "
+                         f"{np.median([r['cost_truth'] / r['n_residuals'] for r in rs]):.2e} | {mape:.2f} | {pred:.1f} | "
+                         f"{_fmt(nf_mape)} | {'-' if nf_mse is None else f'{nf_mse:.1e}'} | {verdict} |")
+                res["cells"].append({"case": c, "dataset": d, "method": m, "subset": "paper", "fits": len(rs),
+                                     "mape_mean": mape, "mape_sd": float(np.std([r["mape_table4"] for r in rs])),
+                                     "study_mape": s, "cost_at_or_below_truth": below, "predicted_mape": pred,
+                                     "noise_free_mape": nf_mape,
+                                     "E_lv_s_median": float(np.median([r["ape"]["E_lv_s"] for r in rs])),
+                                     "E_lv_d_median": float(np.median([r["ape"]["E_lv_d"] for r in rs])),
+                                     "ape_mean": {p: float(np.mean([r["ape"][p] for r in rs])) for p in rs[0]["ape"]}})
+    L.append("")
+
+    # per-parameter predicted vs actual, healthy D2 adam-lbfgs (where the study's gap is largest)
+    for c, d in (("healthy", "D2"), ("healthy", "D3")):
+        rs = sel(case=c, dataset=d, method="adam-lbfgs", subset="paper")
+        if not rs:
+            continue
+        L += [f"### {c} {d} adam-lbfgs: each parameter's APE against what the data allow", "",
+              "| parameter | median APE | median predicted APE (0.674 × SD) | median relative SD | study APE |",
+              "|---|---|---|---|---|"]
+        for p in TABLE4_ROWS:
+            sds = [r["sd_rel"][p] for r in rs if r["sd_rel"][p] is not None]
+            s = study(c, d, "adam-lbfgs", p)
+            L.append(f"| {p} | {np.median([r['ape'][p] for r in rs]):.2f} | "
+                     f"{_fmt(0.674 * np.median(sds) if sds else None)} | {_fmt(np.median(sds) if sds else None)} | "
+                     f"{'-' if s is None else f'{s:g}'} |")
+        L.append("")
+
+    # cvfit's own subset beside the study's
+    if "default" in subsets:
+        L += ["## cvfit's own subset (`default`, 21 unknowns) beside eq. 28 (`paper`, 16)", "",
+              "MAPE here is over every estimated unknown of the subset (the two subsets share 15 of them).", "",
+              "| case | dataset | method | paper MAPE (16) | default MAPE (21) | paper E_lv_s / E_lv_d median | default E_lv_s / E_lv_d median |",
+              "|---|---|---|---|---|---|---|"]
+        for c in cases:
+            for d in dsets:
+                for m in methods:
+                    rp, rd = sel(case=c, dataset=d, method=m, subset="paper"), sel(case=c, dataset=d, method=m, subset="default")
+                    if not rd:
+                        continue
+
+                    def el(rs):
+                        return " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d")) if rs else "-"
+                    L.append(f"| {c} | {d} | {m} | {_ms([r['mape_all'] for r in rp])} | {_ms([r['mape_all'] for r in rd])} | "
+                             f"{el(rp)} | {el(rd)} |")
+        L.append("")
+
+    # bar summary
+    lb = [x for x in res["cells"] if x["method"] == "adam-lbfgs" and x["study_mape"] is not None]
+    if lb:
+        met = [x for x in lb if x["mape_mean"] <= x["study_mape"]]
+        L += ["## The bar", "",
+              f"- adam-lbfgs MAPE at or below the study's: {len(met)} of {len(lb)} cells with a study number"
+              + (f" ({', '.join(x['case'] + ' ' + x['dataset'] for x in met)})." if met else "."),
+              ]
+        el = [x for x in res["cells"] if x["method"] == "adam-lbfgs" and x["dataset"] in ELASTANCE_BAR]
+        ok = [x for x in el if max(x["E_lv_s_median"], x["E_lv_d_median"]) <= ELASTANCE_BAR[x["dataset"]]]
+        L.append(f"- adam-lbfgs LV elastance median APE within the bar (≤ 2 % D2, ≤ 5 % D3): {len(ok)} of {len(el)} cells.")
+        L.append("")
+    res["fits"] = [{k: v for k, v in r.items() if k != "history_mse"} for r in recs]
+    return "\n".join(L) + "\n", res
+
+
+def history_plots(recs: list[dict]) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    made = []
+    for c in CASES:
+        rs = [r for r in recs if r["case"] == c and r["seed"] == 0 and r["subset"] == "paper" and r["history_mse"]]
+        if not rs:
+            continue
+        dsets = [d for d in DATASETS if any(r["dataset"] == d for r in rs)]
+        fig, axes = plt.subplots(1, len(dsets), figsize=(4.2 * len(dsets), 3.4), squeeze=False, sharey=True)
+        for ax, d in zip(axes[0], dsets):
+            for r in rs:
+                if r["dataset"] == d:
+                    ax.semilogy(np.arange(1, len(r["history_mse"]) + 1), r["history_mse"], label=r["method"])
+            ax.set_title(f"{c} {d} (seed 0)")
+            ax.set_xlabel("iteration")
+            ax.grid(True, which="both", alpha=0.3)
+        axes[0][0].set_ylabel("MSE (min-max scaled)")
+        axes[0][-1].legend(fontsize=8)
+        fig.tight_layout()
+        f = OUT / f"paper_tables_history_{c}.png"
+        fig.savefig(f, dpi=110)
+        plt.close(fig)
+        made.append(f.name)
+    return made
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true",
+                    help="one seed; adam-lbfgs and lm on every (case, dataset); adam and fd-adam on healthy D2 only")
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--cases", default=",".join(CASES))
+    ap.add_argument("--datasets", default=",".join(DATASETS))
+    ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated; m/N = N starts")
+    ap.add_argument("--subsets", default="paper", help="paper and/or default (cvfit's sensitivity subset)")
+    ap.add_argument("--start", default="mid")
+    ap.add_argument("--initial-flows", default="quasi-steady", help="Q_SAT(0), Q_PAT(0) rule (cvfit estimate --initial-flows)")
+    ap.add_argument("--noise-free", action="store_true", help="also one noise-free fit per cell")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--fresh", action="store_true", help="ignore fits stored by earlier runs")
+    ap.add_argument("--tables-only", action="store_true", help="write the tables from the stored fits, run nothing")
+    a = ap.parse_args()
+
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip()
+    if subprocess.run(["git", "-C", str(ROOT), "diff", "--quiet", "HEAD", "--", "cvfit"]).returncode:
+        commit += "+dirty"
+    cmd = " ".join(["python", "benchmarks/paper_tables.py"] + sys.argv[1:])
+    tasks = []
+
+    def add(case, ds, m, subset, seed):
+        tasks.append({"case": case, "dataset": ds, "method": m, "subset": subset, "start": a.start, "seed": seed,
+                      "flows": a.initial_flows, "commit": commit, "command": cmd})
+
+    if a.quick:
+        for c in CASES:
+            for d in DATASETS:
+                for m in ("adam-lbfgs", "lm"):
+                    add(c, d, m, "paper", 0)
+        for m in ("adam", "fd-adam"):
+            add("healthy", "D2", m, "paper", 0)
+    else:
+        for c in a.cases.split(","):
+            for d in a.datasets.split(","):
+                for m in a.methods.split(","):
+                    for s in a.subsets.split(","):
+                        seeds = list(range(a.seeds)) + ([None] if a.noise_free else [])
+                        for seed in seeds:
+                            add(c, d, m, s, seed)
+    OUT.mkdir(parents=True, exist_ok=True)
+    store = OUT / "paper_tables.cells.jsonl"
+    done = {}
+    if store.exists() and not a.fresh:
+        for line in store.read_text().splitlines():
+            r = json.loads(line)
+            done[key(r)] = r
+    elif a.fresh and store.exists():
+        store.unlink()
+    todo = [] if a.tables_only else [t for t in tasks if key(t) not in done]
+    cost = {"fd-adam": 6, "adam": 2}
+    todo.sort(key=lambda t: -cost.get(parse_method(t["method"])[0], 1) * parse_method(t["method"])[1])
+    print(f"{len(tasks)} fits, {len(tasks) - len(todo)} stored, {len(todo)} to run on {a.workers} worker(s)", flush=True)
+    t0 = time.perf_counter()
+    if todo:
+        with ProcessPoolExecutor(a.workers, mp_context=get_context("spawn"), initializer=_worker_init) as ex:
+            futs = {ex.submit(run_cell, t): t for t in todo}
+            for i, f in enumerate(as_completed(futs), 1):
+                t = futs[f]
+                try:
+                    r = f.result()
+                except Exception as e:  # a failed fit is reported, not hidden
+                    print(f"[{i}/{len(todo)}] {key(t)} FAILED: {e!r}", flush=True)
+                    continue
+                done[key(r)] = r
+                with store.open("a") as fh:
+                    fh.write(json.dumps(r) + "\n")
+                print(f"[{i}/{len(todo)}] {r['case']} {r['dataset']} {r['method']} {r['subset']} seed {r['seed']}: "
+                      f"MAPE {r['mape_table4']:.2f} E_lv_s {r['ape']['E_lv_s']:.2f} E_lv_d {r['ape']['E_lv_d']:.2f} "
+                      f"cost {r['cost']:.4g} (truth {r['cost_truth']:.4g}) {r['wall_s']:.0f} s", flush=True)
+    wall = time.perf_counter() - t0
+    # the tables cover every stored fit of this start and flow rule (this run's and earlier runs')
+    recs = [r for r in done.values() if r["start"] == a.start and r["flows"] == a.initial_flows]
+    commits = sorted({r["commit"] for r in recs})
+    md, res = tables(recs, a, commits, wall)
+    pngs = history_plots(recs)
+    md += "\nMSE histories (seed 0): " + ", ".join(f"`{p}`" for p in pngs) + "\n" if pngs else ""
+    (OUT / "paper_tables.md").write_text(md)
+    (OUT / "paper_tables.json").write_text(json.dumps(res, indent=1) + "\n")
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
