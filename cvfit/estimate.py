@@ -55,8 +55,8 @@ class Problem(eqx.Module):
 
 #: Rules for the arterial flows at t = 0. ``quasi-steady`` (default): from the momentum equation
 #: with dQ/dt = 0 at the current unknowns (:func:`cvfit.model.quasi_steady_arterial_flows`).
-#: ``paper``: mean flows SV / T (sec. 2.2.2), which at the healthy steady state are 26 % (Q_SAT)
-#: and 215 % (Q_PAT) above the true t = 0 flows.
+#: ``paper``: mean flows SV / T (sec. 2.2.2), which at the healthy steady state are 22 % (Q_SAT)
+#: and 226 % (Q_PAT) above the true t = 0 flows (docs/model.md choice 22a).
 INITIAL_FLOWS = ("quasi-steady", "paper")
 
 
@@ -203,6 +203,12 @@ def initial_state(patient: Patient, flows: str = "quasi-steady") -> InitialState
     return InitialState(np.array([x[s] for s in reg.STATES]), src, errors)
 
 
+#: Step limit of a solve inside a fit. A beat takes ~1,000-2,500 steps; a trial point of a line
+#: search or trust region that needs 20x that is rejected as a failed solve instead of costing
+#: seconds (the general limit, ``SolverOptions.max_steps``, is 200,000).
+ESTIMATE_MAX_STEPS = 50_000
+
+
 def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.SolverOptions(),
                   flows: str = "quasi-steady") -> tuple[Problem, InitialState]:
     names = list(patient.channels)
@@ -225,6 +231,7 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
         if not s > 0:
             raise InputError(f"channels.{n}.values: constant channel (max = min) cannot be min-max scaled")
     ic = initial_state(patient, flows)
+    opts = opts._replace(max_steps=min(opts.max_steps, ESTIMATE_MAX_STEPS))
     p = reg.vector({**patient.known_parameters, "T": patient.heart_period})
     lo_p, hi_p = reg.bounds(params)
     lo_x, hi_x = reg.initial_pressure_bounds(reg.PAPER_INITIAL_PRESSURES)
@@ -417,7 +424,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
                    for ph in res.phases],
         "iterations": int(sum(ph.iterations[best] for ph in res.phases)),
         "function_evaluations": int(sum(ph.evaluations[best] for ph in res.phases)),
-        "stopped_by": res.phases[-1].stopped_by[best],
+        "stopped_by": [ph.stopped_by[best] for ph in res.phases if ph.stopped_by[best] != "not needed"][-1],
         "multistart": {
             "starts": starts,
             "batch": batch,

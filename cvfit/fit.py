@@ -15,6 +15,7 @@ from typing import Callable, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optax
 import optimistix as optx
@@ -34,6 +35,25 @@ QN_RTOL, QN_ATOL, QN_MAX = 1e-7, 1e-9, 500  # L-BFGS and LM termination (optimis
 #: local minimum (cost 0.110 vs 0.0796), so it bought nothing.
 LBFGS_HISTORY = 10
 FD_STEP = 1e-5  # fd-adam central-difference step in scaled units
+#: First-order test at a "converged" L-BFGS / LM point: max |d cost / d u| <= GTOL * cost, with
+#: u = logit(z). optimistix's Cauchy test fires on any accepted step that moves y and the cost
+#: little -- also after a run of rejected steps has shrunk the trust region, far from a minimum
+#: (the adaptive solve makes the cost non-smooth at the 1e-4 relative level, below which a
+#: trust-region ratio test sees noise). On the healthy D2 seed-0 fit from `mid`, LM stopped at
+#: cost 0.354 with max |d cost/d u| 0.30 (0.85 x cost); restarting LM there went nowhere, while
+#: Gauss-Newton steps with a backtracking line search took it to 0.110 in 5 steps. A stop that
+#: fails the test is reported as "stalled"; ``lm`` then continues with :class:`ArmijoGaussNewton`.
+GTOL = 1e-1
+#: LM steps before Gauss-Newton takes over from a start that has neither converged nor stalled:
+#: a run of tiny trust-region steps is the same failure, only slower (healthy D2 seed 2 crawled
+#: for the whole 500-step limit).
+LM_MAX = 100
+#: Gauss-Newton stops once max |d cost/d u| <= GN_FIRST_ORDER x cost, or once the cost has not
+#: fallen by more than STATIONARY relative in STATIONARY_STEPS steps. Its Cauchy test alone did
+#: not fire at the minimum: the adaptive solve makes the cost non-smooth at about 1e-5 relative,
+#: and line-search trials there are rejected one after another (healthy D2 seed 2: 120 steps at
+#: cost 0.09316 with max |d cost/d u| 0.07 x cost).
+GN_FIRST_ORDER, STATIONARY, STATIONARY_STEPS = 1e-2, 1e-6, 10
 
 
 class Phase(NamedTuple):
@@ -136,12 +156,35 @@ def _fd_value_and_grad(z, pr: Problem):
     return c[0], (c[1:k + 1] - c[k + 1:]) / (2 * FD_STEP)
 
 
-def _optimistix(pr: Problem, Z0, solver, fn, f_struct, value_of, name: str, progress: Progress | None):
+def _u_cost(u, pr):
+    return cost(jax.nn.sigmoid(u), pr)
+
+
+class ArmijoGaussNewton(optx.AbstractGaussNewton):
+    """Gauss-Newton steps (minimum-norm least-squares solve of J du = -r by SVD, singular values
+    below 1e-6 of the largest dropped: lineax's default QR is not rank-revealing and gave huge
+    steps along the unidentifiable directions) with a backtracking Armijo line search:
+    optimistix's building blocks, assembled as its docs show."""
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.max_norm
+    descent: optx.NewtonDescent = optx.NewtonDescent(linear_solver=lx.SVD(rcond=1e-6))
+    search: optx.BacktrackingArmijo = optx.BacktrackingArmijo()
+    verbose: Callable = lambda **_: None  # noqa: E731
+
+
+def _optimistix(pr: Problem, Z0, solver, fn, f_struct, value_of, name: str, progress: Progress | None,
+                max_steps: int = QN_MAX, first_order_stop: float | None = None):
     """Step an optimistix solver on N starts at once (``eqx.filter_vmap``); a start that has
-    terminated is frozen while the others go on."""
+    terminated is frozen while the others go on. A start whose solver reports convergence is
+    checked with the first-order test (:data:`GTOL`); the phase's ``stalled`` lists those that
+    failed it. ``first_order_stop`` (least squares only): also stop a start once
+    max |d cost/d u| <= first_order_stop x cost (no extra solve: J and r are in the state)."""
     U = _logit(jnp.asarray(Z0))
     opts, tags = {}, frozenset()
-    state = eqx.filter_vmap(lambda u: solver.init(fn, u, pr, opts, f_struct, None, tags))(U)
+
+    state = eqx.filter_vmap(lambda u_: solver.init(fn, u_, pr, opts, f_struct, None, tags))(U)
 
     def step(u, s, done, pr):
         u_new, s_new, _ = eqx.filter_vmap(lambda u_, s_: solver.step(fn, u_, pr, opts, s_, tags))(u, s)
@@ -153,13 +196,20 @@ def _optimistix(pr: Problem, Z0, solver, fn, f_struct, value_of, name: str, prog
     done0 = jnp.zeros(U.shape[0], dtype=bool)
     step_c, c1 = _aot(f"step:{name}", step, U, state, done0, pr)
     term_c, c2 = _aot(f"terminate:{name}", terminate, U, state, pr)
+    grad_c, c3 = _aot("grad_u", jax.vmap(jax.value_and_grad(_u_cost), in_axes=(0, None)), U, pr)
+    if first_order_stop is not None:
+        fo_c, c5 = _aot(f"first-order:{name}", eqx.filter_vmap(
+            lambda s: jnp.max(jnp.abs(2.0 * s.f_info.compute_grad())) / jnp.sum(s.f_info.residual ** 2)), state)
+        c3 += c5
     n_starts = U.shape[0]
     hist, n = [], 0
     done_at = [None] * n_starts
     stopped = ["iteration limit"] * n_starts
+    stalled = [False] * n_starts
+    best_f, best_n = [np.inf] * n_starts, [0] * n_starts
     t = time.perf_counter()
     done, result = term_c(U, state, pr)
-    while n < QN_MAX:
+    while n < max_steps:
         U, state = step_c(U, state, done, pr)
         n += 1
         f = np.asarray(value_of(state))
@@ -170,22 +220,49 @@ def _optimistix(pr: Problem, Z0, solver, fn, f_struct, value_of, name: str, prog
         done, result = term_c(U, state, pr)
         d = np.asarray(done)
         codes = np.asarray(result._value)
+        if first_order_stop is not None:
+            ratio = np.asarray(fo_c(state))
+            for j in range(n_starts):
+                if done_at[j] is not None or not np.isfinite(f[j]):
+                    continue
+                if f[j] < best_f[j] * (1 - STATIONARY):
+                    best_f[j], best_n[j] = f[j], n
+                if ratio[j] <= first_order_stop:
+                    done_at[j] = n
+                    stopped[j] = (f"converged (first order: max |d cost/d logit z| = {ratio[j]:.1e} x cost "
+                                  f"<= {first_order_stop:g})")
+                elif n - best_n[j] >= STATIONARY_STEPS:
+                    done_at[j] = n
+                    stopped[j] = (f"converged (cost fell < {STATIONARY:g} relative in {STATIONARY_STEPS} steps: "
+                                  f"the solver's noise floor; max |d cost/d logit z| = {ratio[j]:.1e} x cost)")
+        if any(d[j] and done_at[j] is None and codes[j] == 0 and np.isfinite(f[j]) for j in range(n_starts)):
+            fc, g = (np.asarray(a) for a in grad_c(U, pr))
         for j in range(n_starts):
             if done_at[j] is None and (d[j] or not np.isfinite(f[j])):
-                done_at[j] = n
                 if not np.isfinite(f[j]):
                     stopped[j] = "model solve failed (non-finite cost)"
                 elif codes[j] == 0:
-                    stopped[j] = (f"converged (optimistix: changes of parameters and cost below rtol {QN_RTOL:g} / "
-                                  f"atol {QN_ATOL:g})")
+                    gmax = float(np.max(np.abs(g[j])))
+                    stalled[j] = bool(gmax > GTOL * fc[j])
+                    stopped[j] = (f"{'stalled' if stalled[j] else 'converged'} (optimistix: changes of parameters "
+                                  f"and cost below rtol {QN_RTOL:g} / atol {QN_ATOL:g}; max |d cost/d logit z| "
+                                  f"{gmax:.1e} = {gmax / fc[j]:.1e} x cost, test {GTOL:g})")
                 else:
                     stopped[j] = "optimistix stopped: " + optx.RESULTS._index_to_message[int(codes[j])].splitlines()[0]
+                done_at[j] = n
         done = jnp.asarray([x is not None for x in done_at])
         if all(x is not None for x in done_at):
             break
+    if any(x is None for x in done_at):  # the iteration limit: stalled unless first-order optimal
+        fc, g = (np.asarray(a) for a in grad_c(U, pr))
+        for j in range(n_starts):
+            if done_at[j] is None:
+                gmax = float(np.max(np.abs(g[j])))
+                stalled[j] = bool(gmax > GTOL * fc[j])
+                stopped[j] = f"iteration limit ({max_steps}; max |d cost/d logit z| {gmax / fc[j]:.1e} x cost, test {GTOL:g})"
     its = [max((x or n) - 1, 0) for x in done_at]
     return (np.asarray(jax.nn.sigmoid(U)), hist,
-            Phase(name, its, [x or n for x in done_at], stopped, c1 + c2, time.perf_counter() - t))
+            Phase(name, its, [x or n for x in done_at], stopped, c1 + c2 + c3, time.perf_counter() - t), stalled)
 
 
 def _lbfgs(pr, z0, progress):
@@ -194,12 +271,25 @@ def _lbfgs(pr, z0, progress):
                        lambda s: s.f_info.f, "L-BFGS", progress)
 
 
-def _lm(pr, z0, progress):
+def _least_squares(pr, z0, solver, name, progress, max_steps=QN_MAX, first_order_stop=None):
     fn = lambda u, pr: (residuals(jax.nn.sigmoid(u), pr), None)  # noqa: E731
-    n_res = pr.data.size
-    return _optimistix(pr, z0, optx.LevenbergMarquardt(rtol=QN_RTOL, atol=QN_ATOL), fn,
-                       jax.ShapeDtypeStruct((n_res,), jnp.float64),
-                       lambda s: jnp.sum(s.f_info.residual ** 2, axis=-1), "Levenberg-Marquardt", progress)
+    return _optimistix(pr, z0, solver, fn, jax.ShapeDtypeStruct((pr.data.size,), jnp.float64),
+                       lambda s: jnp.sum(s.f_info.residual ** 2, axis=-1), name, progress, max_steps,
+                       first_order_stop)
+
+
+def _lm(pr, z0, progress):
+    """Levenberg-Marquardt; where it stalls (first-order test), Gauss-Newton with a backtracking
+    line search goes on from there. Returns (z, history, phases)."""
+    Z, hist, ph, stalled = _least_squares(pr, z0, optx.LevenbergMarquardt(rtol=QN_RTOL, atol=QN_ATOL),
+                                          "Levenberg-Marquardt", progress, LM_MAX)
+    phases = [ph]
+    if any(stalled):
+        Z, h, ph2, _ = _least_squares(pr, Z, ArmijoGaussNewton(rtol=QN_RTOL, atol=QN_ATOL),
+                                      "Gauss-Newton (after a stall)", progress, first_order_stop=GN_FIRST_ORDER)
+        hist += h
+        phases.append(ph2)
+    return Z, hist, phases
 
 
 def fit(pr: Problem, Z0, method: str, progress: Progress | None = None) -> FitResult:
@@ -212,13 +302,14 @@ def fit(pr: Problem, Z0, method: str, progress: Progress | None = None) -> FitRe
         Z, h, ph = _adam(pr, Z, ADAM_WARMUP, ad, "Adam", progress, early_stop=False)
         hist += h
         phases.append(ph)
-        Z, h, ph = _lbfgs(pr, Z, progress)
+        Z, h, ph, _ = _lbfgs(pr, Z, progress)
     elif method == "adam":
         Z, h, ph = _adam(pr, Z, ADAM_ITERS, ad, "Adam", progress, early_stop=True)
     elif method == "fd-adam":
         Z, h, ph = _adam(pr, Z, ADAM_ITERS, _fd_value_and_grad, "FD-Adam", progress, early_stop=True)
     elif method == "lm":
-        Z, h, ph = _lm(pr, Z, progress)
+        Z, h, lm_phases = _lm(pr, Z, progress)
+        return FitResult(Z, np.array(h).reshape(len(h), Z.shape[0]), lm_phases)
     else:
         raise ValueError(f"unknown method {method!r}")
     hist += h
@@ -243,8 +334,10 @@ def fit_starts(pr: Problem, Z0, method: str, progress: Progress | None = None, b
     hist = np.column_stack([np.concatenate([r.history[:, 0], np.full(T - len(r.history), r.history[-1, 0])])
                             for r in parts])
     phases = []
-    for i, ph in enumerate(parts[0].phases):
-        each = [r.phases[i] for r in parts]
-        phases.append(Phase(ph.name, [p.iterations[0] for p in each], [p.evaluations[0] for p in each],
-                            [p.stopped_by[0] for p in each], sum(p.compile_s for p in each), sum(p.run_s for p in each)))
+    names = list(dict.fromkeys(ph.name for r in parts for ph in r.phases))  # a phase may run for some starts only
+    for name in names:
+        each = [next((ph for ph in r.phases if ph.name == name), None) for r in parts]
+        phases.append(Phase(name, [p.iterations[0] if p else 0 for p in each], [p.evaluations[0] if p else 0 for p in each],
+                            [p.stopped_by[0] if p else "not needed" for p in each],
+                            sum(p.compile_s for p in each if p), sum(p.run_s for p in each if p)))
     return FitResult(np.vstack([r.z for r in parts]), hist, phases)
