@@ -192,7 +192,7 @@ def sensitivity(
 @app.command()
 def estimate(
     patients: Annotated[list[str], typer.Argument(help="Patient file(s) (cvfit.patient/1), or - for stdin. Several files are fitted one after the other with the same compiled programs; --out is then a directory.")],
-    method: Annotated[str, typer.Option("--method", "-m", help="adam-lbfgs (50 Adam steps, then L-BFGS), adam (1000 steps), fd-adam (Adam on finite differences, the study's baseline) or lm (Levenberg-Marquardt).")] = "adam-lbfgs",
+    method: Annotated[str, typer.Option("--method", "-m", help="adam-lbfgs (50 Adam steps, then L-BFGS), adam (1000 steps), fd-adam (Adam on finite differences, the study's baseline) or lm (Levenberg-Marquardt, then Gauss-Newton where it stalls).")] = "adam-lbfgs",
     params: Annotated[Optional[str], typer.Option("--params", help="Parameters to estimate: 'default' (the cvfit sensitivity subset), 'paper' (eq. 28) or a comma-separated list. The four initial pressures P_PVN, P_SVN, P_PS, P_PAT are always estimated.")] = "default",
     start: Annotated[str, typer.Option("--start", help="Starting point: mid (middle of every bound), nominal (registry values) or random (needs --seed).")] = "mid",
     seed: Annotated[Optional[int], typer.Option("--seed", help="Seed for --start random and for the extra --starts.")] = None,
