@@ -34,7 +34,10 @@ QN_RTOL, QN_ATOL, QN_MAX = 1e-7, 1e-9, 500  # L-BFGS and LM termination (optimis
 #: on the healthy D2 fit from `mid` it took 257 iterations instead of 268 but stopped in a worse
 #: local minimum (cost 0.110 vs 0.0796), so it bought nothing.
 LBFGS_HISTORY = 10
-FD_STEP = 1e-5  # fd-adam central-difference step in scaled units
+#: fd-adam central-difference step in scaled units (1 % of each bound range). Finite differences
+#: of an adaptive solve divide its step-choice noise by the step: at 1e-5 the FD gradient was off
+#: by 43x the largest gradient component, at 1e-2 by 0.19x (median 10 %) (benchmarks/fd_step.py).
+FD_STEP = 1e-2
 #: First-order test at a "converged" L-BFGS / LM point: max |d cost / d u| <= GTOL * cost, with
 #: u = logit(z). optimistix's Cauchy test fires on any accepted step that moves y and the cost
 #: little -- also after a run of rejected steps has shrunk the trust region, far from a minimum
@@ -140,7 +143,8 @@ def _adam(pr: Problem, Z0, iters: int, grad_fn, name: str, progress: Progress | 
             if not np.isfinite(f[j]):
                 stopped[j], done_at[j] = "model solve failed (non-finite cost)", i + 1
             elif early_stop and i >= ADAM_WINDOW and hist[-ADAM_WINDOW - 1][j] - f[j] <= ADAM_FTOL * hist[-ADAM_WINDOW - 1][j]:
-                stopped[j] = f"converged (cost fell < {ADAM_FTOL:g} relative over {ADAM_WINDOW} iterations)"
+                stopped[j] = (f"{'converged' if f[j] < hist[0][j] else 'no progress'} (cost fell < {ADAM_FTOL:g} "
+                              f"relative over {ADAM_WINDOW} iterations)")
                 done_at[j] = i + 1
         if all(d is not None for d in done_at):
             break

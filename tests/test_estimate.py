@@ -57,9 +57,13 @@ def test_gradient_and_jacobian_match_finite_differences(noisy_d2):
     r, J = jax.jit(E.residuals_and_jacobian)(z, pr)
     np.testing.assert_allclose(np.asarray(jax.jit(jax.jacfwd(E.residuals))(z, pr)), np.asarray(J))
     assert np.all(np.isfinite(np.asarray(J)))
-    # the study's FD baseline computes the same gradient (on a tight-tolerance problem)
+    # the study's FD baseline is central differences with step F.FD_STEP (its accuracy against the
+    # sensitivity gradient is measured by benchmarks/fd_step.py, not asserted here)
     _, gfd = jax.jit(F._fd_value_and_grad)(z, tight)
-    np.testing.assert_allclose(np.asarray(gfd), fd, rtol=1e-3, atol=1e-3 * np.max(np.abs(fd)))
+    h = F.FD_STEP
+    fd_h = np.array([(c(z + h * np.eye(k)[j], tight) - c(z - h * np.eye(k)[j], tight)) / (2 * h) for j in range(k)])
+    np.testing.assert_allclose(np.asarray(gfd), fd_h, rtol=1e-3, atol=1e-6 * np.max(np.abs(fd_h)))  # vmapped solves step differently
+    assert np.corrcoef(np.asarray(gfd), fd)[0, 1] > 0.9  # and it points the same way as the true gradient
 
 
 def test_initial_state_from_channels_and_scalars(noisy_d2, clean_d3):
