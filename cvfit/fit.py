@@ -51,11 +51,13 @@ GTOL = 1e-1
 #: a run of tiny trust-region steps is the same failure, only slower (healthy D2 seed 2 crawled
 #: for the whole 500-step limit).
 LM_MAX = 100
-#: Gauss-Newton stops once max |d cost/d u| <= GN_FIRST_ORDER x cost, or once the cost has not
+#: Gauss-Newton stops once max |d cost/d u| <= GN_FIRST_ORDER x cost, or once its cost has not
 #: fallen by more than STATIONARY relative in STATIONARY_STEPS steps. Its Cauchy test alone did
 #: not fire at the minimum: the adaptive solve makes the cost non-smooth at about 1e-5 relative,
 #: and line-search trials there are rejected one after another (healthy D2 seed 2: 120 steps at
-#: cost 0.09316 with max |d cost/d u| 0.07 x cost).
+#: cost 0.09316). L-BFGS keeps the study's run to its own test: its last ~200 iterations still
+#: lower the cost by ~1e-3 relative (benchmarks/results/paper_tables_history_healthy.png),
+#: about half a unit of chi-square at this noise, which moves the poorly determined parameters.
 GN_FIRST_ORDER, STATIONARY, STATIONARY_STEPS = 1e-2, 1e-6, 10
 
 
@@ -179,12 +181,15 @@ class ArmijoGaussNewton(optx.AbstractGaussNewton):
 
 
 def _optimistix(pr: Problem, Z0, solver, fn, f_struct, value_of, name: str, progress: Progress | None,
-                max_steps: int = QN_MAX, first_order_stop: float | None = None):
+                max_steps: int = QN_MAX, first_order_stop: float | None = None,
+                stationary_steps: int | None = None):
     """Step an optimistix solver on N starts at once (``eqx.filter_vmap``); a start that has
     terminated is frozen while the others go on. A start whose solver reports convergence is
     checked with the first-order test (:data:`GTOL`); the phase's ``stalled`` lists those that
     failed it. ``first_order_stop`` (least squares only): also stop a start once
-    max |d cost/d u| <= first_order_stop x cost (no extra solve: J and r are in the state)."""
+    max |d cost/d u| <= first_order_stop x cost (no extra solve: J and r are in the state).
+    With ``stationary_steps``, a start whose cost has not fallen by :data:`STATIONARY` relative
+    in that many steps stops too (the solver's noise floor, see :data:`STATIONARY_STEPS`)."""
     U = _logit(jnp.asarray(Z0))
     opts, tags = {}, frozenset()
 
@@ -224,21 +229,27 @@ def _optimistix(pr: Problem, Z0, solver, fn, f_struct, value_of, name: str, prog
         done, result = term_c(U, state, pr)
         d = np.asarray(done)
         codes = np.asarray(result._value)
+        live = [j for j in range(n_starts) if done_at[j] is None and np.isfinite(f[j])]
+        for j in live:
+            if f[j] < best_f[j] * (1 - STATIONARY):
+                best_f[j], best_n[j] = f[j], n
         if first_order_stop is not None:
             ratio = np.asarray(fo_c(state))
-            for j in range(n_starts):
-                if done_at[j] is not None or not np.isfinite(f[j]):
-                    continue
-                if f[j] < best_f[j] * (1 - STATIONARY):
-                    best_f[j], best_n[j] = f[j], n
+            for j in live:
                 if ratio[j] <= first_order_stop:
                     done_at[j] = n
                     stopped[j] = (f"converged (first order: max |d cost/d logit z| = {ratio[j]:.1e} x cost "
                                   f"<= {first_order_stop:g})")
-                elif n - best_n[j] >= STATIONARY_STEPS:
-                    done_at[j] = n
-                    stopped[j] = (f"converged (cost fell < {STATIONARY:g} relative in {STATIONARY_STEPS} steps: "
-                                  f"the solver's noise floor; max |d cost/d logit z| = {ratio[j]:.1e} x cost)")
+        flat = [] if stationary_steps is None else [j for j in live if done_at[j] is None and n - best_n[j] >= stationary_steps]
+        if flat:
+            fc, g = (np.asarray(a) for a in grad_c(U, pr))
+            for j in flat:
+                gr = float(np.max(np.abs(g[j]))) / fc[j]
+                stalled[j] = bool(gr > GTOL)
+                done_at[j] = n
+                stopped[j] = (f"{'stalled' if stalled[j] else 'converged'} (cost fell < {STATIONARY:g} relative in "
+                              f"{stationary_steps} steps: the solver's noise floor; max |d cost/d logit z| = "
+                              f"{gr:.1e} x cost, test {GTOL:g})")
         if any(d[j] and done_at[j] is None and codes[j] == 0 and np.isfinite(f[j]) for j in range(n_starts)):
             fc, g = (np.asarray(a) for a in grad_c(U, pr))
         for j in range(n_starts):
@@ -275,11 +286,11 @@ def _lbfgs(pr, z0, progress):
                        lambda s: s.f_info.f, "L-BFGS", progress)
 
 
-def _least_squares(pr, z0, solver, name, progress, max_steps=QN_MAX, first_order_stop=None):
+def _least_squares(pr, z0, solver, name, progress, max_steps=QN_MAX, first_order_stop=None, stationary_steps=None):
     fn = lambda u, pr: (residuals(jax.nn.sigmoid(u), pr), None)  # noqa: E731
     return _optimistix(pr, z0, solver, fn, jax.ShapeDtypeStruct((pr.data.size,), jnp.float64),
                        lambda s: jnp.sum(s.f_info.residual ** 2, axis=-1), name, progress, max_steps,
-                       first_order_stop)
+                       first_order_stop, stationary_steps)
 
 
 def _lm(pr, z0, progress):
@@ -290,7 +301,8 @@ def _lm(pr, z0, progress):
     phases = [ph]
     if any(stalled):
         Z, h, ph2, _ = _least_squares(pr, Z, ArmijoGaussNewton(rtol=QN_RTOL, atol=QN_ATOL),
-                                      "Gauss-Newton (after a stall)", progress, first_order_stop=GN_FIRST_ORDER)
+                                      "Gauss-Newton (after a stall)", progress, first_order_stop=GN_FIRST_ORDER,
+                                      stationary_steps=STATIONARY_STEPS)
         hist += h
         phases.append(ph2)
     return Z, hist, phases
