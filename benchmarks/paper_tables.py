@@ -158,7 +158,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
     clean = [r for r in recs if r["seed"] is None]
     cases = [c for c in CASES if any(r["case"] == c for r in recs)]
     dsets = [d for d in DATASETS if any(r["dataset"] == d for r in recs)]
-    methods = list(dict.fromkeys(r["method"] for r in recs))
+    order = {m: i for i, m in enumerate(METHODS)}
+    methods = sorted(dict.fromkeys(r["method"] for r in recs), key=lambda m: (order.get(parse_method(m)[0], 9), m))
     subsets = list(dict.fromkeys(r["subset"] for r in recs))
     seeds = sorted({r["seed"] for r in noisy})
 
@@ -278,6 +279,9 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
                     verdict = "data: every fit is at least as good as the truth"
                 else:
                     verdict = f"optimiser: {len(rs) - below} of {len(rs)} fits above the truth's cost (local minimum or unfinished)"
+                if below == len(rs) and mape > 1.5 * pred:
+                    verdict += (f", but its MAPE is {mape / pred:.1f}x what the data allow: a poorer minimum of "
+                                "similar cost (compare the other methods' MSE)")
                 if s is not None and pred > s:
                     verdict += f"; the study's {s:g} is below what these data allow an unbiased estimator ({pred:.1f})"
                 L.append(f"| {c} | {d} | {m} | {below}/{len(rs)} | {np.median([r['mse'] for r in rs]):.2e} | "
