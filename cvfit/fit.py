@@ -41,11 +41,12 @@ FD_STEP = 1e-2
 #: First-order test at a "converged" L-BFGS / LM point: max |d cost / d u| <= GTOL * cost, with
 #: u = logit(z). optimistix's Cauchy test fires on any accepted step that moves y and the cost
 #: little -- also after a run of rejected steps has shrunk the trust region, far from a minimum
-#: (the adaptive solve makes the cost non-smooth at the 1e-4 relative level, below which a
+#: (the adaptive solve makes the cost non-smooth at about 1e-5 relative, below which a
 #: trust-region ratio test sees noise). On the healthy D2 seed-0 fit from `mid`, LM stopped at
 #: cost 0.354 with max |d cost/d u| 0.30 (0.85 x cost); restarting LM there went nowhere, while
-#: Gauss-Newton steps with a backtracking line search took it to 0.110 in 5 steps. A stop that
-#: fails the test is reported as "stalled"; ``lm`` then continues with :class:`ArmijoGaussNewton`.
+#: Gauss-Newton steps with a backtracking line search took it to 0.110 in 15 steps
+#: (benchmarks/results/paper_tables.json; tests/test_estimate.py). A stop that fails the test is
+#: reported as "stalled"; ``lm`` then continues with :class:`ArmijoGaussNewton`.
 GTOL = 1e-1
 #: LM steps before Gauss-Newton takes over from a start that has neither converged nor stalled:
 #: a run of tiny trust-region steps is the same failure, only slower (healthy D2 seed 2 crawled

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +23,7 @@ from cvfit.schema import Patient
 
 runner = CliRunner()
 PARAMS = list(reg.PAPER_SUBSET)
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _synth(*args) -> Patient:
@@ -100,6 +102,20 @@ def test_quasi_steady_arterial_flows_match_the_steady_state(clean_d3):
         th = np.array([tr.parameters[n] for n in PARAMS] + [tr.initial_state[n] for n in reg.PAPER_INITIAL_PRESSURES])
         zs[flows] = float(E.cost(jnp.asarray((th - np.asarray(pr.lower)) / np.asarray(pr.upper - pr.lower)), pr))
     assert zs["quasi-steady"] < 1e-4 < zs["paper"]
+
+
+def test_lm_does_not_stop_on_a_false_convergence():
+    """The bundled healthy D2 file from `mid`: Levenberg-Marquardt's Cauchy test fires at cost
+    0.354, far from a minimum (E_lv_d 45 % off); the first-order test hands over to Gauss-Newton,
+    which reaches the noise floor."""
+    pat = Patient.model_validate_json((ROOT / "cases" / "patients" / "healthy_D2_seed0.json").read_text())
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid")
+    names = [ph["name"] for ph in r["phases"]]
+    assert names == ["Levenberg-Marquardt", "Gauss-Newton (after a stall)"], r["phases"]
+    assert r["phases"][0]["stopped_by"].startswith("stalled")
+    assert r["cost"] < 0.12, r["cost"]
+    ape = {row["name"]: row["ape_percent"] for row in r["parameters"]}
+    assert ape["E_lv_s"] < 2 and ape["E_lv_d"] < 2, ape
 
 
 @pytest.mark.parametrize("method", ["lm", "adam-lbfgs"])
