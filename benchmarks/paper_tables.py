@@ -166,6 +166,15 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
     def sel(rs=noisy, **kw):
         return [r for r in rs if all(r[k] == v for k, v in kw.items())]
 
+    def paper_cells():
+        """(case, dataset, method, fits) of every cell with eq.-28 fits, in table order."""
+        for c in cases:
+            for d in dsets:
+                for m in methods:
+                    rs = sel(case=c, dataset=d, method=m, subset="paper")
+                    if rs:
+                        yield c, d, m, rs
+
     def study(case, ds, m, what="MAPE"):
         sm = STUDY_METHOD.get(m)
         if sm is None:
@@ -222,17 +231,12 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
     L += ["## LV elastances: APE % (median; mean ± SD) and the bar (median ≤ 2 % on D2, ≤ 5 % on D3)", "",
           "| case | dataset | method | E_lv_s median | E_lv_s mean ± SD | E_lv_d median | E_lv_d mean ± SD | bar |",
           "|---|---|---|---|---|---|---|---|"]
-    for c in cases:
-        for d in dsets:
-            for m in methods:
-                rs = sel(case=c, dataset=d, method=m, subset="paper")
-                if not rs:
-                    continue
-                med = [float(np.median([r["ape"][p] for r in rs])) for p in ("E_lv_s", "E_lv_d")]
-                bar = ELASTANCE_BAR.get(d)
-                ok = "-" if bar is None else ("met" if max(med) <= bar else "missed")
-                L.append(f"| {c} | {d} | {m} | {med[0]:.2f} | {_ms([r['ape']['E_lv_s'] for r in rs])} | {med[1]:.2f} | "
-                         f"{_ms([r['ape']['E_lv_d'] for r in rs])} | {ok} |")
+    for c, d, m, rs in paper_cells():
+        med = [float(np.median([r["ape"][p] for r in rs])) for p in ("E_lv_s", "E_lv_d")]
+        bar = ELASTANCE_BAR.get(d)
+        ok = "-" if bar is None else ("met" if max(med) <= bar else "missed")
+        L.append(f"| {c} | {d} | {m} | {med[0]:.2f} | {_ms([r['ape']['E_lv_s'] for r in rs])} | {med[1]:.2f} | "
+                 f"{_ms([r['ape']['E_lv_d'] for r in rs])} | {ok} |")
     L.append("")
 
     # run time
@@ -261,39 +265,34 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
           "cost 0).", "",
           "| case | dataset | method | cost ≤ truth | MSE fit | MSE truth | MAPE | predicted MAPE | noise-free MAPE | noise-free MSE | verdict |",
           "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for c in cases:
-        for d in dsets:
-            for m in methods:
-                rs = sel(case=c, dataset=d, method=m, subset="paper")
-                if not rs:
-                    continue
-                below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
-                mape = float(np.mean([r["mape_table4"] for r in rs]))
-                pred = float(np.median([np.mean([0.674 * (r["sd_rel"][p] if r["sd_rel"][p] is not None else np.inf)
-                                                 for p in TABLE4_ROWS]) for r in rs]))
-                nf = sel(clean, case=c, dataset=d, method=m, subset="paper")
-                nf_mape = nf[0]["mape_table4"] if nf else None
-                nf_mse = nf[0]["mse"] if nf else None
-                s = study(c, d, m)
-                if below == len(rs):
-                    verdict = "data: every fit is at least as good as the truth"
-                else:
-                    verdict = f"optimiser: {len(rs) - below} of {len(rs)} fits above the truth's cost (local minimum or unfinished)"
-                if below == len(rs) and mape > 1.5 * pred:
-                    verdict += (f", but its MAPE is {mape / pred:.1f}x what the data allow: a poorer minimum of "
-                                "similar cost (compare the other methods' MSE)")
-                if s is not None and pred > s:
-                    verdict += f"; the study's {s:g} is below what these data allow an unbiased estimator ({pred:.1f})"
-                L.append(f"| {c} | {d} | {m} | {below}/{len(rs)} | {np.median([r['mse'] for r in rs]):.2e} | "
-                         f"{np.median([r['cost_truth'] / r['n_residuals'] for r in rs]):.2e} | {mape:.2f} | {pred:.1f} | "
-                         f"{_fmt(nf_mape)} | {'-' if nf_mse is None else f'{nf_mse:.1e}'} | {verdict} |")
-                res["cells"].append({"case": c, "dataset": d, "method": m, "subset": "paper", "fits": len(rs),
-                                     "mape_mean": mape, "mape_sd": float(np.std([r["mape_table4"] for r in rs])),
-                                     "study_mape": s, "cost_at_or_below_truth": below, "predicted_mape": pred,
-                                     "noise_free_mape": nf_mape,
-                                     "E_lv_s_median": float(np.median([r["ape"]["E_lv_s"] for r in rs])),
-                                     "E_lv_d_median": float(np.median([r["ape"]["E_lv_d"] for r in rs])),
-                                     "ape_mean": {p: float(np.mean([r["ape"][p] for r in rs])) for p in rs[0]["ape"]}})
+    for c, d, m, rs in paper_cells():
+        below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
+        mape = float(np.mean([r["mape_table4"] for r in rs]))
+        pred = float(np.median([np.mean([0.674 * (r["sd_rel"][p] if r["sd_rel"][p] is not None else np.inf)
+                                         for p in TABLE4_ROWS]) for r in rs]))
+        nf = sel(clean, case=c, dataset=d, method=m, subset="paper")
+        nf_mape = nf[0]["mape_table4"] if nf else None
+        nf_mse = nf[0]["mse"] if nf else None
+        s = study(c, d, m)
+        if below == len(rs):
+            verdict = "data: every fit is at least as good as the truth"
+        else:
+            verdict = f"optimiser: {len(rs) - below} of {len(rs)} fits above the truth's cost (local minimum or unfinished)"
+        if below == len(rs) and mape > 1.5 * pred:
+            verdict += (f", but its MAPE is {mape / pred:.1f}x what the data allow: a poorer minimum of "
+                        "similar cost (compare the other methods' MSE)")
+        if s is not None and pred > s:
+            verdict += f"; the study's {s:g} is below what these data allow an unbiased estimator ({pred:.1f})"
+        L.append(f"| {c} | {d} | {m} | {below}/{len(rs)} | {np.median([r['mse'] for r in rs]):.2e} | "
+                 f"{np.median([r['cost_truth'] / r['n_residuals'] for r in rs]):.2e} | {mape:.2f} | {pred:.1f} | "
+                 f"{_fmt(nf_mape)} | {'-' if nf_mse is None else f'{nf_mse:.1e}'} | {verdict} |")
+        res["cells"].append({"case": c, "dataset": d, "method": m, "subset": "paper", "fits": len(rs),
+                             "mape_mean": mape, "mape_sd": float(np.std([r["mape_table4"] for r in rs])),
+                             "study_mape": s, "cost_at_or_below_truth": below, "predicted_mape": pred,
+                             "noise_free_mape": nf_mape,
+                             "E_lv_s_median": float(np.median([r["ape"]["E_lv_s"] for r in rs])),
+                             "E_lv_d_median": float(np.median([r["ape"]["E_lv_d"] for r in rs])),
+                             "ape_mean": {p: float(np.mean([r["ape"][p] for r in rs])) for p in rs[0]["ape"]}})
     L.append("")
 
     # per-parameter predicted vs actual, healthy D2 adam-lbfgs (where the study's gap is largest)
@@ -315,7 +314,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
     # cvfit's own subset beside the study's
     if "default" in subsets:
         L += ["## cvfit's own subset (`default`, 21 unknowns) beside eq. 28 (`paper`, 16)", "",
-              "MAPE here is over every estimated unknown of the subset (the two subsets share 15 of them).", "",
+              "MAPE here is over every estimated unknown of the subset (the two subsets share 15 of them), "
+              "both sides over the seeds the `default` fits have.", "",
               "| case | dataset | method | paper MAPE (16) | default MAPE (21) | paper E_lv_s / E_lv_d median | default E_lv_s / E_lv_d median |",
               "|---|---|---|---|---|---|---|"]
         for c in cases:
@@ -324,6 +324,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
                     rp, rd = sel(case=c, dataset=d, method=m, subset="paper"), sel(case=c, dataset=d, method=m, subset="default")
                     if not rd:
                         continue
+                    rp = [r for r in rp if r["seed"] in {x["seed"] for x in rd}]  # the same seeds on both sides
 
                     def el(rs):
                         return " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d")) if rs else "-"
