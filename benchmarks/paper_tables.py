@@ -381,7 +381,7 @@ def history_plots(recs: list[dict]) -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true",
-                    help="one seed; adam-lbfgs and lm on every (case, dataset); adam and fd-adam on healthy D2 only")
+                    help="one seed; adam-lbfgs and lm on D2 and D3 of every case; adam on healthy D2 (12 fits)")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--datasets", default=",".join(DATASETS))
@@ -408,11 +408,10 @@ def main() -> None:
 
     if a.quick:
         for c in CASES:
-            for d in DATASETS:
+            for d in ("D2", "D3"):
                 for m in ("adam-lbfgs", "lm"):
                     add(c, d, m, "paper", 0)
-        for m in ("adam", "fd-adam"):
-            add("healthy", "D2", m, "paper", 0)
+        add("healthy", "D2", "adam", "paper", 0)
     else:
         for c in a.cases.split(","):
             for d in a.datasets.split(","):
