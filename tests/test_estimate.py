@@ -218,6 +218,7 @@ def test_non_finite_and_negative_volume(tmp_path):
     (["--start", "random"], "--seed: required with --start random"),
     (["--start", "far"], "--start: unknown start 'far'"),
     (["--rtol", "0.5"], "--rtol: must be in (0, 0.01)"),
+    (["--initial-flows", "mean"], "--initial-flows: unknown rule 'mean'"),
     (["--plot", "x.jpg"], "--plot: x.jpg must end in .png"),
     (["--plot", "/nonexistent/dir/x.png"], "--plot: directory /nonexistent/dir does not exist"),
 ])
