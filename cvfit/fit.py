@@ -339,7 +339,7 @@ def fit_starts(pr: Problem, Z0, method: str, progress: Progress | None = None, b
     diffrax solve); ``sequential`` fits them one after the other with the same compiled steps.
     On this 2-core CPU a vmapped sensitivity solve of 4 starts took 3.7x one solve and 16 took
     15.4x (benchmarks/design_measurements.py), and 4 LM starts 29 s batched against 12 s one
-    after another (benchmarks/multistart.py): the batch steps in lockstep, each element's valve
+    after another (benchmarks/results/multistart.md at 3ebb74d): the batch steps in lockstep, each element's valve
     events forcing small steps on all. So ``sequential`` is the default here."""
     Z0 = np.atleast_2d(np.asarray(Z0, dtype=float))
     if batch == "vmap" or Z0.shape[0] == 1:
