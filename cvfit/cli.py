@@ -226,10 +226,9 @@ def estimate(
             raise InputError(f"--seed: must be >= 0, got {seed}")
         if starts < 1 or starts > 256:
             raise InputError(f"--starts: must be in 1..256, got {starts}")
-        from .estimate import INITIAL_FLOWS
+        from .estimate import check_flows
 
-        if initial_flows not in INITIAL_FLOWS:
-            raise InputError(f"--initial-flows: unknown rule {initial_flows!r}; choose one of {', '.join(INITIAL_FLOWS)}")
+        check_flows(initial_flows)
         if batch not in ("sequential", "vmap"):
             raise InputError(f"--batch: unknown mode {batch!r}; choose sequential or vmap")
         if start == "random" and seed is None:

@@ -60,6 +60,12 @@ class Problem(eqx.Module):
 INITIAL_FLOWS = ("quasi-steady", "paper")
 
 
+def check_flows(flows: str) -> None:
+    """InputError unless ``flows`` is one of :data:`INITIAL_FLOWS`."""
+    if flows not in INITIAL_FLOWS:
+        raise InputError(f"--initial-flows: unknown rule {flows!r}; choose one of {', '.join(INITIAL_FLOWS)}")
+
+
 def unknown_names(params) -> tuple[str, ...]:
     return tuple(params) + reg.PAPER_INITIAL_PRESSURES
 
@@ -144,8 +150,7 @@ def initial_state(patient: Patient, flows: str = "quasi-steady") -> InitialState
     the valve flow channel, else the ventricular volume channel's range. The four
     venous/pulmonary initial pressures are estimated; their starting values are eq. 29's (10,
     10, 25, 25 mmHg)."""
-    if flows not in INITIAL_FLOWS:
-        raise InputError(f"--initial-flows: unknown rule {flows!r}; choose one of {', '.join(INITIAL_FLOWS)}")
+    check_flows(flows)
     ch, sc, T = patient.channels, patient.scalars, patient.heart_period
     ssd = patient.scalar_noise_sd
     x, src, errors = {}, {}, []
