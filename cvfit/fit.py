@@ -43,20 +43,21 @@ FD_STEP = 1e-2
 #: little -- also after a run of rejected steps has shrunk the trust region, far from a minimum
 #: (the adaptive solve makes the cost non-smooth at about 1e-5 relative, below which a
 #: trust-region ratio test sees noise). On the healthy D2 seed-0 fit from `mid`, LM stopped at
-#: cost 0.354 with max |d cost/d u| 0.30 (0.85 x cost); restarting LM there went nowhere, while
-#: Gauss-Newton steps with a backtracking line search took it to 0.110 in 15 steps
-#: (benchmarks/results/paper_tables.json; tests/test_estimate.py). A stop that fails the test is
+#: cost 0.354 with max |d cost/d u| 0.30 (0.85 x cost); restarting LM there went nowhere (an
+#: uncommitted trial), while Gauss-Newton steps with a backtracking line search took it to 0.110
+#: in 15 steps (benchmarks/results/paper_tables.json; tests/test_estimate.py). A stop that fails the test is
 #: reported as "stalled"; ``lm`` then continues with :class:`ArmijoGaussNewton`.
 GTOL = 1e-1
 #: LM steps before Gauss-Newton takes over from a start that has neither converged nor stalled:
-#: a run of tiny trust-region steps is the same failure, only slower (healthy D2 seed 2 crawled
-#: for the whole 500-step limit).
+#: a run of tiny trust-region steps is the same failure, only slower (in an uncommitted trial,
+#: healthy D2 seed 2 crawled for the whole 500-step limit; with the hand-over it takes 163 steps
+#: in all, benchmarks/results/paper_tables.json).
 LM_MAX = 100
 #: Gauss-Newton stops once max |d cost/d u| <= GN_FIRST_ORDER x cost, or once its cost has not
 #: fallen by more than STATIONARY relative in STATIONARY_STEPS steps. Its Cauchy test alone did
 #: not fire at the minimum: the adaptive solve makes the cost non-smooth at about 1e-5 relative,
-#: and line-search trials there are rejected one after another (healthy D2 seed 2: 120 steps at
-#: cost 0.09316). L-BFGS keeps the study's run to its own test: its last ~200 iterations still
+#: and line-search trials there are rejected one after another (an uncommitted trial on healthy
+#: D2 seed 2 spent over 100 steps at an unchanged cost). L-BFGS keeps the study's run to its own test: its last ~200 iterations still
 #: lower the cost by ~1e-3 relative (benchmarks/results/paper_tables_history_healthy.png),
 #: about half a unit of chi-square at this noise, which moves the poorly determined parameters.
 GN_FIRST_ORDER, STATIONARY, STATIONARY_STEPS = 1e-2, 1e-6, 10
@@ -169,8 +170,9 @@ def _u_cost(u, pr):
 
 class ArmijoGaussNewton(optx.AbstractGaussNewton):
     """Gauss-Newton steps (minimum-norm least-squares solve of J du = -r by SVD, singular values
-    below 1e-6 of the largest dropped: lineax's default QR is not rank-revealing and gave huge
-    steps along the unidentifiable directions) with a backtracking Armijo line search:
+    below 1e-6 of the largest dropped: lineax's default QR is not rank-revealing and, in an
+    uncommitted trial, gave huge steps along the unidentifiable directions) with a backtracking
+    Armijo line search:
     optimistix's building blocks, assembled as its docs show."""
 
     rtol: float
@@ -282,7 +284,7 @@ def _optimistix(pr: Problem, Z0, solver, fn, f_struct, value_of, name: str, prog
 
 
 def _lbfgs(pr, z0, progress):
-    fn = lambda u, pr: (cost(jax.nn.sigmoid(u), pr), None)  # noqa: E731
+    fn = lambda u, pr: (_u_cost(u, pr), None)  # noqa: E731
     return _optimistix(pr, z0, optx.LBFGS(rtol=QN_RTOL, atol=QN_ATOL, history_length=LBFGS_HISTORY), fn, jax.ShapeDtypeStruct((), jnp.float64),
                        lambda s: s.f_info.f, "L-BFGS", progress)
 
@@ -339,7 +341,7 @@ def fit_starts(pr: Problem, Z0, method: str, progress: Progress | None = None, b
     diffrax solve); ``sequential`` fits them one after the other with the same compiled steps.
     On this 2-core CPU a vmapped sensitivity solve of 4 starts took 3.7x one solve and 16 took
     15.4x (benchmarks/design_measurements.py), and 4 LM starts 29 s batched against 12 s one
-    after another (benchmarks/results/multistart.md at 3ebb74d): the batch steps in lockstep, each element's valve
+    after another (benchmarks/results/multistart.md as committed in 9104a6e): the batch steps in lockstep, each element's valve
     events forcing small steps on all. So ``sequential`` is the default here."""
     Z0 = np.atleast_2d(np.asarray(Z0, dtype=float))
     if batch == "vmap" or Z0.shape[0] == 1:

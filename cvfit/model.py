@@ -200,6 +200,6 @@ def quasi_steady_arterial_flows(x, p):
 
     The inertial time constants L/R are 1.6 ms (systemic) and 15 ms (pulmonary) at nominal
     values, so these flows track the pressure drop; at the healthy steady state's t = 0 the
-    formula is within 0.1 % (Q_SAT) and 0.8 % (Q_PAT) of the true state (tests/test_estimate.py)."""
+    formula is within 0.2 % (Q_SAT) and 1 % (Q_PAT) of the true state (tests/test_estimate.py)."""
     R = _series_resistance(p)[np.array([1, 3])]
     return x.at[_ARTERIAL_Q].set((x[_L_UP[np.array([1, 3])]] - x[_L_DN[np.array([1, 3])]]) / R)

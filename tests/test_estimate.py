@@ -86,7 +86,7 @@ def test_initial_state_from_channels_and_scalars(noisy_d2, clean_d3):
 
 def test_quasi_steady_arterial_flows_match_the_steady_state(clean_d3):
     """At the healthy steady state's t = 0 the momentum equation's dQ/dt = 0 value of Q_SAT and
-    Q_PAT is the true flow (0.1 % / 0.8 %), while the study's SV / T is far off (Q_PAT > 100 %)."""
+    Q_PAT is the true flow (within 0.2 % / 1 %), while the study's SV / T is far off (Q_PAT > 100 %)."""
     tr = clean_d3.truth
     x = jnp.asarray([tr.initial_state[s] for s in reg.STATES])
     p = jnp.asarray(reg.vector(tr.parameters))
