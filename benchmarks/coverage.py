@@ -5,7 +5,7 @@
 
 For each seed: ``synthesize`` -> ``run_estimate`` -> is the true value inside the 95 % interval?
 Reports the coverage of every estimated unknown (E_lv_s, E_lv_d first) with a binomial 95 %
-range, and writes ``benchmarks/results/coverage_<case>_<dataset>.md`` / ``.json``.
+range, and writes ``benchmarks/results/coverage_<case>_<dataset>_<method>_<start>.md`` / ``.json``.
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ def main() -> None:
                      f"{np.median(hw):.1f} | {100 * np.mean([not row['identifiable'] for row in rows]):.0f} |")
     out = ROOT / "benchmarks" / "results"
     out.mkdir(parents=True, exist_ok=True)
-    stem = f"coverage_{a.case}_{a.dataset}"
+    stem = f"coverage_{a.case}_{a.dataset}_{a.method}_{a.start}"
     (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     (out / f"{stem}.json").write_text(json.dumps({"commit": commit, "args": vars(a), "coverage": cover, "runs": runs}, indent=1) + "\n")
     print("\n".join(lines))
