@@ -5,7 +5,9 @@
 
 For each seed: ``synthesize`` -> ``run_estimate`` -> is the true value inside the 95 % interval?
 Reports the coverage of every estimated unknown (E_lv_s, E_lv_d first) with a binomial 95 %
-range, and writes ``benchmarks/results/coverage_<case>_<dataset>_<method>_<start>.md`` / ``.json``.
+range, and writes ``benchmarks/results/coverage_<case>_<dataset>_<method>_<start>.md`` / ``.json``
+(``..._volumes-measured`` with ``--initial-volumes measured``; every run before that option existed
+held the volumes at the data and is named so).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ def main() -> None:
     ap.add_argument("--method", default="adam-lbfgs")
     ap.add_argument("--start", default="mid")
     ap.add_argument("--params", default="paper")
+    ap.add_argument("--initial-volumes", default="estimated", help="cvfit estimate --initial-volumes")
     a = ap.parse_args()
 
     import cvfit
@@ -45,7 +48,7 @@ def main() -> None:
     t0 = time.perf_counter()
     for seed in range(a.seeds):
         pat = synthesize(case, a.dataset, seed)
-        r = run_estimate(pat, params, a.method, start=a.start)
+        r = run_estimate(pat, params, a.method, start=a.start, volumes=a.initial_volumes)
         runs.append({"seed": seed, "cost": r["cost"], "rows": [
             {k: row[k] for k in ("name", "estimate", "truth", "ci95", "identifiable", "ape_percent")}
             for row in r["parameters"]]})
@@ -57,9 +60,9 @@ def main() -> None:
     n = len(runs)
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
-    lines = [f"# Coverage of 95 % intervals: {a.case}, {a.dataset}, {a.method} from `{a.start}`, params `{a.params}`", "",
+    lines = [f"# Coverage of 95 % intervals: {a.case}, {a.dataset}, {a.method} from `{a.start}`, params `{a.params}`, initial volumes `{a.initial_volumes}`", "",
              f"Command: `python benchmarks/coverage.py --case {a.case} --dataset {a.dataset} --seeds {a.seeds} "
-             f"--method {a.method} --start {a.start} --params {a.params}` · commit {commit} · {platform.machine()} "
+             f"--method {a.method} --start {a.start} --params {a.params} --initial-volumes {a.initial_volumes}` · commit {commit} · {platform.machine()} "
              f"{os.cpu_count()} cores · cvfit {cvfit.__version__} · {wall / 60:.1f} min.", "",
              f"A well-calibrated 95 % interval covers the truth in 95 % of seeds; with {n} seeds a coverage "
              f"between {100 * max(0, 0.95 - 1.96 * np.sqrt(0.95 * 0.05 / n)):.0f} % and "
@@ -76,7 +79,8 @@ def main() -> None:
                      f"{np.median(hw):.1f} | {100 * np.mean([not row['identifiable'] for row in rows]):.0f} |")
     out = ROOT / "benchmarks" / "results"
     out.mkdir(parents=True, exist_ok=True)
-    stem = f"coverage_{a.case}_{a.dataset}_{a.method}_{a.start}"
+    stem = f"coverage_{a.case}_{a.dataset}_{a.method}_{a.start}" + (
+        "" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")
     (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     (out / f"{stem}.json").write_text(json.dumps({"commit": commit, "args": vars(a), "coverage": cover, "runs": runs}, indent=1) + "\n")
     print("\n".join(lines))

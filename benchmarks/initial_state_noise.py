@@ -53,7 +53,7 @@ def main() -> None:
     for ds in ("D1", "D2", "D3"):
         for seed in seeds:
             pat = synthesize(load_case("healthy"), ds, seed)
-            pr, _ = E.build_problem(pat, params)
+            pr, _ = E.build_problem(pat, params, volumes="measured")  # the data-derived volumes are the subject
             truth = np.array([pat.truth.parameters[n] for n in params]
                              + [pat.truth.initial_state[n] for n in reg.PAPER_INITIAL_PRESSURES])
             zt = jnp.asarray((truth - np.asarray(pr.lower)) / np.asarray(pr.upper - pr.lower))

@@ -14,7 +14,8 @@ then a Latin hypercube seeded 0, the same for every cell) and keeps the best.
 Every fit goes through :func:`cvfit.estimate.run_estimate`, the code ``cvfit estimate`` runs.
 Besides the APEs, each fit records the evidence needed to say *why* a cell misses the study:
 - ``cost_truth``: the cost at the true parameters and initial pressures (the rest of the initial
-  state from the data, as in the fit). A fit whose cost is at or below it found a point the data
+  state from the data, as in the fit; with `--initial-volumes estimated` the true initial volumes
+  too). A fit whose cost is at or below it found a point the data
   prefer to the truth: its error is the data's (noise, identifiability), not the optimiser's;
   a cost above it is a local minimum or an unfinished fit.
 - ``sd_rel``: the fit's own standard error of each unknown (cvfit's intervals / 1.96) relative to
@@ -24,8 +25,9 @@ Besides the APEs, each fit records the evidence needed to say *why* a cell misse
 
 Results per fit are appended to ``benchmarks/results/paper_tables.cells.jsonl`` (so an interrupted
 or extended run resumes; ``--fresh`` starts over); the tables go to ``paper_tables.md`` and
-``paper_tables.json``, the MSE histories (seed 0) to ``paper_tables_history_<case>.png``. The only
-typed numbers are the study's.
+``paper_tables.json``, the MSE histories (seed 0) to ``paper_tables_history_<case>.png``; fits with
+``--initial-volumes measured`` (the study's fixed initial volumes; fits stored before that option
+existed count as such) to ``paper_tables_volumes-measured.*``. The only typed numbers are the study's.
 """
 
 from __future__ import annotations
@@ -115,29 +117,31 @@ def run_cell(task: dict) -> dict:
     seed = task["seed"]
     pat = synthesize(load_case(task["case"]), task["dataset"], None if seed is None else seed, noise=seed is not None)
     t = time.perf_counter()
-    r = E.run_estimate(pat, params, method, start=task["start"], seed=0, starts=starts, flows=task["flows"])
+    vol = task.get("volumes", "measured")
+    r = E.run_estimate(pat, params, method, start=task["start"], seed=0, starts=starts, flows=task["flows"], volumes=vol)
     wall = time.perf_counter() - t
-    pr, _ = E.build_problem(pat, params, flows=task["flows"])
-    names = E.unknown_names(params)
-    truth = np.array([pat.truth.parameters[n] for n in params] + [pat.truth.initial_state[n] for n in reg.PAPER_INITIAL_PRESSURES])
-    lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
-    cost_truth = float(E.cost(jnp.asarray((truth - lo) / (hi - lo)), pr))
+    pr, _ = E.build_problem(pat, params, flows=task["flows"], volumes=vol)
+    names = E.unknown_names(params, pr.volumes)
+    n_res = E.n_residuals(pr)
+    zt = E.truth_point(pat, pr, params)
+    truth = np.asarray(pr.lower) + zt * np.asarray(pr.upper - pr.lower)
+    cost_truth = float(E.cost(jnp.asarray(zt), pr))
     rows = {row["name"]: row for row in r["parameters"]}
     ape = {n: rows[n]["ape_percent"] for n in names}
     sd_rel = {n: (None if rows[n]["sd"] is None else 100.0 * rows[n]["sd"] / abs(truth[i])) for i, n in enumerate(names)}
     t4 = [ape[n] for n in TABLE4_ROWS if n in ape]
     return {**task, "wall_s": wall, "iterations": r["iterations"], "evaluations": r["function_evaluations"],
             "compile_s": r["timing_s"]["compile"], "run_s": r["timing_s"]["run"], "cost": r["cost"],
-            "mse": r["mse"], "cost_truth": cost_truth, "n_residuals": int(pr.data.size),
+            "mse": r["mse"], "cost_truth": cost_truth, "n_residuals": n_res,
             "ape": ape, "sd_rel": sd_rel, "mape_table4": float(np.mean(t4)), "mape_all": r["mape_percent"],
             "reached_best": r["multistart"]["reached_best_minimum"],
             "stopped_by": [ph["stopped_by"] for ph in r["phases"]],
-            "history_mse": [c / pr.data.size for c in r["cost_history"]] if seed in (0, None) else None,
+            "history_mse": [c / n_res for c in r["cost_history"]] if seed in (0, None) else None,
             "commit": task["commit"]}
 
 
 def key(t: dict) -> tuple:
-    return (t["case"], t["dataset"], t["method"], t["subset"], t["start"], t["flows"], t["seed"])
+    return (t["case"], t["dataset"], t["method"], t["subset"], t["start"], t["flows"], t.get("volumes", "measured"), t["seed"])
 
 
 # ---- tables ---------------------------------------------------------------------------------------
@@ -193,11 +197,11 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
          f"Cells: mean ± SD over the noise seeds stored for the cell (seeds {seeds[0]}..{seeds[-1]}; how many "
          "each cell has is the denominator of `cost ≤ truth` below) of the absolute "
          f"percentage error (eq. 30), every fit from start `{a.start}`, arterial flows at t = 0 "
-         f"`{a.initial_flows}` (docs/model.md), unknowns: eq. 28 (`paper`, 16; "
+         f"`{a.initial_flows}`, chamber volumes at t = 0 `{a.initial_volumes}` (docs/model.md), unknowns: eq. 28 (`paper`, 16; "
          "MAPE over table 4's 15 rows, P_PAT left out as the study did). `(x)` = the study's number "
          "(one draw). Method `m/N` = N starts, best kept.", ""]
     res = {"commits": commits, "commands": cmds, "seeds": seeds, "start": a.start, "initial_flows": a.initial_flows,
-           "cells": []}
+           "initial_volumes": a.initial_volumes, "cells": []}
 
     # table 4 layout
     if "healthy" in cases:
@@ -348,7 +352,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
     return "\n".join(L) + "\n", res
 
 
-def history_plots(recs: list[dict]) -> list[str]:
+def history_plots(recs: list[dict], stem: str) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -371,7 +375,7 @@ def history_plots(recs: list[dict]) -> list[str]:
         axes[0][0].set_ylabel("MSE (min-max scaled)")
         axes[0][-1].legend(fontsize=8)
         fig.tight_layout()
-        f = OUT / f"paper_tables_history_{c}.png"
+        f = OUT / f"{stem}_history_{c}.png"
         fig.savefig(f, dpi=110)
         plt.close(fig)
         made.append(f.name)
@@ -389,6 +393,9 @@ def main() -> None:
     ap.add_argument("--subsets", default="paper", help="paper and/or default (cvfit's sensitivity subset)")
     ap.add_argument("--start", default="mid")
     ap.add_argument("--initial-flows", default="quasi-steady", help="Q_SAT(0), Q_PAT(0) rule (cvfit estimate --initial-flows)")
+    ap.add_argument("--initial-volumes", default="estimated",
+                    help="chamber volumes at t = 0 (cvfit estimate --initial-volumes); `measured` writes "
+                         "paper_tables_volumes-measured.md and its own history PNGs")
     ap.add_argument("--noise-free", action="store_true", help="also one noise-free fit per cell")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--fresh", action="store_true", help="ignore fits stored by earlier runs")
@@ -404,7 +411,8 @@ def main() -> None:
 
     def add(case, ds, m, subset, seed):
         tasks.append({"case": case, "dataset": ds, "method": m, "subset": subset, "start": a.start, "seed": seed,
-                      "flows": a.initial_flows, "commit": commit, "command": cmd})
+                      "flows": a.initial_flows, "volumes": a.initial_volumes, "commit": commit,
+                      "command": cmd})
 
     if a.quick:
         for c in CASES:
@@ -452,13 +460,15 @@ def main() -> None:
                       f"cost {r['cost']:.4g} (truth {r['cost_truth']:.4g}) {r['wall_s']:.0f} s", flush=True)
     wall = time.perf_counter() - t0
     # the tables cover every stored fit of this start and flow rule (this run's and earlier runs')
-    recs = [r for r in done.values() if r["start"] == a.start and r["flows"] == a.initial_flows]
+    recs = [r for r in done.values() if r["start"] == a.start and r["flows"] == a.initial_flows
+            and r.get("volumes", "measured") == a.initial_volumes]
     commits = sorted({r["commit"] for r in recs})
     md, res = tables(recs, a, commits, wall)
-    pngs = history_plots(recs)
+    stem = "paper_tables" if a.initial_volumes == "estimated" else f"paper_tables_volumes-{a.initial_volumes}"
+    pngs = history_plots(recs, stem)
     md += "\nMSE histories (seed 0): " + ", ".join(f"`{p}`" for p in pngs) + "\n" if pngs else ""
-    (OUT / "paper_tables.md").write_text(md)
-    (OUT / "paper_tables.json").write_text(json.dumps(res, indent=1) + "\n")
+    (OUT / f"{stem}.md").write_text(md)
+    (OUT / f"{stem}.json").write_text(json.dumps(res, indent=1) + "\n")
     print(md)
 
 

@@ -199,6 +199,7 @@ def estimate(
     starts: Annotated[int, typer.Option("--starts", help="Number of starts: --start, then a seeded Latin hypercube, run as --batch says; the best is reported.")] = 1,
     batch: Annotated[str, typer.Option("--batch", help="How --starts run: sequential (fastest on a CPU) or vmap (one batched run; for accelerators).")] = "sequential",
     initial_flows: Annotated[str, typer.Option("--initial-flows", help="Arterial flows Q_SAT, Q_PAT at t = 0: quasi-steady (pressure drop / series resistance at the current estimate) or paper (stroke volume / T, the study's rule).")] = "quasi-steady",
+    initial_volumes: Annotated[str, typer.Option("--initial-volumes", help="Chamber volumes at t = 0: estimated (unknowns started at and bounded around the measured values, freed after a first fit with them held; a volume known only from a scalar stays fixed where its unloaded volume is estimated) or measured (held at the data's values, the study's rule).")] = "estimated",
     rtol: Annotated[float, typer.Option("--rtol", help="ODE relative tolerance.")] = 1e-6,
     atol: Annotated[float, typer.Option("--atol", help="ODE absolute tolerance.")] = 1e-6,
     out: Annotated[str, typer.Option("--out", "-o", help="JSON results file, or - for stdout; with several patients an existing directory (one <id>.json each + summary.json) or -.")] = "-",
@@ -226,9 +227,10 @@ def estimate(
             raise InputError(f"--seed: must be >= 0, got {seed}")
         if starts < 1 or starts > 256:
             raise InputError(f"--starts: must be in 1..256, got {starts}")
-        from .estimate import check_flows
+        from .estimate import check_flows, check_volumes
 
         check_flows(initial_flows)
+        check_volumes(initial_volumes)
         if batch not in ("sequential", "vmap"):
             raise InputError(f"--batch: unknown mode {batch!r}; choose sequential or vmap")
         if start == "random" and seed is None:
@@ -253,7 +255,7 @@ def estimate(
         for pat in pats:
             with estimate_progress(enabled=not quiet) as prog:
                 results.append(run_estimate(pat, names, method, start, seed, SolverOptions(rtol=rtol, atol=atol),
-                                            prog, starts, batch, initial_flows))
+                                            prog, starts, batch, initial_flows, initial_volumes))
         if not several:
             emit(results[0], out, plot, quiet, plot_estimate, print_estimate)
             return

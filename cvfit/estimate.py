@@ -51,6 +51,14 @@ class Problem(eqx.Module):
     opts: solve.SolverOptions = eqx.field(static=True, default=solve.SolverOptions())
     #: how Q_SAT(0), Q_PAT(0) are set: see :data:`INITIAL_FLOWS`
     flows: str = eqx.field(static=True, default="quasi-steady")
+    #: initial chamber volumes estimated after the four initial pressures (see
+    #: :func:`estimated_volumes`); their entries are the last ones of ``x_index``
+    volumes: tuple = eqx.field(static=True, default=())
+    #: scalar measurements of estimated unknowns, as extra residuals
+    #: ``prior_weight * (theta[prior_index] - prior_mean)`` (see :data:`INITIAL_VOLUMES`)
+    prior_index: jax.Array = eqx.field(default_factory=lambda: jnp.zeros((0,), jnp.int32))
+    prior_mean: jax.Array = eqx.field(default_factory=lambda: jnp.zeros((0,)))
+    prior_weight: jax.Array = eqx.field(default_factory=lambda: jnp.zeros((0,)))
 
 
 #: Rules for the arterial flows at t = 0. ``quasi-steady`` (default): from the momentum equation
@@ -66,8 +74,68 @@ def check_flows(flows: str) -> None:
         raise InputError(f"--initial-flows: unknown rule {flows!r}; choose one of {', '.join(INITIAL_FLOWS)}")
 
 
-def unknown_names(params) -> tuple[str, ...]:
-    return tuple(params) + reg.PAPER_INITIAL_PRESSURES
+#: Rules for the chamber volumes at t = 0 (``--initial-volumes``). ``estimated`` (default): each
+#: chamber's V(0) taken from a channel's first sample is an unknown -- the channel's samples,
+#: its first one included, are what fix it. One taken from a scalar (``EDV_lv``, ...) is an
+#: unknown too when the scalar's SD is stated and every channel states ``noise_sd``: the scalar
+#: then enters the cost as one more residual, ``sigma * (V(0) - scalar) / sd_scalar``, with
+#: ``sigma`` the RMS of the channels' noise SDs in scaled units (so it weighs as one sample of
+#: the same noise would); otherwise it stays at the scalar. Estimated volumes start at their
+#: measured value and are bounded by it x (1 -+ INITIAL_VOLUME_RANGE). ``measured``: every V(0)
+#: is held at the data's value (the study's sec. 2.2.2).
+INITIAL_VOLUMES = ("estimated", "measured")
+INITIAL_VOLUME_RANGE = 0.25
+CHAMBERS = ("V_la", "V_lv", "V_ra", "V_rv")
+
+
+def check_volumes(volumes: str) -> None:
+    """InputError unless ``volumes`` is one of :data:`INITIAL_VOLUMES`."""
+    if volumes not in INITIAL_VOLUMES:
+        raise InputError(f"--initial-volumes: unknown rule {volumes!r}; choose one of {', '.join(INITIAL_VOLUMES)}")
+
+
+def estimated_volumes(patient: Patient, source: dict, volumes: str) -> tuple[tuple[str, ...], dict]:
+    """The initial chamber volumes that rule ``volumes`` makes unknowns, given where each came
+    from (``InitialState.source``), and {volume: (scalar value, scalar SD)} for those measured by
+    a scalar (the extra residuals)."""
+    check_volumes(volumes)
+    if volumes == "measured":
+        return (), {}
+    stated = all(c.noise_sd is not None for c in patient.channels.values())
+    out, priors = [], {}
+    for v in CHAMBERS:
+        if source[v].startswith("channels."):
+            out.append(v)
+        elif source[v].startswith("scalars."):
+            sc = source[v].removeprefix("scalars.")
+            sd = patient.scalar_noise_sd.get(sc)
+            if stated and sd is not None:
+                out.append(v)
+                priors[v] = (float(patient.scalars[sc]), float(sd))
+    return tuple(out), priors
+
+
+def unknown_names(params, volumes=()) -> tuple[str, ...]:
+    """Names of the unknowns in ``z`` order: parameters, the four initial pressures, then the
+    estimated initial volumes."""
+    return tuple(params) + reg.PAPER_INITIAL_PRESSURES + tuple(volumes)
+
+
+def volumes_fixed(pr: Problem) -> Problem:
+    """The same problem with every initial volume held at its measured value (stage 1 of a fit
+    with estimated volumes)."""
+    import dataclasses
+
+    k = pr.lower.shape[0] - len(pr.volumes)
+    nx = pr.x_index.shape[0] - len(pr.volumes)
+    return dataclasses.replace(pr, x_index=pr.x_index[:nx], lower=pr.lower[:k], upper=pr.upper[:k], volumes=(),
+                               prior_index=pr.prior_index[:0], prior_mean=pr.prior_mean[:0],
+                               prior_weight=pr.prior_weight[:0])
+
+
+def n_residuals(pr: Problem) -> int:
+    """Length of the residual vector: every channel sample, then the scalar residuals."""
+    return int(pr.data.size + pr.prior_index.shape[0])
 
 
 def point(z, pr: Problem, x_base=None):
@@ -82,9 +150,18 @@ def point(z, pr: Problem, x_base=None):
     return p, x0
 
 
-def _scaled_residuals(ys, pr: Problem):
+def _scaled_residuals(ys, pr: Problem, z):
     sim = ys[:, pr.out_index].T  # (d, n_t)
-    return ((sim - pr.data) / pr.scale[:, None]).ravel()
+    theta = pr.lower + z * (pr.upper - pr.lower)
+    prior = pr.prior_weight * (theta[pr.prior_index] - pr.prior_mean)
+    return jnp.concatenate([((sim - pr.data) / pr.scale[:, None]).ravel(), prior])
+
+
+def _prior_jacobian(pr: Problem, k: int):
+    """d (scalar residuals) / d z: (m, k)."""
+    m = pr.prior_index.shape[0]
+    rows = jnp.zeros((m, k)).at[jnp.arange(m), pr.prior_index].set(1.0)
+    return rows * (pr.prior_weight * (pr.upper - pr.lower)[pr.prior_index])[:, None]
 
 
 def _directions(z, pr: Problem):
@@ -104,7 +181,7 @@ def residuals(z, pr: Problem):
     """Scaled residual vector (d * n_t,) at scaled unknowns ``z``."""
     p, x0 = point(z, pr)
     tr = solve.beat(x0, p, pr.ts, pr.opts)
-    return _ok(tr.result, _scaled_residuals(tr.ys, pr))
+    return _ok(tr.result, _scaled_residuals(tr.ys, pr, z))
 
 
 def residuals_and_jacobian(z, pr: Problem):
@@ -214,13 +291,24 @@ def initial_state(patient: Patient, flows: str = "quasi-steady") -> InitialState
 ESTIMATE_MAX_STEPS = 50_000
 
 
+def stated_noise(patient: Patient, scale) -> np.ndarray | None:
+    """Each channel's stated noise SD in scaled residual units (noise_sd / scale), or None
+    unless every channel states one."""
+    chans = list(patient.channels.values())
+    if any(c.noise_sd is None for c in chans):
+        return None
+    return np.array([c.noise_sd for c in chans]) / np.asarray(scale)
+
+
 def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.SolverOptions(),
-                  flows: str = "quasi-steady") -> tuple[Problem, InitialState]:
-    names = list(patient.channels)
-    t0 = patient.channels[names[0]].t
-    for n in names[1:]:
+                  flows: str = "quasi-steady", volumes: str = "estimated") -> tuple[Problem, InitialState]:
+    """The least-squares problem and the data-derived initial state. An estimated initial
+    volume's measurement error leaves ``InitialState.errors`` (it is no longer a fixed input)."""
+    names_ch = list(patient.channels)
+    t0 = patient.channels[names_ch[0]].t
+    for n in names_ch[1:]:
         if patient.channels[n].t != t0:
-            raise InputError(f"channels.{n}.t: all channels must share one set of sample times (those of {names[0]})")
+            raise InputError(f"channels.{n}.t: all channels must share one set of sample times (those of {names_ch[0]})")
     for n in params:
         if n not in reg.BY_NAME:
             raise InputError(f"--params: unknown parameter {n!r}")
@@ -230,41 +318,77 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
             raise InputError("--params: T is the measured heart period, not an estimated parameter")
     if len(set(params)) != len(params):
         raise InputError("--params: a parameter is listed twice")
-    data = np.array([patient.channels[n].values for n in names], dtype=float)
+    data = np.array([patient.channels[n].values for n in names_ch], dtype=float)
     scale = data.max(axis=1) - data.min(axis=1)
-    for n, s in zip(names, scale):
+    for n, s in zip(names_ch, scale):
         if not s > 0:
             raise InputError(f"channels.{n}.values: constant channel (max = min) cannot be min-max scaled")
     ic = initial_state(patient, flows)
+    vols, priors = estimated_volumes(patient, ic.source, volumes)
+    if vols:
+        iv = [reg.STATE_INDEX[v] for v in vols]
+        ic = ic._replace(errors=[(d, sd) for d, sd in ic.errors if not np.any(d[iv])],
+                         source={**ic.source, **{v: f"estimated (start and bounds: {ic.source[v]} x (1 -+ "
+                                                    f"{INITIAL_VOLUME_RANGE:g})"
+                                                    + (f"; {ic.source[v]} is a residual, SD {priors[v][1]:g} mL)"
+                                                       if v in priors else ")") for v in vols}})
     opts = opts._replace(max_steps=min(opts.max_steps, ESTIMATE_MAX_STEPS))
     p = reg.vector({**patient.known_parameters, "T": patient.heart_period})
     lo_p, hi_p = reg.bounds(params)
     lo_x, hi_x = reg.initial_pressure_bounds(reg.PAPER_INITIAL_PRESSURES)
+    v_meas = np.array([ic.x0[reg.STATE_INDEX[v]] for v in vols])
+    for v, m in zip(vols, v_meas):
+        if not m > 0:
+            raise InputError(f"{ic.source[v]}: an initial chamber volume must be > 0 mL, got {m:g}")
+    lo_x = np.concatenate([lo_x, v_meas * (1 - INITIAL_VOLUME_RANGE)])
+    hi_x = np.concatenate([hi_x, v_meas * (1 + INITIAL_VOLUME_RANGE)])
+    names = unknown_names(params, vols)
+    if priors:
+        sig = np.sqrt(np.mean(stated_noise(patient, scale) ** 2))
+    prior_index = np.array([names.index(v) for v in priors], dtype=np.int32)
+    prior_mean = np.array([m for m, _ in priors.values()])
+    prior_weight = np.array([sig / sd for _, sd in priors.values()])
     pr = Problem(
         p_base=jnp.asarray(p),
         x_base=jnp.asarray(ic.x0),
         p_index=jnp.asarray([reg.index(n) for n in params], dtype=jnp.int32),
-        x_index=jnp.asarray([reg.STATE_INDEX[n] for n in reg.PAPER_INITIAL_PRESSURES], dtype=jnp.int32),
+        x_index=jnp.asarray([reg.STATE_INDEX[n] for n in reg.PAPER_INITIAL_PRESSURES + vols], dtype=jnp.int32),
         lower=jnp.asarray(np.concatenate([lo_p, lo_x])),
         upper=jnp.asarray(np.concatenate([hi_p, hi_x])),
         ts=jnp.asarray(t0, dtype=jnp.float64),
-        out_index=jnp.asarray([model.OUTPUT_INDEX[n] for n in names], dtype=jnp.int32),
+        out_index=jnp.asarray([model.OUTPUT_INDEX[n] for n in names_ch], dtype=jnp.int32),
         data=jnp.asarray(data),
         scale=jnp.asarray(scale),
         opts=opts,
         flows=flows,
+        volumes=vols,
+        prior_index=jnp.asarray(prior_index),
+        prior_mean=jnp.asarray(prior_mean),
+        prior_weight=jnp.asarray(prior_weight),
     )
     return pr, ic
 
 
+def truth_point(patient: Patient, pr: Problem, params) -> np.ndarray:
+    """Scaled unknowns of a synthetic file's truth (its parameters, initial pressures and, where
+    estimated, initial volumes): where a fit would ideally end."""
+    names = unknown_names(params, pr.volumes)
+    t = np.array([patient.truth.parameters[n] if i < len(params) else patient.truth.initial_state[n]
+                  for i, n in enumerate(names)])
+    return (t - np.asarray(pr.lower)) / np.asarray(pr.upper - pr.lower)
+
+
 def start_point(pr: Problem, params, how: str, seed: int | None) -> np.ndarray:
     """Scaled starting point: ``nominal`` (registry values; eq. 29's initial pressures), ``mid``
-    (the middle of every bound), or ``random`` (uniform in [0.2, 0.8] per entry, seeded)."""
+    (the middle of every bound), or ``random`` (uniform in [0.2, 0.8] per entry, seeded).
+    Estimated initial volumes start at their measured value (z = 0.5) whatever the rule."""
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
     k = lo.size
+    nv = len(pr.volumes)
     if how == "nominal":
         theta = np.array([reg.BY_NAME[n].nominal for n in params]
-                         + [INITIAL_PRESSURE_START[n] for n in reg.PAPER_INITIAL_PRESSURES])
+                         + [INITIAL_PRESSURE_START[n] for n in reg.PAPER_INITIAL_PRESSURES]
+                         + [0.5 * (lo[i] + hi[i]) for i in range(k - nv, k)])
         z = (theta - lo) / (hi - lo)
     elif how == "mid":
         z = np.full(k, 0.5)
@@ -272,6 +396,7 @@ def start_point(pr: Problem, params, how: str, seed: int | None) -> np.ndarray:
         z = np.random.default_rng(seed).uniform(0.2, 0.8, size=k)
     else:
         raise InputError(f"--start: unknown start {how!r}; choose nominal, mid or random")
+    z[k - nv:] = 0.5
     return np.clip(z, Z_EPS, 1 - Z_EPS)
 
 
@@ -310,9 +435,11 @@ def jacobians_at(z, pr: Problem, ic_dirs):
     DX0 = jnp.concatenate([dx0, ic_dirs])
     DP = jnp.concatenate([dp, jnp.zeros((m, pr.p_base.shape[0]))])
     sr = solve.beat_sensitivities(x0, p, DX0, DP, pr.ts, pr.opts)
-    r = _ok(sr.result, _scaled_residuals(sr.ys, pr))
+    r = _ok(sr.result, _scaled_residuals(sr.ys, pr, z))
     J = (sr.dys[:, :, pr.out_index] / pr.scale).transpose(2, 0, 1).reshape(-1, k + m)
-    return sr.ys, r, J[:, :k], J[:, k:], sr.result
+    Jp = _prior_jacobian(pr, k)  # the scalar residuals: fixed inputs do not move them
+    return (sr.ys, r, jnp.concatenate([J[:, :k], Jp]),
+            jnp.concatenate([J[:, k:], jnp.zeros((Jp.shape[0], m))]), sr.result)
 
 
 def at_estimate(patient: Patient, pr: Problem, names, theta, z, ic: InitialState):
@@ -326,12 +453,14 @@ def at_estimate(patient: Patient, pr: Problem, names, theta, z, ic: InitialState
     solve.check(result, "model solve at the estimate")
     sd_ic = np.array([sd for _, sd in ic.errors])
     d, n_t = pr.data.shape
-    chans = list(patient.channels)
-    stated = None
-    if all(patient.channels[c].noise_sd is not None for c in chans):
-        stated = np.array([patient.channels[c].noise_sd for c in chans]) / np.asarray(pr.scale)
+    m = pr.prior_index.shape[0]
+    stated = stated_noise(patient, pr.scale)
+    if stated is not None:  # a scalar residual's SD is the channels' RMS (its weight's definition)
+        stated = np.concatenate([stated, np.full(m, np.sqrt(np.mean(stated ** 2)))])
+    # each scalar residual is a channel of its own
+    channel_of = np.concatenate([np.repeat(np.arange(d), n_t), d + np.arange(m)])
     unc = uncertainty.analyse(list(names), np.asarray(theta), np.asarray(pr.lower), np.asarray(pr.upper),
-                              np.asarray(z), np.asarray(J), np.asarray(r), np.repeat(np.arange(d), n_t), stated,
+                              np.asarray(z), np.asarray(J), np.asarray(r), channel_of, stated,
                               J_nuisance=np.asarray(J_ic), sd_nuisance=sd_ic)
     return np.asarray(ys), unc
 
@@ -344,8 +473,9 @@ def starting_points(pr: Problem, params, start: str, seed: int | None, starts: i
         return z0[None]
     from scipy.stats import qmc
 
-    lhs = qmc.LatinHypercube(d=z0.size, seed=0 if seed is None else seed).random(starts - 1)
-    return np.vstack([z0, 0.05 + 0.9 * lhs])
+    k = z0.size - len(pr.volumes)  # the initial volumes start at their measured values
+    lhs = qmc.LatinHypercube(d=k, seed=0 if seed is None else seed).random(starts - 1)
+    return np.vstack([z0, np.hstack([0.05 + 0.9 * lhs, np.tile(z0[k:], (starts - 1, 1))])])
 
 
 #: Two starts reached "the same minimum" when their costs agree to this relative tolerance and
@@ -353,9 +483,26 @@ def starting_points(pr: Problem, params, start: str, seed: int | None, starts: i
 SAME_COST, SAME_Z = 1e-3, 0.02
 
 
+def fit_problem(pr: Problem, Z0, method: str, progress=None, batch: str = "sequential"):
+    """Fit from starts ``Z0``. With estimated initial volumes, in two stages: ``method`` with
+    every volume held at its measured value, then the method's last optimiser
+    (:data:`cvfit.fit.REFINE`) with the volumes free, from there. (Freeing them from the start
+    sent LM from ``mid`` to worse local minima on healthy D2: docs/model.md choice 22b.)"""
+    from . import fit as F
+
+    if not pr.volumes:
+        return F.fit_starts(pr, Z0, method, progress, batch)
+    pr1 = volumes_fixed(pr)
+    k1 = pr1.lower.shape[0]
+    r1 = F.fit_starts(pr1, Z0[:, :k1], method, progress, batch)
+    r2 = F.fit_starts(pr, np.hstack([r1.z, Z0[:, k1:]]), F.REFINE[method], progress, batch)
+    return F.FitResult(r2.z, np.vstack([r1.history, r2.history]),
+                       list(r1.phases) + [ph._replace(name=ph.name + " (initial volumes free)") for ph in r2.phases])
+
+
 def run_estimate(patient: Patient, params, method: str, start: str = "nominal", seed: int | None = None,
                  opts: solve.SolverOptions = solve.SolverOptions(), progress=None, starts: int = 1,
-                 batch: str = "sequential", flows: str = "quasi-steady") -> dict:
+                 batch: str = "sequential", flows: str = "quasi-steady", volumes: str = "estimated") -> dict:
     import time
 
     from . import fit as F
@@ -366,9 +513,9 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     params = list(params)
     if starts < 1:
         raise InputError(f"--starts: must be >= 1, got {starts}")
-    pr, ic = build_problem(patient, params, opts, flows)
+    pr, ic = build_problem(patient, params, opts, flows, volumes)
     Z0 = starting_points(pr, params, start, seed, starts)
-    res = F.fit_starts(pr, Z0, method, progress, batch)
+    res = fit_problem(pr, Z0, method, progress, batch)
     final = res.history[-1] if len(res.history) else np.full(starts, np.nan)
     best = int(np.nanargmin(final))
     z, z0 = res.z[best], Z0[best]
@@ -380,14 +527,14 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     # at the estimate: fitted channels, inferred LV pressure, intervals (one sensitivity solve)
     p, x0 = point(jnp.asarray(z), pr)
     truth = patient.truth
-    names = unknown_names(params)
+    names = unknown_names(params, pr.volumes)
     ys, unc = at_estimate(patient, pr, names, theta, z, ic)
     rows = []
     for i, n in enumerate(names):
         is_par = i < len(params)
         row = {
             "name": n,
-            "kind": "parameter" if is_par else "initial pressure",
+            "kind": "parameter" if is_par else "initial volume" if n in pr.volumes else "initial pressure",
             "unit": reg.BY_NAME[n].unit if is_par else reg.STATE_UNITS[n],
             "estimate": float(theta[i]),
             "start": float(theta0[i]),
@@ -405,8 +552,10 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             row["truth"] = float(tv)
             row["ape_percent"] = float(100 * abs(theta[i] - tv) / abs(tv)) if tv != 0 else None
         rows.append(row)
-    apes = [r["ape_percent"] for r in rows if r.get("ape_percent") is not None]
-    n_res = int(pr.data.size)
+    # MAPE over the parameters and initial pressures: the estimated initial volumes start at
+    # their measured values, so counting them would flatter it
+    apes = [r["ape_percent"] for r in rows if r.get("ape_percent") is not None and r["kind"] != "initial volume"]
+    n_res = n_residuals(pr)
     channels = list(patient.channels)
     out = {
         "patient": patient.id,
@@ -446,6 +595,8 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         "initial_state": {s: float(v) for s, v in zip(reg.STATES, np.asarray(x0))},
         "initial_state_source": ic.source,
         "initial_flows": flows,
+        "initial_volumes": volumes,
+        "estimated_initial_volumes": list(pr.volumes),
         "known_parameters": dict(patient.known_parameters),
         "solver": {"rtol": opts.rtol, "atol": opts.atol},
         "fit": {

@@ -20,9 +20,12 @@ import numpy as np
 import optax
 import optimistix as optx
 
-from .estimate import Z_EPS, Problem, cost, residuals
+from .estimate import Z_EPS, Problem, cost, n_residuals, residuals
 
 METHODS = ("adam-lbfgs", "adam", "fd-adam", "lm")
+#: The optimiser that goes on from a method's result once more unknowns are freed (the second
+#: stage of a fit with estimated initial volumes): its last phase. ``lbfgs`` is internal.
+REFINE = {"adam-lbfgs": "lbfgs", "adam": "adam", "fd-adam": "fd-adam", "lm": "lm"}
 
 ADAM_LR = 0.005  # the study's learning rate (sec. 2.3)
 ADAM_WARMUP = 50  # Adam iterations before L-BFGS (sec. 3.2)
@@ -45,20 +48,20 @@ FD_STEP = 1e-2
 #: trust-region ratio test sees noise). On the healthy D2 seed-0 fit from `mid`, LM stopped at
 #: cost 0.354 with max |d cost/d u| 0.30 (0.85 x cost); restarting LM there went nowhere (an
 #: uncommitted trial), while Gauss-Newton steps with a backtracking line search took it to 0.110
-#: in 15 steps (benchmarks/results/paper_tables.json; tests/test_estimate.py). A stop that fails the test is
+#: in 15 steps (benchmarks/results/paper_tables_volumes-measured.json; tests/test_estimate.py). A stop that fails the test is
 #: reported as "stalled"; ``lm`` then continues with :class:`ArmijoGaussNewton`.
 GTOL = 1e-1
 #: LM steps before Gauss-Newton takes over from a start that has neither converged nor stalled:
 #: a run of tiny trust-region steps is the same failure, only slower (in an uncommitted trial,
 #: healthy D2 seed 2 crawled for the whole 500-step limit; with the hand-over it takes 163 steps
-#: in all, benchmarks/results/paper_tables.json).
+#: in all, benchmarks/results/paper_tables_volumes-measured.json).
 LM_MAX = 100
 #: Gauss-Newton stops once max |d cost/d u| <= GN_FIRST_ORDER x cost, or once its cost has not
 #: fallen by more than STATIONARY relative in STATIONARY_STEPS steps. Its Cauchy test alone did
 #: not fire at the minimum: the adaptive solve makes the cost non-smooth at about 1e-5 relative,
 #: and line-search trials there are rejected one after another (an uncommitted trial on healthy
 #: D2 seed 2 spent over 100 steps at an unchanged cost). L-BFGS keeps the study's run to its own test: its last ~200 iterations still
-#: lower the cost by ~1e-3 relative (benchmarks/results/paper_tables_history_healthy.png),
+#: lower the cost by ~1e-3 relative (benchmarks/results/paper_tables_volumes-measured_history_healthy.png),
 #: about half a unit of chi-square at this noise, which moves the poorly determined parameters.
 GN_FIRST_ORDER, STATIONARY, STATIONARY_STEPS = 1e-2, 1e-6, 10
 
@@ -291,7 +294,7 @@ def _lbfgs(pr, z0, progress):
 
 def _least_squares(pr, z0, solver, name, progress, max_steps=QN_MAX, first_order_stop=None, stationary_steps=None):
     fn = lambda u, pr: (residuals(jax.nn.sigmoid(u), pr), None)  # noqa: E731
-    return _optimistix(pr, z0, solver, fn, jax.ShapeDtypeStruct((pr.data.size,), jnp.float64),
+    return _optimistix(pr, z0, solver, fn, jax.ShapeDtypeStruct((n_residuals(pr),), jnp.float64),
                        lambda s: jnp.sum(s.f_info.residual ** 2, axis=-1), name, progress, max_steps,
                        first_order_stop, stationary_steps)
 
@@ -321,6 +324,8 @@ def fit(pr: Problem, Z0, method: str, progress: Progress | None = None) -> FitRe
         Z, h, ph = _adam(pr, Z, ADAM_WARMUP, ad, "Adam", progress, early_stop=False)
         hist += h
         phases.append(ph)
+        Z, h, ph, _ = _lbfgs(pr, Z, progress)
+    elif method == "lbfgs":
         Z, h, ph, _ = _lbfgs(pr, Z, progress)
     elif method == "adam":
         Z, h, ph = _adam(pr, Z, ADAM_ITERS, ad, "Adam", progress, early_stop=True)

@@ -43,8 +43,7 @@ def clean_d3():
 
 
 def _truth_z(pat, pr, params):
-    t = np.array([pat.truth.parameters[n] for n in params] + [pat.truth.initial_state[n] for n in reg.PAPER_INITIAL_PRESSURES])
-    return (t - np.asarray(pr.lower)) / np.asarray(pr.upper - pr.lower)
+    return E.truth_point(pat, pr, params)
 
 
 def test_gradient_and_jacobian_match_finite_differences(noisy_d2):
@@ -98,18 +97,69 @@ def test_quasi_steady_arterial_flows_match_the_steady_state(clean_d3):
     # with exact data, the truth's residuals are at the solver's error only under the quasi-steady rule
     zs = {}
     for flows in E.INITIAL_FLOWS:
-        pr, _ = E.build_problem(clean_d3, PARAMS, flows=flows)
-        th = np.array([tr.parameters[n] for n in PARAMS] + [tr.initial_state[n] for n in reg.PAPER_INITIAL_PRESSURES])
-        zs[flows] = float(E.cost(jnp.asarray((th - np.asarray(pr.lower)) / np.asarray(pr.upper - pr.lower)), pr))
+        pr, _ = E.build_problem(clean_d3, PARAMS, flows=flows, volumes="measured")
+        zs[flows] = float(E.cost(jnp.asarray(E.truth_point(clean_d3, pr, PARAMS)), pr))
     assert zs["quasi-steady"] < 1e-4 < zs["paper"]
+
+
+def test_which_initial_volumes_are_estimated(noisy_d2, clean_d3):
+    """Channel-derived volumes are unknowns with no extra term; scalar-derived ones are unknowns
+    with the scalar as a residual weighted sigma / sd when every SD is stated, else fixed;
+    ``measured`` fixes them all. An estimated volume's error leaves the propagated inputs."""
+    pr, ic = E.build_problem(clean_d3, PARAMS)
+    assert pr.volumes == E.CHAMBERS and pr.prior_index.shape == (0,)
+    assert E.unknown_names(PARAMS, pr.volumes)[-4:] == E.CHAMBERS
+    pr, ic = E.build_problem(noisy_d2, PARAMS)
+    assert pr.volumes == E.CHAMBERS and E.n_residuals(pr) == pr.data.size + 4
+    sigma = np.sqrt(np.mean([(c.noise_sd / s) ** 2 for c, s in zip(noisy_d2.channels.values(), np.asarray(pr.scale))]))
+    scal = {"V_la": "V_la_ed", "V_lv": "EDV_lv", "V_ra": "V_ra_ed", "V_rv": "EDV_rv"}
+    for j, v in enumerate(E.CHAMBERS):
+        assert int(pr.prior_index[j]) == len(PARAMS) + 4 + j
+        assert float(pr.prior_mean[j]) == noisy_d2.scalars[scal[v]]
+        np.testing.assert_allclose(float(pr.prior_weight[j]) * noisy_d2.scalar_noise_sd[scal[v]], sigma)
+        np.testing.assert_allclose([float(pr.lower[len(PARAMS) + 4 + j]), float(pr.upper[len(PARAMS) + 4 + j])],
+                                   noisy_d2.scalars[scal[v]] * np.array([0.75, 1.25]))
+    fixed_dirs = np.array([d for d, _ in ic.errors])
+    assert not fixed_dirs[:, [reg.STATE_INDEX[v] for v in E.CHAMBERS]].any()
+    _, ic_m = E.build_problem(noisy_d2, PARAMS, volumes="measured")
+    assert len(ic_m.errors) == len(ic.errors) + 4
+    no_sd = noisy_d2.model_copy(update={"scalar_noise_sd": {}})
+    pr, _ = E.build_problem(no_sd, PARAMS)
+    assert pr.volumes == () and pr.prior_index.shape == (0,)
+    assert E.build_problem(clean_d3, PARAMS, volumes="measured")[0].volumes == ()
+
+
+def test_estimated_initial_volume_undoes_a_wrong_first_sample(clean_d3):
+    """Noise-free D3 with the first V_rv sample 10 % high: held at the data, V_rv(0) is 10 % off
+    and the truth's cost is far above the solver's error; estimated, a fit from there puts
+    V_rv(0) back within 1 % (the other 99 samples outweigh the wrong one) and the LV elastances
+    within 0.5 %."""
+    bad = clean_d3.model_copy(deep=True)
+    v = list(bad.channels["V_rv"].values)
+    v[0] *= 1.1
+    bad.channels["V_rv"] = bad.channels["V_rv"].model_copy(update={"values": v})
+    tr = clean_d3.truth
+    prm, _ = E.build_problem(bad, PARAMS, volumes="measured")
+    assert float(E.cost(jnp.asarray(E.truth_point(bad, prm, PARAMS)), prm)) > 0.01
+    pr, _ = E.build_problem(bad, PARAMS)
+    z0 = E.truth_point(bad, pr, PARAMS)
+    z0[-4:] = 0.5  # the volumes at the data's values
+    res = F.fit(pr, z0, "lm")
+    theta = np.asarray(pr.lower) + res.z[0] * np.asarray(pr.upper - pr.lower)
+    names = E.unknown_names(PARAMS, pr.volumes)
+    est = dict(zip(names, theta))
+    assert abs(est["V_rv"] / tr.initial_state["V_rv"] - 1) < 0.01, est["V_rv"]
+    for n in ("E_lv_s", "E_lv_d"):
+        assert abs(est[n] / tr.parameters[n] - 1) < 0.005, (n, est[n])
 
 
 def test_lm_does_not_stop_on_a_false_convergence():
     """The bundled healthy D2 file from `mid`: Levenberg-Marquardt's Cauchy test fires at cost
     0.354, far from a minimum (E_lv_d 45 % off); the first-order test hands over to Gauss-Newton,
-    which reaches the noise floor."""
+    which reaches the noise floor. (Initial volumes held at the data: the stages of a fit that
+    frees them are tested on their own.)"""
     pat = Patient.model_validate_json((ROOT / "cases" / "patients" / "healthy_D2_seed0.json").read_text())
-    r = E.run_estimate(pat, PARAMS, "lm", start="mid")
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid", volumes="measured")
     names = [ph["name"] for ph in r["phases"]]
     assert names == ["Levenberg-Marquardt", "Gauss-Newton (after a stall)"], r["phases"]
     assert r["phases"][0]["stopped_by"].startswith("stalled")
@@ -150,7 +200,10 @@ def test_pipe_synth_into_estimate(tmp_path):
     res = json.loads(out.read_text())
     assert res["patient"] == "healthy-D2-seed0" and res["method"] == "lm"
     assert set(res["elastances"]) == {"E_lv_s", "E_lv_d"}
-    assert len(res["parameters"]) == 16 and res["mape_percent"] is not None
+    kinds = [row["kind"] for row in res["parameters"]]
+    assert kinds == ["parameter"] * 12 + ["initial pressure"] * 4 + ["initial volume"] * 4, kinds
+    assert res["estimated_initial_volumes"] == ["V_la", "V_lv", "V_ra", "V_rv"] and res["mape_percent"] is not None
+    assert res["phases"][-1]["name"].endswith("(initial volumes free)"), res["phases"]
     assert res["stopped_by"] and res["function_evaluations"] >= res["iterations"] >= 1
     assert res["timing_s"]["compile"] > 0 and res["timing_s"]["run"] > 0
     assert png.read_bytes()[:4] == b"\x89PNG"
@@ -219,6 +272,7 @@ def test_non_finite_and_negative_volume(tmp_path):
     (["--start", "far"], "--start: unknown start 'far'"),
     (["--rtol", "0.5"], "--rtol: must be in (0, 0.01)"),
     (["--initial-flows", "mean"], "--initial-flows: unknown rule 'mean'"),
+    (["--initial-volumes", "free"], "--initial-volumes: unknown rule 'free'"),
     (["--plot", "x.jpg"], "--plot: x.jpg must end in .png"),
     (["--plot", "/nonexistent/dir/x.png"], "--plot: directory /nonexistent/dir does not exist"),
 ])
@@ -262,7 +316,8 @@ def test_multistart_finds_the_best_minimum(noisy_d2, batch):
     assert r1["multistart"]["final_costs"][0] == pytest.approx(costs[0], rel=1e-3)
     pr, _ = E.build_problem(noisy_d2, PARAMS)
     Z = E.starting_points(pr, PARAMS, "mid", 1, 4)
-    assert Z.shape == (4, 16) and np.all(Z[0] == 0.5) and np.all((Z[1:] >= 0.05) & (Z[1:] <= 0.95))
+    assert Z.shape == (4, 20) and np.all(Z[0] == 0.5) and np.all((Z[1:] >= 0.05) & (Z[1:] <= 0.95))
+    assert np.all(Z[:, 16:] == 0.5)  # the estimated initial volumes start at the data's values
 
 
 def test_several_patients_write_one_result_each_and_a_summary(tmp_path):

@@ -74,10 +74,10 @@ def test_series_resistances_are_not_identifiable():
     pat = Patient.model_validate_json(
         CliRunner().invoke(app, ["synth", "healthy", "--dataset", "D2", "--seed", "0", "-q"]).stdout)
     params = ["E_lv_s", "R_SAT", "R_SAR"]
-    pr, _ = E.build_problem(pat, params)
-    t = np.array([pat.truth.parameters[n] for n in params] + [pat.truth.initial_state[n] for n in E.reg.PAPER_INITIAL_PRESSURES])
-    z = (t - np.asarray(pr.lower)) / np.asarray(pr.upper - pr.lower)
-    _, u = E.at_estimate(pat, pr, E.unknown_names(params), t, z, E.initial_state(pat))
+    pr, ic = E.build_problem(pat, params, volumes="measured")  # with only E_lv_s, V_lv(0) would correlate with it
+    z = E.truth_point(pat, pr, params)
+    t = np.asarray(pr.lower) + z * np.asarray(pr.upper - pr.lower)
+    _, u = E.at_estimate(pat, pr, E.unknown_names(params, pr.volumes), t, z, ic)
     assert u.flags[1] and u.flags[2] and not u.flags[0], u.flags
     assert u.noise_model.startswith("stated")
 
