@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+Z95 = 1.959963984540054
 
 
 def main() -> None:
@@ -34,9 +35,15 @@ def main() -> None:
     ap.add_argument("--start", default="mid")
     ap.add_argument("--params", default="paper")
     ap.add_argument("--initial-volumes", default="estimated", help="cvfit estimate --initial-volumes")
+    ap.add_argument("--tables-from", default=None,
+                    help="a results JSON of this script: rewrite its tables from the stored fits, run nothing")
     a = ap.parse_args()
+    if a.tables_from:
+        stored = json.loads(Path(a.tables_from).read_text())
+        args = argparse.Namespace(**{"initial_volumes": "measured", **stored["args"], "tables_from": a.tables_from})
+        write(args, stored["runs"], stored.get("wall_s"), stored["commit"])
+        return
 
-    import cvfit
     from cvfit import registry as reg
     from cvfit.estimate import default_parameters, run_estimate
     from cvfit.schema import load_case
@@ -56,33 +63,56 @@ def main() -> None:
         print(f"seed {seed}: E_lv_s {'in' if inside['E_lv_s'] else 'OUT'}, E_lv_d {'in' if inside['E_lv_d'] else 'OUT'}, "
               f"cost {r['cost']:.4f}", flush=True)
     wall = time.perf_counter() - t0
-    names = [row["name"] for row in runs[0]["rows"]]
-    n = len(runs)
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
+    write(a, runs, wall, commit)
+
+
+def write(a, runs, wall, commit) -> None:
+    import cvfit
+
+    names = [row["name"] for row in runs[0]["rows"]]
+    n = len(runs)
+    out = ROOT / "benchmarks" / "results"
+    stem = f"coverage_{a.case}_{a.dataset}_{a.method}_{a.start}" + (
+        "" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")
+    if wall is None and (out / f"{stem}.md").exists():  # a rewrite keeps the run's wall time
+        import re
+
+        m = re.search(r"· ([0-9.]+) min\.", (out / f"{stem}.md").read_text())
+        wall = None if m is None else 60 * float(m.group(1))
     lines = [f"# Coverage of 95 % intervals: {a.case}, {a.dataset}, {a.method} from `{a.start}`, params `{a.params}`, initial volumes `{a.initial_volumes}`", "",
              f"Command: `python benchmarks/coverage.py --case {a.case} --dataset {a.dataset} --seeds {a.seeds} "
              f"--method {a.method} --start {a.start} --params {a.params} --initial-volumes {a.initial_volumes}` · commit {commit} · {platform.machine()} "
-             f"{os.cpu_count()} cores · cvfit {cvfit.__version__} · {wall / 60:.1f} min.", "",
+             f"{os.cpu_count()} cores · cvfit {cvfit.__version__} · "
+             + (f"{wall / 60:.1f} min." if wall is not None else "wall time not stored.")
+             + (f" Tables rewritten from `{Path(a.tables_from).name}` by `benchmarks/coverage.py --tables-from`."
+                if getattr(a, "tables_from", None) else ""), "",
              f"A well-calibrated 95 % interval covers the truth in 95 % of seeds; with {n} seeds a coverage "
              f"between {100 * max(0, 0.95 - 1.96 * np.sqrt(0.95 * 0.05 / n)):.0f} % and "
              f"{100 * min(1, 0.95 + 1.96 * np.sqrt(0.95 * 0.05 / n)):.0f} % is consistent with that.", "",
-             "| unknown | coverage % | median APE % | median relative half-width % | flagged in % of seeds |",
-             "|---|---|---|---|---|"]
+             "Calibration: `bias` = mean signed error (estimate / truth − 1) over the seeds, `error SD` = its "
+             "SD, `stated SD` = the mean of the intervals' SDs (half-width / 1.96, relative to the truth); "
+             "for calibrated intervals of an unbiased estimate, bias ≈ 0 (± error SD / √seeds) and "
+             "error SD ≈ stated SD.", "",
+             "| unknown | coverage % | median APE % | median relative half-width % | flagged in % of seeds "
+             "| bias % | error SD % | stated SD % |",
+             "|---|---|---|---|---|---|---|---|"]
     cover = {}
     for i, nme in enumerate(names):
         rows = [r["rows"][i] for r in runs]
         inside = [row["ci95"][0] <= row["truth"] <= row["ci95"][1] for row in rows]
         cover[nme] = float(np.mean(inside))
         hw = [100 * (row["ci95"][1] - row["ci95"][0]) / 2 / abs(row["estimate"]) for row in rows]
+        err = np.array([100 * (row["estimate"] / row["truth"] - 1) for row in rows])
+        sd = np.array([100 * (row["ci95"][1] - row["ci95"][0]) / 2 / Z95 / abs(row["truth"]) for row in rows])
         lines.append(f"| {nme} | {100 * cover[nme]:.0f} | {np.median([row['ape_percent'] for row in rows]):.2f} | "
-                     f"{np.median(hw):.1f} | {100 * np.mean([not row['identifiable'] for row in rows]):.0f} |")
-    out = ROOT / "benchmarks" / "results"
+                     f"{np.median(hw):.1f} | {100 * np.mean([not row['identifiable'] for row in rows]):.0f} | "
+                     f"{err.mean():+.2f} | {err.std(ddof=1):.2f} | {sd.mean():.2f} |")
     out.mkdir(parents=True, exist_ok=True)
-    stem = f"coverage_{a.case}_{a.dataset}_{a.method}_{a.start}" + (
-        "" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")
     (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
-    (out / f"{stem}.json").write_text(json.dumps({"commit": commit, "args": vars(a), "coverage": cover, "runs": runs}, indent=1) + "\n")
+    (out / f"{stem}.json").write_text(json.dumps({"commit": commit, "args": {k: v for k, v in vars(a).items() if k != "tables_from"},
+                                                 "wall_s": wall, "coverage": cover, "runs": runs}, indent=1) + "\n")
     print("\n".join(lines))
 
 
