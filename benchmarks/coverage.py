@@ -51,6 +51,8 @@ def main() -> None:
 
     params = list(reg.PAPER_SUBSET) if a.params == "paper" else list(default_parameters())
     case = load_case(a.case)
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip()  # the code that runs, read before the run
     runs = []
     t0 = time.perf_counter()
     for seed in range(a.seeds):
@@ -63,8 +65,6 @@ def main() -> None:
         print(f"seed {seed}: E_lv_s {'in' if inside['E_lv_s'] else 'OUT'}, E_lv_d {'in' if inside['E_lv_d'] else 'OUT'}, "
               f"cost {r['cost']:.4f}", flush=True)
     wall = time.perf_counter() - t0
-    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
     write(a, runs, wall, commit)
 
 

@@ -484,18 +484,20 @@ SAME_COST, SAME_Z = 1e-3, 0.02
 
 
 def fit_problem(pr: Problem, Z0, method: str, progress=None, batch: str = "sequential"):
-    """Fit from starts ``Z0``. With estimated initial volumes, in two stages: ``method`` with
-    every volume held at its measured value, then the method's last optimiser
-    (:data:`cvfit.fit.REFINE`) with the volumes free, from there. (Freeing them from the start
-    sent LM from ``mid`` to worse local minima on healthy D2: docs/model.md choice 22b.)"""
+    """Fit from starts ``Z0``. With estimated initial volumes, in two stages
+    (:data:`cvfit.fit.STAGES`): with every volume held at its measured value, then, from there,
+    with them free -- for ``lm`` the whole method twice, for ``adam-lbfgs`` the Adam warm-up
+    held and L-BFGS free. (Freeing them from the first step sent LM from ``mid`` to worse local
+    minima on healthy D2: docs/model.md choice 22b.)"""
     from . import fit as F
 
     if not pr.volumes:
         return F.fit_starts(pr, Z0, method, progress, batch)
     pr1 = volumes_fixed(pr)
     k1 = pr1.lower.shape[0]
-    r1 = F.fit_starts(pr1, Z0[:, :k1], method, progress, batch)
-    r2 = F.fit_starts(pr, np.hstack([r1.z, Z0[:, k1:]]), F.REFINE[method], progress, batch)
+    first, then = F.STAGES[method]
+    r1 = F.fit_starts(pr1, Z0[:, :k1], first, progress, batch)
+    r2 = F.fit_starts(pr, np.hstack([r1.z, Z0[:, k1:]]), then, progress, batch)
     return F.FitResult(r2.z, np.vstack([r1.history, r2.history]),
                        list(r1.phases) + [ph._replace(name=ph.name + " (initial volumes free)") for ph in r2.phases])
 

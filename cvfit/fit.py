@@ -23,9 +23,12 @@ import optimistix as optx
 from .estimate import Z_EPS, Problem, cost, n_residuals, residuals
 
 METHODS = ("adam-lbfgs", "adam", "fd-adam", "lm")
-#: The optimiser that goes on from a method's result once more unknowns are freed (the second
-#: stage of a fit with estimated initial volumes): its last phase. ``lbfgs`` is internal.
-REFINE = {"adam-lbfgs": "lbfgs", "adam": "adam", "fd-adam": "fd-adam", "lm": "lm"}
+#: A fit with estimated initial volumes in two stages: (what runs with them held, what goes on
+#: with them free). adam-lbfgs: its 50 Adam steps, then L-BFGS -- the study's method, one
+#: L-BFGS run; running L-BFGS to its end first cost twice the iterations for no better fit
+#: (docs/model.md choice 22b). ``adam-warmup`` and ``lbfgs`` are internal names.
+STAGES = {"adam-lbfgs": ("adam-warmup", "lbfgs"), "adam": ("adam", "adam"), "fd-adam": ("fd-adam", "fd-adam"),
+          "lm": ("lm", "lm")}
 
 ADAM_LR = 0.005  # the study's learning rate (sec. 2.3)
 ADAM_WARMUP = 50  # Adam iterations before L-BFGS (sec. 3.2)
@@ -327,6 +330,8 @@ def fit(pr: Problem, Z0, method: str, progress: Progress | None = None) -> FitRe
         Z, h, ph, _ = _lbfgs(pr, Z, progress)
     elif method == "lbfgs":
         Z, h, ph, _ = _lbfgs(pr, Z, progress)
+    elif method == "adam-warmup":
+        Z, h, ph = _adam(pr, Z, ADAM_WARMUP, ad, "Adam", progress, early_stop=False)
     elif method == "adam":
         Z, h, ph = _adam(pr, Z, ADAM_ITERS, ad, "Adam", progress, early_stop=True)
     elif method == "fd-adam":
