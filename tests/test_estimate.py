@@ -153,6 +153,21 @@ def test_estimated_initial_volume_undoes_a_wrong_first_sample(clean_d3):
         assert abs(est[n] / tr.parameters[n] - 1) < 0.005, (n, est[n])
 
 
+def test_adam_lbfgs_holds_the_volumes_for_adam_and_frees_them_for_lbfgs(noisy_d2):
+    """With estimated initial volumes, adam-lbfgs is two phases: 50 Adam steps on the problem
+    with the volumes held, then one L-BFGS run with them free, which lowers the cost."""
+    params = ["E_lv_s", "E_lv_d"]
+    pr, _ = E.build_problem(noisy_d2, params)
+    Z0 = E.starting_points(pr, params, "nominal", None, 1)
+    res = E.fit_problem(pr, Z0, "adam-lbfgs")
+    assert [ph.name for ph in res.phases] == ["Adam", "L-BFGS (initial volumes free)"], res.phases
+    assert res.phases[0].iterations == [F.ADAM_WARMUP] and res.z.shape == (1, 10)
+    adam_end = res.history[F.ADAM_WARMUP - 1, 0]
+    assert res.history[-1, 0] < adam_end
+    moved = np.abs(res.z[0, 6:] - 0.5)
+    assert np.all(moved > 1e-4), moved  # every volume left its measured value in the L-BFGS run
+
+
 def test_lm_does_not_stop_on_a_false_convergence():
     """The bundled healthy D2 file from `mid`: Levenberg-Marquardt's Cauchy test fires at cost
     0.354, far from a minimum (E_lv_d 45 % off); the first-order test hands over to Gauss-Newton,
