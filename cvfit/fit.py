@@ -25,8 +25,10 @@ from .estimate import Z_EPS, Problem, cost, n_residuals, residuals
 METHODS = ("adam-lbfgs", "adam", "fd-adam", "lm")
 #: A fit with estimated initial volumes in two stages: (what runs with them held, what goes on
 #: with them free). adam-lbfgs: its 50 Adam steps, then L-BFGS -- the study's method, one
-#: L-BFGS run; running L-BFGS to its end first cost twice the iterations for no better fit
-#: (docs/model.md choice 22b). ``adam-warmup`` and ``lbfgs`` are internal names.
+#: L-BFGS run. Running L-BFGS to its end held and then again free took 837 iterations per fit
+#: against 547, with a higher MAPE in 8 of 9 cells (benchmarks/results/paper_tables.md at
+#: 5b8bb40 against the store of 961821f; docs/model.md choice 22b). ``adam-warmup`` and
+#: ``lbfgs`` are internal names.
 STAGES = {"adam-lbfgs": ("adam-warmup", "lbfgs"), "adam": ("adam", "adam"), "fd-adam": ("fd-adam", "fd-adam"),
           "lm": ("lm", "lm")}
 
