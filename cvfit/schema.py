@@ -113,7 +113,9 @@ class Patient(_Strict):
     channels: dict[str, Channel] = Field(min_length=1)
     scalars: dict[str, float] = Field(default_factory=dict, description="scalar measurements, see SCALARS")
     scalar_noise_sd: dict[str, float] = Field(
-        default_factory=dict, description="measurement SD of scalars (same units), optional; used for intervals")
+        default_factory=dict, description="measurement SD of scalars (same units), optional; used for intervals and, "
+                                        "with every channel's noise_sd, to weigh a volume scalar as data when the "
+                                        "initial volumes are estimated")
     known_parameters: dict[str, float] = Field(
         default_factory=dict, description="parameters known for this patient (registry names), fixed in fits")
     truth: Truth | None = None
