@@ -94,14 +94,14 @@ def check_volumes(volumes: str) -> None:
         raise InputError(f"--initial-volumes: unknown rule {volumes!r}; choose one of {', '.join(INITIAL_VOLUMES)}")
 
 
-def estimated_volumes(patient: Patient, source: dict, volumes: str) -> tuple[tuple[str, ...], dict]:
+def estimated_volumes(patient: Patient, source: dict, volumes: str, stated) -> tuple[tuple[str, ...], dict]:
     """The initial chamber volumes that rule ``volumes`` makes unknowns, given where each came
-    from (``InitialState.source``), and {volume: (scalar value, scalar SD)} for those measured by
-    a scalar (the extra residuals)."""
+    from (``InitialState.source``) and the channels' stated noise (:func:`stated_noise`, None
+    when not all state one), and {volume: (scalar value, scalar SD)} for those measured by a
+    scalar (the extra residuals)."""
     check_volumes(volumes)
     if volumes == "measured":
         return (), {}
-    stated = all(c.noise_sd is not None for c in patient.channels.values())
     out, priors = [], {}
     for v in CHAMBERS:
         if source[v].startswith("channels."):
@@ -109,7 +109,7 @@ def estimated_volumes(patient: Patient, source: dict, volumes: str) -> tuple[tup
         elif source[v].startswith("scalars."):
             sc = source[v].removeprefix("scalars.")
             sd = patient.scalar_noise_sd.get(sc)
-            if stated and sd is not None:
+            if stated is not None and sd is not None:
                 out.append(v)
                 priors[v] = (float(patient.scalars[sc]), float(sd))
     return tuple(out), priors
@@ -300,6 +300,12 @@ def stated_noise(patient: Patient, scale) -> np.ndarray | None:
     return np.array([c.noise_sd for c in chans]) / np.asarray(scale)
 
 
+def scalar_residual_sd(stated: np.ndarray) -> float:
+    """Noise SD of a scalar residual in scaled units: the RMS of the channels' stated SDs (the
+    scalar is weighted to count as one sample of that noise, :data:`INITIAL_VOLUMES`)."""
+    return float(np.sqrt(np.mean(np.asarray(stated) ** 2)))
+
+
 def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.SolverOptions(),
                   flows: str = "quasi-steady", volumes: str = "estimated") -> tuple[Problem, InitialState]:
     """The least-squares problem and the data-derived initial state. An estimated initial
@@ -324,7 +330,8 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
         if not s > 0:
             raise InputError(f"channels.{n}.values: constant channel (max = min) cannot be min-max scaled")
     ic = initial_state(patient, flows)
-    vols, priors = estimated_volumes(patient, ic.source, volumes)
+    stated = stated_noise(patient, scale)
+    vols, priors = estimated_volumes(patient, ic.source, volumes, stated)
     if vols:
         iv = [reg.STATE_INDEX[v] for v in vols]
         ic = ic._replace(errors=[(d, sd) for d, sd in ic.errors if not np.any(d[iv])],
@@ -336,18 +343,13 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
     p = reg.vector({**patient.known_parameters, "T": patient.heart_period})
     lo_p, hi_p = reg.bounds(params)
     lo_x, hi_x = reg.initial_pressure_bounds(reg.PAPER_INITIAL_PRESSURES)
-    v_meas = np.array([ic.x0[reg.STATE_INDEX[v]] for v in vols])
-    for v, m in zip(vols, v_meas):
-        if not m > 0:
-            raise InputError(f"{ic.source[v]}: an initial chamber volume must be > 0 mL, got {m:g}")
+    v_meas = np.array([ic.x0[reg.STATE_INDEX[v]] for v in vols])  # > 0: the schema checks volumes
     lo_x = np.concatenate([lo_x, v_meas * (1 - INITIAL_VOLUME_RANGE)])
     hi_x = np.concatenate([hi_x, v_meas * (1 + INITIAL_VOLUME_RANGE)])
     names = unknown_names(params, vols)
-    if priors:
-        sig = np.sqrt(np.mean(stated_noise(patient, scale) ** 2))
     prior_index = np.array([names.index(v) for v in priors], dtype=np.int32)
     prior_mean = np.array([m for m, _ in priors.values()])
-    prior_weight = np.array([sig / sd for _, sd in priors.values()])
+    prior_weight = np.array([scalar_residual_sd(stated) / sd for _, sd in priors.values()])
     pr = Problem(
         p_base=jnp.asarray(p),
         x_base=jnp.asarray(ic.x0),
@@ -455,8 +457,8 @@ def at_estimate(patient: Patient, pr: Problem, names, theta, z, ic: InitialState
     d, n_t = pr.data.shape
     m = pr.prior_index.shape[0]
     stated = stated_noise(patient, pr.scale)
-    if stated is not None:  # a scalar residual's SD is the channels' RMS (its weight's definition)
-        stated = np.concatenate([stated, np.full(m, np.sqrt(np.mean(stated ** 2)))])
+    if stated is not None:
+        stated = np.concatenate([stated, np.full(m, scalar_residual_sd(stated))])
     # each scalar residual is a channel of its own
     channel_of = np.concatenate([np.repeat(np.arange(d), n_t), d + np.arange(m)])
     unc = uncertainty.analyse(list(names), np.asarray(theta), np.asarray(pr.lower), np.asarray(pr.upper),

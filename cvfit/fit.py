@@ -325,15 +325,14 @@ def fit(pr: Problem, Z0, method: str, progress: Progress | None = None) -> FitRe
     ad = jax.value_and_grad(cost)
     Z = np.atleast_2d(np.asarray(Z0, dtype=float))
     phases, hist = [], []
-    if method == "adam-lbfgs":
+    if method in ("adam-lbfgs", "adam-warmup"):  # adam-lbfgs = adam-warmup, then lbfgs
         Z, h, ph = _adam(pr, Z, ADAM_WARMUP, ad, "Adam", progress, early_stop=False)
-        hist += h
-        phases.append(ph)
-        Z, h, ph, _ = _lbfgs(pr, Z, progress)
+        if method == "adam-lbfgs":
+            hist += h
+            phases.append(ph)
+            Z, h, ph, _ = _lbfgs(pr, Z, progress)
     elif method == "lbfgs":
         Z, h, ph, _ = _lbfgs(pr, Z, progress)
-    elif method == "adam-warmup":
-        Z, h, ph = _adam(pr, Z, ADAM_WARMUP, ad, "Adam", progress, early_stop=False)
     elif method == "adam":
         Z, h, ph = _adam(pr, Z, ADAM_ITERS, ad, "Adam", progress, early_stop=True)
     elif method == "fd-adam":
