@@ -6,8 +6,11 @@
 For each seed: ``synthesize`` -> ``run_estimate`` -> is the true value inside the 95 % interval?
 Reports the coverage of every estimated unknown (E_lv_s, E_lv_d first) with a binomial 95 %
 range, and writes ``benchmarks/results/coverage_<case>_<dataset>_<method>_<start>.md`` / ``.json``
-(``..._volumes-measured`` with ``--initial-volumes measured``; every run before that option existed
-held the volumes at the data and is named so).
+(``..._volumes-measured`` with ``--initial-volumes measured``, ``..._p-pat-estimated`` with
+``--initial-p-pat estimated``; every run before an option existed used the older rule and is
+named so). Each seed also records the cost at the truth (:func:`cvfit.estimate.truth_point`): a
+fit that ends above it stopped in a local minimum, and the coverage is reported for the seeds
+at or below it too.
 """
 
 from __future__ import annotations
@@ -35,17 +38,22 @@ def main() -> None:
     ap.add_argument("--start", default="mid")
     ap.add_argument("--params", default="paper")
     ap.add_argument("--initial-volumes", default="estimated", help="cvfit estimate --initial-volumes")
+    ap.add_argument("--initial-p-pat", default="tied", help="cvfit estimate --initial-p-pat")
     ap.add_argument("--tables-from", default=None,
                     help="a results JSON of this script: rewrite its tables from the stored fits, run nothing")
     a = ap.parse_args()
     if a.tables_from:
         stored = json.loads(Path(a.tables_from).read_text())
-        args = argparse.Namespace(**{"initial_volumes": "measured", **stored["args"], "tables_from": a.tables_from})
+        args = argparse.Namespace(**{"initial_volumes": "measured", "initial_p_pat": "estimated", **stored["args"],
+                                     "tables_from": a.tables_from})
         write(args, stored["runs"], stored.get("wall_s"), stored["commit"])
         return
 
+    import jax
+    import jax.numpy as jnp
+
     from cvfit import registry as reg
-    from cvfit.estimate import default_parameters, run_estimate
+    from cvfit.estimate import build_problem, cost, default_parameters, run_estimate, truth_point
     from cvfit.schema import load_case
     from cvfit.synth import synthesize
 
@@ -57,13 +65,15 @@ def main() -> None:
     t0 = time.perf_counter()
     for seed in range(a.seeds):
         pat = synthesize(case, a.dataset, seed)
-        r = run_estimate(pat, params, a.method, start=a.start, volumes=a.initial_volumes)
-        runs.append({"seed": seed, "cost": r["cost"], "rows": [
+        r = run_estimate(pat, params, a.method, start=a.start, volumes=a.initial_volumes, p_pat=a.initial_p_pat)
+        pr, _ = build_problem(pat, params, volumes=a.initial_volumes, p_pat=a.initial_p_pat)
+        cost_truth = float(jax.jit(cost)(jnp.asarray(truth_point(pat, pr, params)), pr))
+        runs.append({"seed": seed, "cost": r["cost"], "cost_truth": cost_truth, "rows": [
             {k: row[k] for k in ("name", "estimate", "truth", "ci95", "identifiable", "ape_percent")}
             for row in r["parameters"]]})
         inside = {row["name"]: row["ci95"][0] <= row["truth"] <= row["ci95"][1] for row in r["parameters"]}
         print(f"seed {seed}: E_lv_s {'in' if inside['E_lv_s'] else 'OUT'}, E_lv_d {'in' if inside['E_lv_d'] else 'OUT'}, "
-              f"cost {r['cost']:.4f}", flush=True)
+              f"cost {r['cost']:.4f} (truth {cost_truth:.4f})", flush=True)
     wall = time.perf_counter() - t0
     write(a, runs, wall, commit)
 
@@ -74,16 +84,17 @@ def write(a, runs, wall, commit) -> None:
     names = [row["name"] for row in runs[0]["rows"]]
     n = len(runs)
     out = ROOT / "benchmarks" / "results"
-    stem = f"coverage_{a.case}_{a.dataset}_{a.method}_{a.start}" + (
-        "" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")
+    stem = (f"coverage_{a.case}_{a.dataset}_{a.method}_{a.start}"
+            + ("" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")
+            + ("" if a.initial_p_pat == "tied" else f"_p-pat-{a.initial_p_pat}"))
     if wall is None and (out / f"{stem}.md").exists():  # a rewrite keeps the run's wall time
         import re
 
         m = re.search(r"· ([0-9.]+) min\.", (out / f"{stem}.md").read_text())
         wall = None if m is None else 60 * float(m.group(1))
-    lines = [f"# Coverage of 95 % intervals: {a.case}, {a.dataset}, {a.method} from `{a.start}`, params `{a.params}`, initial volumes `{a.initial_volumes}`", "",
+    lines = [f"# Coverage of 95 % intervals: {a.case}, {a.dataset}, {a.method} from `{a.start}`, params `{a.params}`, initial volumes `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`", "",
              f"Command: `python benchmarks/coverage.py --case {a.case} --dataset {a.dataset} --seeds {a.seeds} "
-             f"--method {a.method} --start {a.start} --params {a.params} --initial-volumes {a.initial_volumes}` · commit {commit} · {platform.machine()} "
+             f"--method {a.method} --start {a.start} --params {a.params} --initial-volumes {a.initial_volumes} --initial-p-pat {a.initial_p_pat}` · commit {commit} · {platform.machine()} "
              f"{os.cpu_count()} cores · cvfit {cvfit.__version__} · "
              + (f"{wall / 60:.1f} min." if wall is not None else "wall time not stored.")
              + (f" Tables rewritten from `{Path(a.tables_from).name}` by `benchmarks/coverage.py --tables-from`."
@@ -98,6 +109,12 @@ def write(a, runs, wall, commit) -> None:
              "| unknown | coverage % | median APE % | median relative half-width % | flagged in % of seeds "
              "| bias % | error SD % | stated SD % |",
              "|---|---|---|---|---|---|---|---|"]
+    good = [r for r in runs if "cost_truth" in r and r["cost"] <= r["cost_truth"] * (1 + 1e-4)]
+    if all("cost_truth" in r for r in runs):
+        lines[-2:-2] = [f"Local minima: {n - len(good)} of {n} fits ended above the cost at the truth. "
+                        f"`coverage % (cost ≤ truth)` counts only the other {len(good)}.", ""]
+        lines[-2] = lines[-2].replace("| stated SD % |", "| stated SD % | coverage % (cost ≤ truth) |")
+        lines[-1] += "---|"
     cover = {}
     for i, nme in enumerate(names):
         rows = [r["rows"][i] for r in runs]
@@ -108,7 +125,9 @@ def write(a, runs, wall, commit) -> None:
         sd = np.array([100 * (row["ci95"][1] - row["ci95"][0]) / 2 / Z95 / abs(row["truth"]) for row in rows])
         lines.append(f"| {nme} | {100 * cover[nme]:.0f} | {np.median([row['ape_percent'] for row in rows]):.2f} | "
                      f"{np.median(hw):.1f} | {100 * np.mean([not row['identifiable'] for row in rows]):.0f} | "
-                     f"{err.mean():+.2f} | {err.std(ddof=1):.2f} | {sd.mean():.2f} |")
+                     f"{err.mean():+.2f} | {err.std(ddof=1):.2f} | {sd.mean():.2f} |"
+                     + (f" {100 * np.mean([r['rows'][i]['ci95'][0] <= r['rows'][i]['truth'] <= r['rows'][i]['ci95'][1] for r in good]):.0f} |"
+                        if good and all("cost_truth" in r for r in runs) else ""))
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     (out / f"{stem}.json").write_text(json.dumps({"commit": commit, "args": {k: v for k, v in vars(a).items() if k != "tables_from"},

@@ -27,7 +27,9 @@ Results per fit are appended to ``benchmarks/results/paper_tables.cells.jsonl`` 
 or extended run resumes; ``--fresh`` starts over); the tables go to ``paper_tables.md`` and
 ``paper_tables.json``, the MSE histories (seed 0) to ``paper_tables_history_<case>.png``; fits with
 ``--initial-volumes measured`` (the study's fixed initial volumes; fits stored before that option
-existed count as such) to ``paper_tables_volumes-measured.*``. The only typed numbers are the study's.
+existed count as such) to ``paper_tables_volumes-measured*``, and fits with ``--initial-p-pat
+estimated`` (eq. 28's 16 unknowns, P_PAT(0) free; fits stored before that option existed count as
+such) to ``paper_tables*_p-pat-estimated.*``. The only typed numbers are the study's.
 """
 
 from __future__ import annotations
@@ -118,10 +120,12 @@ def run_cell(task: dict) -> dict:
     pat = synthesize(load_case(task["case"]), task["dataset"], None if seed is None else seed, noise=seed is not None)
     t = time.perf_counter()
     vol = task.get("volumes", "measured")
-    r = E.run_estimate(pat, params, method, start=task["start"], seed=0, starts=starts, flows=task["flows"], volumes=vol)
+    pp = task.get("p_pat", "estimated")
+    r = E.run_estimate(pat, params, method, start=task["start"], seed=0, starts=starts, flows=task["flows"],
+                       volumes=vol, p_pat=pp)
     wall = time.perf_counter() - t
-    pr, _ = E.build_problem(pat, params, flows=task["flows"], volumes=vol)
-    names = E.unknown_names(params, pr.volumes)
+    pr, _ = E.build_problem(pat, params, flows=task["flows"], volumes=vol, p_pat=pp)
+    names = E.unknown_names(params, pr)
     n_res = E.n_residuals(pr)
     zt = E.truth_point(pat, pr, params)
     truth = np.asarray(pr.lower) + zt * np.asarray(pr.upper - pr.lower)
@@ -141,7 +145,8 @@ def run_cell(task: dict) -> dict:
 
 
 def key(t: dict) -> tuple:
-    return (t["case"], t["dataset"], t["method"], t["subset"], t["start"], t["flows"], t.get("volumes", "measured"), t["seed"])
+    return (t["case"], t["dataset"], t["method"], t["subset"], t["start"], t["flows"], t.get("volumes", "measured"),
+            t.get("p_pat", "estimated"), t["seed"])
 
 
 # ---- tables ---------------------------------------------------------------------------------------
@@ -197,11 +202,14 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
          f"Cells: mean ± SD over the noise seeds stored for the cell (seeds {seeds[0]}..{seeds[-1]}; how many "
          "each cell has is the denominator of `cost ≤ truth` below) of the absolute "
          f"percentage error (eq. 30), every fit from start `{a.start}`, arterial flows at t = 0 "
-         f"`{a.initial_flows}`, chamber volumes at t = 0 `{a.initial_volumes}` (docs/model.md), unknowns: eq. 28 (`paper`, 16; "
-         "MAPE over table 4's 15 rows, P_PAT left out as the study did). `(x)` = the study's number "
+         f"`{a.initial_flows}`, chamber volumes at t = 0 `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}` (docs/model.md), "
+         + ("unknowns: table 4's 15 rows (`paper`: eq. 28 with P_PAT(0) = P_PS(0)). "
+            if a.initial_p_pat == "tied" else
+            "unknowns: eq. 28 (`paper`, 16; MAPE over table 4's 15 rows, P_PAT left out as the study did). ")
+         + "`(x)` = the study's number "
          "(one draw). Method `m/N` = N starts, best kept.", ""]
     res = {"commits": commits, "commands": cmds, "seeds": seeds, "start": a.start, "initial_flows": a.initial_flows,
-           "initial_volumes": a.initial_volumes, "cells": []}
+           "initial_volumes": a.initial_volumes, "initial_p_pat": a.initial_p_pat, "cells": []}
 
     # table 4 layout
     if "healthy" in cases:
@@ -396,6 +404,9 @@ def main() -> None:
     ap.add_argument("--initial-volumes", default="estimated",
                     help="chamber volumes at t = 0 (cvfit estimate --initial-volumes); `measured` writes "
                          "paper_tables_volumes-measured.md and its own history PNGs")
+    ap.add_argument("--initial-p-pat", default="tied",
+                    help="P_PAT(0) rule (cvfit estimate --initial-p-pat); `estimated` (eq. 28's 16 unknowns; fits "
+                         "stored before that option existed count as such) writes ..._p-pat-estimated.md")
     ap.add_argument("--noise-free", action="store_true", help="also one noise-free fit per cell")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--fresh", action="store_true", help="ignore fits stored by earlier runs")
@@ -411,7 +422,8 @@ def main() -> None:
 
     def add(case, ds, m, subset, seed):
         tasks.append({"case": case, "dataset": ds, "method": m, "subset": subset, "start": a.start, "seed": seed,
-                      "flows": a.initial_flows, "volumes": a.initial_volumes, "commit": commit,
+                      "flows": a.initial_flows, "volumes": a.initial_volumes, "p_pat": a.initial_p_pat,
+                      "commit": commit,
                       "command": cmd})
 
     if a.quick:
@@ -461,10 +473,11 @@ def main() -> None:
     wall = time.perf_counter() - t0
     # the tables cover every stored fit of this start and flow rule (this run's and earlier runs')
     recs = [r for r in done.values() if r["start"] == a.start and r["flows"] == a.initial_flows
-            and r.get("volumes", "measured") == a.initial_volumes]
+            and r.get("volumes", "measured") == a.initial_volumes and r.get("p_pat", "estimated") == a.initial_p_pat]
     commits = sorted({r["commit"] for r in recs})
     md, res = tables(recs, a, commits, wall)
-    stem = "paper_tables" if a.initial_volumes == "estimated" else f"paper_tables_volumes-{a.initial_volumes}"
+    stem = ("paper_tables" + ("" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")
+            + ("" if a.initial_p_pat == "tied" else f"_p-pat-{a.initial_p_pat}"))
     pngs = history_plots(recs, stem)
     md += "\nMSE histories (seed 0): " + ", ".join(f"`{p}`" for p in pngs) + "\n" if pngs else ""
     (OUT / f"{stem}.md").write_text(md)

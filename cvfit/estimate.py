@@ -30,8 +30,29 @@ from . import model, solve
 from . import registry as reg
 from .schema import InputError, Patient
 
-#: Starting values of the four estimated initial pressures: eq. 29's last four entries.
+#: Starting values of the estimated initial pressures: eq. 29's last four entries.
 INITIAL_PRESSURE_START = {"P_PVN": 10.0, "P_SVN": 10.0, "P_PS": 25.0, "P_PAT": 25.0}
+
+#: Rules for the pulmonary artery pressure at t = 0 (``--initial-p-pat``). ``tied`` (default):
+#: P_PAT(0) = P_PS(0), one unknown reported as P_PS. At end-diastole the pulmonary valve has
+#: been closed all diastole and the sinus, joined to the artery by R_PS and L_PS only (decay time
+#: 2 L_PS / R_PS = 0.05 s), is in equilibrium with it: P_PS - P_PAT = R_PS Q_PS + L_PS dQ_PS/dt,
+#: 0.002 mmHg at the healthy steady state. It is the pulmonary counterpart of the study's
+#: P_AS(0) = P_SAT(0). The unknowns are then table 4's 15 rows. ``estimated``: P_PAT(0) is a 16th unknown,
+#: eq. 28 as written (docs/model.md choice 19).
+INITIAL_P_PAT = ("tied", "estimated")
+
+
+def check_p_pat(rule: str) -> None:
+    """InputError unless ``rule`` is one of :data:`INITIAL_P_PAT`."""
+    if rule not in INITIAL_P_PAT:
+        raise InputError(f"--initial-p-pat: unknown rule {rule!r}; choose one of {', '.join(INITIAL_P_PAT)}")
+
+
+def initial_pressures(rule: str) -> tuple[str, ...]:
+    """The initial pressures estimated under P_PAT(0) rule ``rule``."""
+    check_p_pat(rule)
+    return reg.TABLE4_INITIAL_PRESSURES if rule == "tied" else reg.PAPER_INITIAL_PRESSURES
 
 
 class Problem(eqx.Module):
@@ -51,7 +72,9 @@ class Problem(eqx.Module):
     opts: solve.SolverOptions = eqx.field(static=True, default=solve.SolverOptions())
     #: how Q_SAT(0), Q_PAT(0) are set: see :data:`INITIAL_FLOWS`
     flows: str = eqx.field(static=True, default="quasi-steady")
-    #: initial chamber volumes estimated after the four initial pressures (see
+    #: P_PAT(0) rule (:data:`INITIAL_P_PAT`): ``tied`` sets P_PAT(0) = P_PS(0) in :func:`point`
+    p_pat: str = eqx.field(static=True, default="tied")
+    #: initial chamber volumes estimated after the initial pressures (see
     #: :func:`estimated_volumes`); their entries are the last ones of ``x_index``
     volumes: tuple = eqx.field(static=True, default=())
     #: scalar measurements of estimated unknowns, as extra residuals
@@ -115,10 +138,10 @@ def estimated_volumes(patient: Patient, source: dict, volumes: str, stated) -> t
     return tuple(out), priors
 
 
-def unknown_names(params, volumes=()) -> tuple[str, ...]:
-    """Names of the unknowns in ``z`` order: parameters, the four initial pressures, then the
-    estimated initial volumes."""
-    return tuple(params) + reg.PAPER_INITIAL_PRESSURES + tuple(volumes)
+def unknown_names(params, pr: Problem) -> tuple[str, ...]:
+    """Names of the unknowns of problem ``pr`` (built for ``params``) in ``z`` order:
+    parameters, the estimated initial pressures, then the estimated initial volumes."""
+    return tuple(params) + initial_pressures(pr.p_pat) + tuple(pr.volumes)
 
 
 def volumes_fixed(pr: Problem) -> Problem:
@@ -145,9 +168,14 @@ def point(z, pr: Problem, x_base=None):
     kp = pr.p_index.shape[0]
     p = pr.p_base.at[pr.p_index].set(theta[:kp])
     x0 = (pr.x_base if x_base is None else x_base).at[pr.x_index].set(theta[kp:])
+    if pr.p_pat == "tied":
+        x0 = x0.at[_I_PAT].set(x0[_I_PS])
     if pr.flows == "quasi-steady":
         x0 = model.quasi_steady_arterial_flows(x0, p)
     return p, x0
+
+
+_I_PS, _I_PAT = reg.STATE_INDEX["P_PS"], reg.STATE_INDEX["P_PAT"]
 
 
 def _scaled_residuals(ys, pr: Problem, z):
@@ -307,9 +335,11 @@ def scalar_residual_sd(stated: np.ndarray) -> float:
 
 
 def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.SolverOptions(),
-                  flows: str = "quasi-steady", volumes: str = "estimated") -> tuple[Problem, InitialState]:
+                  flows: str = "quasi-steady", volumes: str = "estimated",
+                  p_pat: str = "tied") -> tuple[Problem, InitialState]:
     """The least-squares problem and the data-derived initial state. An estimated initial
     volume's measurement error leaves ``InitialState.errors`` (it is no longer a fixed input)."""
+    pressures = initial_pressures(p_pat)
     names_ch = list(patient.channels)
     t0 = patient.channels[names_ch[0]].t
     for n in names_ch[1:]:
@@ -339,14 +369,16 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
                                                     f"{INITIAL_VOLUME_RANGE:g})"
                                                     + (f"; {ic.source[v]} is a residual, SD {priors[v][1]:g} mL)"
                                                        if v in priors else ")") for v in vols}})
+    if p_pat == "tied":
+        ic = ic._replace(source={**ic.source, "P_PAT": "tied: = P_PS(0) (estimated; --initial-p-pat)"})
     opts = opts._replace(max_steps=min(opts.max_steps, ESTIMATE_MAX_STEPS))
     p = reg.vector({**patient.known_parameters, "T": patient.heart_period})
     lo_p, hi_p = reg.bounds(params)
-    lo_x, hi_x = reg.initial_pressure_bounds(reg.PAPER_INITIAL_PRESSURES)
+    lo_x, hi_x = reg.initial_pressure_bounds(pressures)
     v_meas = np.array([ic.x0[reg.STATE_INDEX[v]] for v in vols])  # > 0: the schema checks volumes
     lo_x = np.concatenate([lo_x, v_meas * (1 - INITIAL_VOLUME_RANGE)])
     hi_x = np.concatenate([hi_x, v_meas * (1 + INITIAL_VOLUME_RANGE)])
-    names = unknown_names(params, vols)
+    names = tuple(params) + pressures + vols
     prior_index = np.array([names.index(v) for v in priors], dtype=np.int32)
     prior_mean = np.array([m for m, _ in priors.values()])
     prior_weight = np.array([scalar_residual_sd(stated) / sd for _, sd in priors.values()])
@@ -354,7 +386,7 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
         p_base=jnp.asarray(p),
         x_base=jnp.asarray(ic.x0),
         p_index=jnp.asarray([reg.index(n) for n in params], dtype=jnp.int32),
-        x_index=jnp.asarray([reg.STATE_INDEX[n] for n in reg.PAPER_INITIAL_PRESSURES + vols], dtype=jnp.int32),
+        x_index=jnp.asarray([reg.STATE_INDEX[n] for n in pressures + vols], dtype=jnp.int32),
         lower=jnp.asarray(np.concatenate([lo_p, lo_x])),
         upper=jnp.asarray(np.concatenate([hi_p, hi_x])),
         ts=jnp.asarray(t0, dtype=jnp.float64),
@@ -363,6 +395,7 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
         scale=jnp.asarray(scale),
         opts=opts,
         flows=flows,
+        p_pat=p_pat,
         volumes=vols,
         prior_index=jnp.asarray(prior_index),
         prior_mean=jnp.asarray(prior_mean),
@@ -374,7 +407,7 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
 def truth_point(patient: Patient, pr: Problem, params) -> np.ndarray:
     """Scaled unknowns of a synthetic file's truth (its parameters, initial pressures and, where
     estimated, initial volumes): where a fit would ideally end."""
-    names = unknown_names(params, pr.volumes)
+    names = unknown_names(params, pr)
     t = np.array([patient.truth.parameters[n] if i < len(params) else patient.truth.initial_state[n]
                   for i, n in enumerate(names)])
     return (t - np.asarray(pr.lower)) / np.asarray(pr.upper - pr.lower)
@@ -389,7 +422,7 @@ def start_point(pr: Problem, params, how: str, seed: int | None) -> np.ndarray:
     nv = len(pr.volumes)
     if how == "nominal":
         theta = np.array([reg.BY_NAME[n].nominal for n in params]
-                         + [INITIAL_PRESSURE_START[n] for n in reg.PAPER_INITIAL_PRESSURES]
+                         + [INITIAL_PRESSURE_START[n] for n in initial_pressures(pr.p_pat)]
                          + [0.5 * (lo[i] + hi[i]) for i in range(k - nv, k)])
         z = (theta - lo) / (hi - lo)
     elif how == "mid":
@@ -506,7 +539,8 @@ def fit_problem(pr: Problem, Z0, method: str, progress=None, batch: str = "seque
 
 def run_estimate(patient: Patient, params, method: str, start: str = "nominal", seed: int | None = None,
                  opts: solve.SolverOptions = solve.SolverOptions(), progress=None, starts: int = 1,
-                 batch: str = "sequential", flows: str = "quasi-steady", volumes: str = "estimated") -> dict:
+                 batch: str = "sequential", flows: str = "quasi-steady", volumes: str = "estimated",
+                 p_pat: str = "tied") -> dict:
     import time
 
     from . import fit as F
@@ -517,7 +551,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     params = list(params)
     if starts < 1:
         raise InputError(f"--starts: must be >= 1, got {starts}")
-    pr, ic = build_problem(patient, params, opts, flows, volumes)
+    pr, ic = build_problem(patient, params, opts, flows, volumes, p_pat)
     Z0 = starting_points(pr, params, start, seed, starts)
     res = fit_problem(pr, Z0, method, progress, batch)
     final = res.history[-1] if len(res.history) else np.full(starts, np.nan)
@@ -531,7 +565,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     # at the estimate: fitted channels, inferred LV pressure, intervals (one sensitivity solve)
     p, x0 = point(jnp.asarray(z), pr)
     truth = patient.truth
-    names = unknown_names(params, pr.volumes)
+    names = unknown_names(params, pr)
     ys, unc = at_estimate(patient, pr, names, theta, z, ic)
     rows = []
     for i, n in enumerate(names):
@@ -600,6 +634,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         "initial_state_source": ic.source,
         "initial_flows": flows,
         "initial_volumes": volumes,
+        "initial_p_pat": p_pat,
         "estimated_initial_volumes": list(pr.volumes),
         "known_parameters": dict(patient.known_parameters),
         "solver": {"rtol": opts.rtol, "atol": opts.atol},

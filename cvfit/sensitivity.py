@@ -268,7 +268,7 @@ def run_sensitivity(src, threshold: float = 0.99, method: str = "ad", mode: str 
         "subset_share_V_percent": sub.share_V,
         "aliases": [list(g) for g in aliases],
         "subset_merged": [list(g) for g in sub.merged],
-        "estimate_initial_pressures": list(reg.PAPER_INITIAL_PRESSURES),
+        "estimate_initial_pressures": list(reg.TABLE4_INITIAL_PRESSURES),  # cvfit estimate's default
         "subset_rule": ("smallest set with pressure share >= threshold and volume share >= threshold; "
                         "alias groups (collinear sensitivities) count once under their most influential member"),
         "parameters": rows,

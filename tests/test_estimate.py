@@ -102,22 +102,51 @@ def test_quasi_steady_arterial_flows_match_the_steady_state(clean_d3):
     assert zs["quasi-steady"] < 1e-4 < zs["paper"]
 
 
+def test_p_pat_tied_to_the_pulmonary_sinus(clean_d3):
+    """The default tie P_PAT(0) = P_PS(0) holds at the model's own steady state (0.002 mmHg
+    apart), leaves P_PAT out of the unknowns (table 4's 15 rows with ``paper``), and flows
+    through the sensitivities: the tied P_PS column is the sum of the untied P_PS and P_PAT
+    columns (the two share their bounds), at a point where the two pressures are equal."""
+    tr = clean_d3.truth.initial_state
+    assert abs(tr["P_PAT"] - tr["P_PS"]) < 0.01
+    tied, ic = E.build_problem(clean_d3, PARAMS, volumes="measured")
+    free, _ = E.build_problem(clean_d3, PARAMS, volumes="measured", p_pat="estimated")
+    assert E.unknown_names(PARAMS, tied) == tuple(PARAMS) + ("P_PVN", "P_SVN", "P_PS")
+    assert E.unknown_names(PARAMS, free) == tuple(PARAMS) + ("P_PVN", "P_SVN", "P_PS", "P_PAT")
+    assert ic.source["P_PAT"].startswith("tied")
+    zt = jnp.asarray(E.truth_point(clean_d3, tied, PARAMS))
+    x0 = E.point(zt, tied)[1]
+    assert float(x0[reg.STATE_INDEX["P_PAT"]]) == float(x0[reg.STATE_INDEX["P_PS"]]) == pytest.approx(tr["P_PS"])
+    # with exact data the truth's cost under the tie is at the solver's error, as with P_PAT free
+    assert float(E.cost(zt, tied)) < 1e-4
+    zf = jnp.concatenate([zt, zt[-1:]])  # P_PAT(0) = P_PS(0)
+    _, Jt = jax.jit(E.residuals_and_jacobian)(zt, tied)
+    _, Jf = jax.jit(E.residuals_and_jacobian)(zf, free)
+    # the two solves carry different tangents, so their steps differ: agreement to the solver's
+    # error (~1e-3 of a column), far below the P_PAT column that an untied P_PS would miss
+    k = len(PARAMS) + 2
+    col = float(np.abs(Jf[:, k + 1]).max())
+    assert col > 0.1 * float(np.abs(Jf[:, k]).max())
+    np.testing.assert_allclose(np.asarray(Jt[:, k]), np.asarray(Jf[:, k] + Jf[:, k + 1]), rtol=0, atol=5e-3 * col)
+    np.testing.assert_allclose(np.asarray(Jt[:, :k]), np.asarray(Jf[:, :k]), rtol=0, atol=5e-3 * float(np.abs(Jf).max()))
+
+
 def test_which_initial_volumes_are_estimated(noisy_d2, clean_d3):
     """Channel-derived volumes are unknowns with no extra term; scalar-derived ones are unknowns
     with the scalar as a residual weighted sigma / sd when every SD is stated, else fixed;
     ``measured`` fixes them all. An estimated volume's error leaves the propagated inputs."""
     pr, ic = E.build_problem(clean_d3, PARAMS)
     assert pr.volumes == E.CHAMBERS and pr.prior_index.shape == (0,)
-    assert E.unknown_names(PARAMS, pr.volumes)[-4:] == E.CHAMBERS
+    assert E.unknown_names(PARAMS, pr)[-4:] == E.CHAMBERS
     pr, ic = E.build_problem(noisy_d2, PARAMS)
     assert pr.volumes == E.CHAMBERS and E.n_residuals(pr) == pr.data.size + 4
     sigma = np.sqrt(np.mean([(c.noise_sd / s) ** 2 for c, s in zip(noisy_d2.channels.values(), np.asarray(pr.scale))]))
     scal = {"V_la": "V_la_ed", "V_lv": "EDV_lv", "V_ra": "V_ra_ed", "V_rv": "EDV_rv"}
     for j, v in enumerate(E.CHAMBERS):
-        assert int(pr.prior_index[j]) == len(PARAMS) + 4 + j
+        assert int(pr.prior_index[j]) == len(PARAMS) + 3 + j
         assert float(pr.prior_mean[j]) == noisy_d2.scalars[scal[v]]
         np.testing.assert_allclose(float(pr.prior_weight[j]) * noisy_d2.scalar_noise_sd[scal[v]], sigma)
-        np.testing.assert_allclose([float(pr.lower[len(PARAMS) + 4 + j]), float(pr.upper[len(PARAMS) + 4 + j])],
+        np.testing.assert_allclose([float(pr.lower[len(PARAMS) + 3 + j]), float(pr.upper[len(PARAMS) + 3 + j])],
                                    noisy_d2.scalars[scal[v]] * np.array([0.75, 1.25]))
     fixed_dirs = np.array([d for d, _ in ic.errors])
     assert not fixed_dirs[:, [reg.STATE_INDEX[v] for v in E.CHAMBERS]].any()
@@ -146,7 +175,7 @@ def test_estimated_initial_volume_undoes_a_wrong_first_sample(clean_d3):
     z0[-4:] = 0.5  # the volumes at the data's values
     res = F.fit(pr, z0, "lm")
     theta = np.asarray(pr.lower) + res.z[0] * np.asarray(pr.upper - pr.lower)
-    names = E.unknown_names(PARAMS, pr.volumes)
+    names = E.unknown_names(PARAMS, pr)
     est = dict(zip(names, theta))
     assert abs(est["V_rv"] / tr.initial_state["V_rv"] - 1) < 0.01, est["V_rv"]
     for n in ("E_lv_s", "E_lv_d"):
@@ -216,7 +245,7 @@ def test_pipe_synth_into_estimate(tmp_path):
     assert res["patient"] == "healthy-D2-seed0" and res["method"] == "lm"
     assert set(res["elastances"]) == {"E_lv_s", "E_lv_d"}
     kinds = [row["kind"] for row in res["parameters"]]
-    assert kinds == ["parameter"] * 12 + ["initial pressure"] * 4 + ["initial volume"] * 4, kinds
+    assert kinds == ["parameter"] * 12 + ["initial pressure"] * 3 + ["initial volume"] * 4, kinds
     assert res["estimated_initial_volumes"] == ["V_la", "V_lv", "V_ra", "V_rv"] and res["mape_percent"] is not None
     assert res["phases"][-1]["name"].endswith("(initial volumes free)"), res["phases"]
     assert res["stopped_by"] and res["function_evaluations"] >= res["iterations"] >= 1
@@ -288,6 +317,7 @@ def test_non_finite_and_negative_volume(tmp_path):
     (["--rtol", "0.5"], "--rtol: must be in (0, 0.01)"),
     (["--initial-flows", "mean"], "--initial-flows: unknown rule 'mean'"),
     (["--initial-volumes", "free"], "--initial-volumes: unknown rule 'free'"),
+    (["--initial-p-pat", "free"], "--initial-p-pat: unknown rule 'free'"),
     (["--plot", "x.jpg"], "--plot: x.jpg must end in .png"),
     (["--plot", "/nonexistent/dir/x.png"], "--plot: directory /nonexistent/dir does not exist"),
 ])
@@ -331,8 +361,8 @@ def test_multistart_finds_the_best_minimum(noisy_d2, batch):
     assert r1["multistart"]["final_costs"][0] == pytest.approx(costs[0], rel=1e-3)
     pr, _ = E.build_problem(noisy_d2, PARAMS)
     Z = E.starting_points(pr, PARAMS, "mid", 1, 4)
-    assert Z.shape == (4, 20) and np.all(Z[0] == 0.5) and np.all((Z[1:] >= 0.05) & (Z[1:] <= 0.95))
-    assert np.all(Z[:, 16:] == 0.5)  # the estimated initial volumes start at the data's values
+    assert Z.shape == (4, 19) and np.all(Z[0] == 0.5) and np.all((Z[1:] >= 0.05) & (Z[1:] <= 0.95))
+    assert np.all(Z[:, 15:] == 0.5)  # the estimated initial volumes start at the data's values
 
 
 def test_several_patients_write_one_result_each_and_a_summary(tmp_path):

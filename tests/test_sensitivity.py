@@ -97,7 +97,7 @@ def test_command_json_plot_and_patient_input(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert abs(sum(row["SP_P_ad"] for row in res["parameters"]) - 100) < 1e-9
     assert res["subset_share_P_percent"] >= 99 and res["subset_share_V_percent"] >= 99
-    assert res["estimate_initial_pressures"] == ["P_PVN", "P_SVN", "P_PS", "P_PAT"]
+    assert res["estimate_initial_pressures"] == ["P_PVN", "P_SVN", "P_PS"]
     # the AR_mi_min of the patient's truth is used: regurgitation shows in the analysis point
     assert all(row["name"] != "AR_mi_min" for row in res["parameters"])
 

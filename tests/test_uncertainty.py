@@ -77,7 +77,7 @@ def test_series_resistances_are_not_identifiable():
     pr, ic = E.build_problem(pat, params, volumes="measured")  # with only E_lv_s, V_lv(0) would correlate with it
     z = E.truth_point(pat, pr, params)
     t = np.asarray(pr.lower) + z * np.asarray(pr.upper - pr.lower)
-    _, u = E.at_estimate(pat, pr, E.unknown_names(params, pr.volumes), t, z, ic)
+    _, u = E.at_estimate(pat, pr, E.unknown_names(params, pr), t, z, ic)
     assert u.flags[1] and u.flags[2] and not u.flags[0], u.flags
     assert u.noise_model.startswith("stated")
 
