@@ -46,14 +46,17 @@ def main() -> None:
         stored = json.loads(Path(a.tables_from).read_text())
         args = argparse.Namespace(**{"initial_volumes": "measured", "initial_p_pat": "estimated", **stored["args"],
                                      "tables_from": a.tables_from})
+        if any("cost_truth" not in r for r in stored["runs"]):  # runs from before it was recorded
+            for r in stored["runs"]:
+                r["cost_truth"] = truth_cost(args, r["seed"])
+            stored["cost_truth_commit"] = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                                                         capture_output=True, text=True).stdout.strip()
+        args.cost_truth_commit = stored.get("cost_truth_commit")
         write(args, stored["runs"], stored.get("wall_s"), stored["commit"])
         return
 
-    import jax
-    import jax.numpy as jnp
-
     from cvfit import registry as reg
-    from cvfit.estimate import build_problem, cost, default_parameters, run_estimate, truth_point
+    from cvfit.estimate import default_parameters, run_estimate
     from cvfit.schema import load_case
     from cvfit.synth import synthesize
 
@@ -66,8 +69,7 @@ def main() -> None:
     for seed in range(a.seeds):
         pat = synthesize(case, a.dataset, seed)
         r = run_estimate(pat, params, a.method, start=a.start, volumes=a.initial_volumes, p_pat=a.initial_p_pat)
-        pr, _ = build_problem(pat, params, volumes=a.initial_volumes, p_pat=a.initial_p_pat)
-        cost_truth = float(jax.jit(cost)(jnp.asarray(truth_point(pat, pr, params)), pr))
+        cost_truth = truth_cost(a, seed)
         runs.append({"seed": seed, "cost": r["cost"], "cost_truth": cost_truth, "rows": [
             {k: row[k] for k in ("name", "estimate", "truth", "ci95", "identifiable", "ape_percent")}
             for row in r["parameters"]]})
@@ -76,6 +78,23 @@ def main() -> None:
               f"cost {r['cost']:.4f} (truth {cost_truth:.4f})", flush=True)
     wall = time.perf_counter() - t0
     write(a, runs, wall, commit)
+
+
+def truth_cost(a, seed: int) -> float:
+    """The cost at the truth of seed ``seed``'s file under the rules of ``a`` (no fit: it
+    depends on the data and the problem, not on the fit)."""
+    import jax
+    import jax.numpy as jnp
+
+    from cvfit import registry as reg
+    from cvfit.estimate import build_problem, cost, default_parameters, truth_point
+    from cvfit.schema import load_case
+    from cvfit.synth import synthesize
+
+    params = list(reg.PAPER_SUBSET) if a.params == "paper" else list(default_parameters())
+    pat = synthesize(load_case(a.case), a.dataset, seed)
+    pr, _ = build_problem(pat, params, volumes=a.initial_volumes, p_pat=a.initial_p_pat)
+    return float(jax.jit(cost)(jnp.asarray(truth_point(pat, pr, params)), pr))
 
 
 def write(a, runs, wall, commit) -> None:
@@ -98,7 +117,9 @@ def write(a, runs, wall, commit) -> None:
              f"{os.cpu_count()} cores · cvfit {cvfit.__version__} · "
              + (f"{wall / 60:.1f} min." if wall is not None else "wall time not stored.")
              + (f" Tables rewritten from `{Path(a.tables_from).name}` by `benchmarks/coverage.py --tables-from`."
-                if getattr(a, "tables_from", None) else ""), "",
+                if getattr(a, "tables_from", None) else "")
+             + (f" The costs at the truth were added at {a.cost_truth_commit} (the fits predate them)."
+                if getattr(a, "cost_truth_commit", None) else ""), "",
              f"A well-calibrated 95 % interval covers the truth in 95 % of seeds; with {n} seeds a coverage "
              f"between {100 * max(0, 0.95 - 1.96 * np.sqrt(0.95 * 0.05 / n)):.0f} % and "
              f"{100 * min(1, 0.95 + 1.96 * np.sqrt(0.95 * 0.05 / n)):.0f} % is consistent with that.", "",
@@ -130,7 +151,9 @@ def write(a, runs, wall, commit) -> None:
                         if good and all("cost_truth" in r for r in runs) else ""))
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
-    (out / f"{stem}.json").write_text(json.dumps({"commit": commit, "args": {k: v for k, v in vars(a).items() if k != "tables_from"},
+    (out / f"{stem}.json").write_text(json.dumps({"commit": commit, "args": {k: v for k, v in vars(a).items() if k not in ("tables_from", "cost_truth_commit")},
+                                                 **({"cost_truth_commit": a.cost_truth_commit}
+                                                    if getattr(a, "cost_truth_commit", None) else {}),
                                                  "wall_s": wall, "coverage": cover, "runs": runs}, indent=1) + "\n")
     print("\n".join(lines))
 
