@@ -1,6 +1,6 @@
 """Is an interval that misses the truth a solver-tolerance bias? Refit at a tighter tolerance.
 
-    python benchmarks/solver_bias.py [--coverage coverage_healthy_D2_lm_mid] [--seeds 4,8] [--rtol 1e-9]
+    python benchmarks/solver_bias.py [--coverage coverage_healthy_D2_lm_mid_p-pat-estimated] [--seeds 4,8] [--rtol 1e-9]
 
 For each listed seed of a coverage run (``benchmarks/coverage.py``): the patient is synthesised
 again, the stored estimate is taken as the start, and the same problem is fitted again with the
@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--coverage", default="coverage_healthy_D2_lm_mid")
+    ap.add_argument("--coverage", default="coverage_healthy_D2_lm_mid_p-pat-estimated")
     ap.add_argument("--seeds", default="4,8")
     ap.add_argument("--rtol", type=float, default=1e-9)
     ap.add_argument("--names", default="E_lv_s,E_lv_d,E_rv_s,E_rv_d,V_rv,V_ra")
@@ -60,7 +60,8 @@ def main() -> None:
         run = runs[seed]
         pat = synthesize(load_case(args["case"]), args["dataset"], seed)
         tight = solve.SolverOptions(rtol=a.rtol, atol=a.rtol)
-        pr, _ = E.build_problem(pat, params, tight, volumes=args.get("initial_volumes", "measured"))
+        pr, _ = E.build_problem(pat, params, tight, volumes=args.get("initial_volumes", "measured"),
+                                p_pat=args.get("initial_p_pat", "estimated"))
         names = E.unknown_names(params, pr)
         rows = {r["name"]: r for r in run["rows"]}
         theta0 = np.array([rows[n]["estimate"] for n in names])

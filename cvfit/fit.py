@@ -26,8 +26,8 @@ METHODS = ("adam-lbfgs", "adam", "fd-adam", "lm")
 #: A fit with estimated initial volumes in two stages: (what runs with them held, what goes on
 #: with them free). adam-lbfgs: its 50 Adam steps, then L-BFGS -- the study's method, one
 #: L-BFGS run. Running L-BFGS to its end held and then again free took 837 iterations per fit
-#: against 547, with a higher MAPE in 8 of 9 cells (benchmarks/results/paper_tables.md at
-#: 5b8bb40 against the store of 961821f; docs/model.md choice 22b). ``adam-warmup`` and
+#: against 547, with a higher MAPE in 8 of 9 cells (benchmarks/results/paper_tables_p-pat-estimated.md
+#: at 5b8bb40 against the store of 961821f; docs/model.md choice 22b). ``adam-warmup`` and
 #: ``lbfgs`` are internal names.
 STAGES = {"adam-lbfgs": ("adam-warmup", "lbfgs"), "adam": ("adam", "adam"), "fd-adam": ("fd-adam", "fd-adam"),
           "lm": ("lm", "lm")}
@@ -53,20 +53,20 @@ FD_STEP = 1e-2
 #: trust-region ratio test sees noise). On the healthy D2 seed-0 fit from `mid`, LM stopped at
 #: cost 0.354 with max |d cost/d u| 0.30 (0.85 x cost); restarting LM there went nowhere (an
 #: uncommitted trial), while Gauss-Newton steps with a backtracking line search took it to 0.110
-#: in 15 steps (benchmarks/results/paper_tables_volumes-measured.json; tests/test_estimate.py). A stop that fails the test is
+#: in 15 steps (benchmarks/results/paper_tables_volumes-measured_p-pat-estimated.json; tests/test_estimate.py). A stop that fails the test is
 #: reported as "stalled"; ``lm`` then continues with :class:`ArmijoGaussNewton`.
 GTOL = 1e-1
 #: LM steps before Gauss-Newton takes over from a start that has neither converged nor stalled:
 #: a run of tiny trust-region steps is the same failure, only slower (in an uncommitted trial,
 #: healthy D2 seed 2 crawled for the whole 500-step limit; with the hand-over it takes 163 steps
-#: in all, benchmarks/results/paper_tables_volumes-measured.json).
+#: in all, benchmarks/results/paper_tables_volumes-measured_p-pat-estimated.json).
 LM_MAX = 100
 #: Gauss-Newton stops once max |d cost/d u| <= GN_FIRST_ORDER x cost, or once its cost has not
 #: fallen by more than STATIONARY relative in STATIONARY_STEPS steps. Its Cauchy test alone did
 #: not fire at the minimum: the adaptive solve makes the cost non-smooth at about 1e-5 relative,
 #: and line-search trials there are rejected one after another (an uncommitted trial on healthy
 #: D2 seed 2 spent over 100 steps at an unchanged cost). L-BFGS keeps the study's run to its own test: its last ~200 iterations still
-#: lower the cost by ~1e-3 relative (benchmarks/results/paper_tables_volumes-measured_history_healthy.png),
+#: lower the cost by ~1e-3 relative (benchmarks/results/paper_tables_volumes-measured_p-pat-estimated_history_healthy.png),
 #: about half a unit of chi-square at this noise, which moves the poorly determined parameters.
 GN_FIRST_ORDER, STATIONARY, STATIONARY_STEPS = 1e-2, 1e-6, 10
 
