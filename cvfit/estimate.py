@@ -38,9 +38,10 @@ INITIAL_PRESSURE_START = {"P_PVN": 10.0, "P_SVN": 10.0, "P_PS": 25.0, "P_PAT": 2
 #: been closed all diastole and the sinus, joined to the artery by R_PS and L_PS only (decay time
 #: 2 L_PS / R_PS = 0.05 s), is in equilibrium with it: P_PS - P_PAT = R_PS Q_PS + L_PS dQ_PS/dt,
 #: 0.002 mmHg at the healthy steady state. It is the pulmonary counterpart of the study's
-#: P_AS(0) = P_SAT(0). The unknowns are then table 4's 15 rows. ``estimated``: P_PAT(0) is a 16th unknown,
-#: eq. 28 as written (docs/model.md choice 19).
+#: P_AS(0) = P_SAT(0). With ``--params paper`` the unknowns are then table 4's 15 rows.
+#: ``estimated``: P_PAT(0) is one more unknown (eq. 28 as written: 16; docs/model.md choice 19).
 INITIAL_P_PAT = ("tied", "estimated")
+_I_PS, _I_PAT = reg.STATE_INDEX["P_PS"], reg.STATE_INDEX["P_PAT"]
 
 
 def check_p_pat(rule: str) -> None:
@@ -173,9 +174,6 @@ def point(z, pr: Problem, x_base=None):
     if pr.flows == "quasi-steady":
         x0 = model.quasi_steady_arterial_flows(x0, p)
     return p, x0
-
-
-_I_PS, _I_PAT = reg.STATE_INDEX["P_PS"], reg.STATE_INDEX["P_PAT"]
 
 
 def _scaled_residuals(ys, pr: Problem, z):
