@@ -147,8 +147,8 @@ def write(a, runs, wall, commit) -> None:
         lines.append(f"| {nme} | {100 * cover[nme]:.0f} | {np.median([row['ape_percent'] for row in rows]):.2f} | "
                      f"{np.median(hw):.1f} | {100 * np.mean([not row['identifiable'] for row in rows]):.0f} | "
                      f"{err.mean():+.2f} | {err.std(ddof=1):.2f} | {sd.mean():.2f} |"
-                     + (f" {100 * np.mean([r['rows'][i]['ci95'][0] <= r['rows'][i]['truth'] <= r['rows'][i]['ci95'][1] for r in good]):.0f} |"
-                        if good and all("cost_truth" in r for r in runs) else ""))
+                     + ((f" {100 * np.mean([r['rows'][i]['ci95'][0] <= r['rows'][i]['truth'] <= r['rows'][i]['ci95'][1] for r in good]):.0f} |"
+                         if good else " – |") if all("cost_truth" in r for r in runs) else ""))
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     (out / f"{stem}.json").write_text(json.dumps({"commit": commit, "args": {k: v for k, v in vars(a).items() if k not in ("tables_from", "cost_truth_commit")},
