@@ -69,7 +69,7 @@ def main() -> None:
     for seed in range(a.seeds):
         pat = synthesize(case, a.dataset, seed)
         r = run_estimate(pat, params, a.method, start=a.start, volumes=a.initial_volumes, p_pat=a.initial_p_pat)
-        cost_truth = truth_cost(a, seed)
+        cost_truth = truth_cost(a, seed, pat)
         runs.append({"seed": seed, "cost": r["cost"], "cost_truth": cost_truth, "rows": [
             {k: row[k] for k in ("name", "estimate", "truth", "ci95", "identifiable", "ape_percent")}
             for row in r["parameters"]]})
@@ -80,9 +80,9 @@ def main() -> None:
     write(a, runs, wall, commit)
 
 
-def truth_cost(a, seed: int) -> float:
-    """The cost at the truth of seed ``seed``'s file under the rules of ``a`` (no fit: it
-    depends on the data and the problem, not on the fit)."""
+def truth_cost(a, seed: int, pat=None) -> float:
+    """The cost at the truth of seed ``seed``'s file (``pat``, synthesised again if not given)
+    under the rules of ``a`` (no fit: it depends on the data and the problem, not on the fit)."""
     import jax
     import jax.numpy as jnp
 
@@ -92,7 +92,7 @@ def truth_cost(a, seed: int) -> float:
     from cvfit.synth import synthesize
 
     params = list(reg.PAPER_SUBSET) if a.params == "paper" else list(default_parameters())
-    pat = synthesize(load_case(a.case), a.dataset, seed)
+    pat = synthesize(load_case(a.case), a.dataset, seed) if pat is None else pat
     pr, _ = build_problem(pat, params, volumes=a.initial_volumes, p_pat=a.initial_p_pat)
     return float(jax.jit(cost)(jnp.asarray(truth_point(pat, pr, params)), pr))
 

@@ -216,7 +216,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
         cols = [(d, m) for d in dsets for m in methods if sel(case="healthy", dataset=d, method=m, subset="paper")]
         L += ["## Table 4 layout: case 1 (healthy), APE % per parameter", "",
               "| parameter | " + " | ".join(f"{d} {m}" for d, m in cols) + " |", "|---" * (len(cols) + 1) + "|"]
-        for p in TABLE4_ROWS + ("P_PAT", "MAPE"):
+        # P_PAT(0) is an unknown only with --initial-p-pat estimated
+        for p in TABLE4_ROWS + (("P_PAT",) if any("P_PAT" in r["ape"] for r in recs) else ()) + ("MAPE",):
             cells = []
             for d, m in cols:
                 rs = sel(case="healthy", dataset=d, method=m, subset="paper")
