@@ -8,7 +8,7 @@ Reports the coverage of every estimated unknown (E_lv_s, E_lv_d first) with a bi
 range, and writes ``benchmarks/results/coverage_<case>_<dataset>_<method>_<start>.md`` / ``.json``
 (``..._volumes-measured`` with ``--initial-volumes measured``, ``..._p-pat-estimated`` with
 ``--initial-p-pat estimated``; every run before an option existed used the older rule and is
-named so). Each seed also records the cost at the truth (:func:`cvfit.estimate.truth_point`): a
+named so). Each seed also records the cost at the truth (:func:`cvfit.estimate.truth_cost`): a
 fit that ends above it stopped in a local minimum, and the coverage is reported for the seeds
 at or below it too.
 """
@@ -69,7 +69,7 @@ def main() -> None:
     for seed in range(a.seeds):
         pat = synthesize(case, a.dataset, seed)
         r = run_estimate(pat, params, a.method, start=a.start, volumes=a.initial_volumes, p_pat=a.initial_p_pat)
-        cost_truth = truth_cost(a, seed, pat)
+        cost_truth = r["cost_at_truth"]
         runs.append({"seed": seed, "cost": r["cost"], "cost_truth": cost_truth, "rows": [
             {k: row[k] for k in ("name", "estimate", "truth", "ci95", "identifiable", "ape_percent")}
             for row in r["parameters"]]})
@@ -80,21 +80,20 @@ def main() -> None:
     write(a, runs, wall, commit)
 
 
-def truth_cost(a, seed: int, pat=None) -> float:
-    """The cost at the truth of seed ``seed``'s file (``pat``, synthesised again if not given)
-    under the rules of ``a`` (no fit: it depends on the data and the problem, not on the fit)."""
-    import jax
-    import jax.numpy as jnp
-
+def truth_cost(a, seed: int) -> float:
+    """The cost at the truth of seed ``seed``'s file, synthesised again, under the rules of ``a``
+    (no fit: it depends on the data and the problem, not on the fit), for runs stored before
+    ``cvfit estimate`` reported it."""
     from cvfit import registry as reg
-    from cvfit.estimate import build_problem, cost, default_parameters, truth_point
+    from cvfit.estimate import build_problem, default_parameters
+    from cvfit.estimate import truth_cost as cost_at_truth
     from cvfit.schema import load_case
     from cvfit.synth import synthesize
 
     params = list(reg.PAPER_SUBSET) if a.params == "paper" else list(default_parameters())
-    pat = synthesize(load_case(a.case), a.dataset, seed) if pat is None else pat
+    pat = synthesize(load_case(a.case), a.dataset, seed)
     pr, _ = build_problem(pat, params, volumes=a.initial_volumes, p_pat=a.initial_p_pat)
-    return float(jax.jit(cost)(jnp.asarray(truth_point(pat, pr, params)), pr))
+    return cost_at_truth(pat, pr, params)
 
 
 def write(a, runs, wall, commit) -> None:

@@ -101,20 +101,23 @@ def _worker_init() -> None:
                                " intra_op_parallelism_threads=1").strip()
 
 
-def parse_method(spec: str) -> tuple[str, int]:
+def parse_method(spec: str) -> tuple[str, int, int]:
+    """``m`` (one start), ``m/N`` (N starts, every one fitted to the end) or ``m/NkK`` (N starts
+    screened, the K best fitted to the end: ``cvfit estimate --starts N --keep K``) ->
+    (method, starts, kept)."""
     m, _, n = spec.partition("/")
-    return m, int(n) if n else 1
+    n, _, k = n.partition("k")
+    starts = int(n) if n else 1
+    return m, starts, int(k) if k else starts
 
 
 def run_cell(task: dict) -> dict:
-    import jax.numpy as jnp
-
     from cvfit import estimate as E
     from cvfit import registry as reg
     from cvfit.schema import load_case
     from cvfit.synth import synthesize
 
-    method, starts = parse_method(task["method"])
+    method, starts, keep = parse_method(task["method"])
     params = list(reg.PAPER_SUBSET) if task["subset"] == "paper" else list(E.default_parameters())
     seed = task["seed"]
     pat = synthesize(load_case(task["case"]), task["dataset"], None if seed is None else seed, noise=seed is not None)
@@ -122,17 +125,14 @@ def run_cell(task: dict) -> dict:
     vol = task.get("volumes", "measured")
     pp = task.get("p_pat", "estimated")
     r = E.run_estimate(pat, params, method, start=task["start"], seed=0, starts=starts, flows=task["flows"],
-                       volumes=vol, p_pat=pp)
+                       volumes=vol, p_pat=pp, keep=keep)
     wall = time.perf_counter() - t
-    pr, _ = E.build_problem(pat, params, flows=task["flows"], volumes=vol, p_pat=pp)
-    names = E.unknown_names(params, pr)
-    n_res = E.n_residuals(pr)
-    zt = E.truth_point(pat, pr, params)
-    truth = np.asarray(pr.lower) + zt * np.asarray(pr.upper - pr.lower)
-    cost_truth = float(E.cost(jnp.asarray(zt), pr))
+    names = r["estimated"]
+    n_res = r["n_residuals"]
+    cost_truth = r["cost_at_truth"]
     rows = {row["name"]: row for row in r["parameters"]}
     ape = {n: rows[n]["ape_percent"] for n in names}
-    sd_rel = {n: (None if rows[n]["sd"] is None else 100.0 * rows[n]["sd"] / abs(truth[i])) for i, n in enumerate(names)}
+    sd_rel = {n: (None if rows[n]["sd"] is None else 100.0 * rows[n]["sd"] / abs(rows[n]["truth"])) for n in names}
     t4 = [ape[n] for n in TABLE4_ROWS if n in ape]
     return {**task, "wall_s": wall, "iterations": r["iterations"], "evaluations": r["function_evaluations"],
             "compile_s": r["timing_s"]["compile"], "run_s": r["timing_s"]["run"], "cost": r["cost"],
@@ -207,7 +207,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
             if a.initial_p_pat == "tied" else
             "unknowns: eq. 28 (`paper`, 16; MAPE over table 4's 15 rows, P_PAT left out as the study did). ")
          + "`(x)` = the study's number "
-         "(one draw). Method `m/N` = N starts, best kept.", ""]
+         "(one draw). Method `m/N` = N starts, each fitted to the end, the best kept; `m/NkK` = N starts "
+         "screened (cvfit estimate --starts N --keep K), the K best fitted to the end.", ""]
     res = {"commits": commits, "commands": cmds, "seeds": seeds, "start": a.start, "initial_flows": a.initial_flows,
            "initial_volumes": a.initial_volumes, "initial_p_pat": a.initial_p_pat, "cells": []}
 
@@ -398,7 +399,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--datasets", default=",".join(DATASETS))
-    ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated; m/N = N starts")
+    ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated; m/N = N starts fitted to the end, m/NkK = N screened, K fitted")
     ap.add_argument("--subsets", default="paper", help="paper and/or default (cvfit's sensitivity subset)")
     ap.add_argument("--start", default="mid")
     ap.add_argument("--initial-flows", default="quasi-steady", help="Q_SAT(0), Q_PAT(0) rule (cvfit estimate --initial-flows)")
@@ -452,7 +453,7 @@ def main() -> None:
         store.unlink()
     todo = [] if a.tables_only else [t for t in tasks if key(t) not in done]
     cost = {"fd-adam": 6, "adam": 2}
-    todo.sort(key=lambda t: -cost.get(parse_method(t["method"])[0], 1) * parse_method(t["method"])[1])
+    todo.sort(key=lambda t: -cost.get(parse_method(t["method"])[0], 1) * parse_method(t["method"])[2])
     print(f"{len(tasks)} fits, {len(tasks) - len(todo)} stored, {len(todo)} to run on {a.workers} worker(s)", flush=True)
     t0 = time.perf_counter()
     if todo:

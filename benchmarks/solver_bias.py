@@ -78,7 +78,7 @@ def main() -> None:
             tv = rows[n]["truth"]
             inside = rows[n]["ci95"][0] <= tv <= rows[n]["ci95"][1]
             cells.append(f"{100 * abs(theta0[i] / tv - 1):.2f} ({'in' if inside else 'out'}) -> {100 * abs(theta[i] / tv - 1):.2f}")
-        ct = float(E.cost(jnp.asarray(E.truth_point(pat, pr, params)), pr))
+        ct = E.truth_cost(pat, pr, params)
         L.append(f"| {seed} | " + " | ".join(cells) + f" | {c0:.5f} -> {res.history[-1, 0]:.5f} | {ct:.5f} | {wall:.0f} |")
         print(L[-1], flush=True)
     out = ROOT / "benchmarks" / "results" / "solver_bias.md"

@@ -196,7 +196,8 @@ def estimate(
     params: Annotated[Optional[str], typer.Option("--params", help="Parameters to estimate: 'default' (the cvfit sensitivity subset), 'paper' (eq. 28) or a comma-separated list. The initial pressures P_PVN, P_SVN, P_PS (and P_PAT with --initial-p-pat estimated) are always estimated.")] = "default",
     start: Annotated[str, typer.Option("--start", help="Starting point: mid (middle of every bound), nominal (registry values) or random (needs --seed).")] = "mid",
     seed: Annotated[Optional[int], typer.Option("--seed", help="Seed for --start random and for the extra --starts.")] = None,
-    starts: Annotated[int, typer.Option("--starts", help="Number of starts: --start, then a seeded Latin hypercube, run as --batch says; the best is reported.")] = 1,
+    starts: Annotated[int, typer.Option("--starts", help="Number of starts: --start, then a seeded Latin hypercube, screened as --keep says and run as --batch says; the best is reported.")] = 1,
+    keep: Annotated[Optional[int], typer.Option("--keep", help="With --starts N: every start first takes 12 Levenberg-Marquardt iterations (initial volumes held) and only the KEEP lowest-cost ones are fitted to the end (default 2); KEEP >= N fits every start.")] = None,
     batch: Annotated[str, typer.Option("--batch", help="How --starts run: sequential (fastest on a CPU) or vmap (one batched run; for accelerators).")] = "sequential",
     initial_flows: Annotated[str, typer.Option("--initial-flows", help="Arterial flows Q_SAT, Q_PAT at t = 0: quasi-steady (pressure drop / series resistance at the current estimate) or paper (stroke volume / T, the study's rule).")] = "quasi-steady",
     initial_volumes: Annotated[str, typer.Option("--initial-volumes", help="Chamber volumes at t = 0: estimated (unknowns started at the measured values and bounded to within 25 % of them, held for a first stage of the fit; a volume known only from a scalar counts as one weighted residual when its SD and every channel's noise_sd are stated, else stays at the scalar) or measured (held at the data's values, the study's rule).")] = "estimated",
@@ -228,6 +229,8 @@ def estimate(
             raise InputError(f"--seed: must be >= 0, got {seed}")
         if starts < 1 or starts > 256:
             raise InputError(f"--starts: must be in 1..256, got {starts}")
+        if keep is not None and keep < 1:
+            raise InputError(f"--keep: must be >= 1, got {keep}")
         from .estimate import check_flows, check_p_pat, check_volumes
 
         check_flows(initial_flows)
@@ -257,7 +260,7 @@ def estimate(
         for pat in pats:
             with estimate_progress(enabled=not quiet) as prog:
                 results.append(run_estimate(pat, names, method, start, seed, SolverOptions(rtol=rtol, atol=atol),
-                                            prog, starts, batch, initial_flows, initial_volumes, initial_p_pat))
+                                            prog, starts, batch, initial_flows, initial_volumes, initial_p_pat, keep))
         if not several:
             emit(results[0], out, plot, quiet, plot_estimate, print_estimate)
             return

@@ -411,6 +411,15 @@ def truth_point(patient: Patient, pr: Problem, params) -> np.ndarray:
     return (t - np.asarray(pr.lower)) / np.asarray(pr.upper - pr.lower)
 
 
+def truth_cost(patient: Patient, pr: Problem, params) -> float:
+    """The cost (eq. 19-22) at a synthetic file's truth (:func:`truth_point`), one plain solve.
+    A fit that ends above it is in a local minimum or unfinished; below it, the rest of its
+    error is the noise's. Jitted, as the fits' costs are: on healthy D2 seed 0 the un-jitted
+    value differs by 1.6e-3 relative (0.067740 vs 0.067633), the adaptive solve turning
+    round-off in the initial state into a different step sequence."""
+    return float(jax.jit(cost)(jnp.asarray(truth_point(patient, pr, params)), pr))
+
+
 def start_point(pr: Problem, params, how: str, seed: int | None) -> np.ndarray:
     """Scaled starting point: ``nominal`` (registry values; eq. 29's initial pressures), ``mid``
     (the middle of every bound), or ``random`` (uniform in [0.2, 0.8] per entry, seeded).
@@ -511,6 +520,11 @@ def starting_points(pr: Problem, params, start: str, seed: int | None, starts: i
     return np.vstack([z0, np.hstack([0.05 + 0.9 * lhs, np.tile(z0[k:], (starts - 1, 1))])])
 
 
+#: Starts fitted to the end after the multi-start screen unless ``--keep`` says otherwise: the
+#: best 2 of 16 after :data:`cvfit.fit.SCREEN_ITERATIONS` iterations included a start that
+#: reached the best of all 16 in each trial of :data:`cvfit.fit.SCREEN_ITERATIONS`'s note.
+DEFAULT_KEEP = 2
+
 #: Two starts reached "the same minimum" when their costs agree to this relative tolerance and
 #: their scaled estimates to SAME_Z.
 SAME_COST, SAME_Z = 1e-3, 0.02
@@ -535,10 +549,29 @@ def fit_problem(pr: Problem, Z0, method: str, progress=None, batch: str = "seque
                        list(r1.phases) + [ph._replace(name=ph.name + " (initial volumes free)") for ph in r2.phases])
 
 
+def screen_starts(pr: Problem, Z0, keep: int, progress=None, batch: str = "sequential"):
+    """The multi-start screen: :data:`cvfit.fit.SCREEN_ITERATIONS` Levenberg-Marquardt
+    iterations from every start in ``Z0`` with the initial volumes held, then the ``keep``
+    starts with the lowest cost (a non-finite cost ranks last). Returns (kept start indices,
+    ascending; the screened points, (N, k); the screen's FitResult)."""
+    from . import fit as F
+
+    pr1 = volumes_fixed(pr) if pr.volumes else pr
+    k1 = pr1.lower.shape[0]
+    r = F.fit_starts(pr1, Z0[:, :k1], "screen", progress, batch)
+    c = r.history[-1] if len(r.history) else np.full(Z0.shape[0], np.inf)
+    kept = np.sort(np.argsort(np.where(np.isfinite(c), c, np.inf), kind="stable")[:keep])
+    return kept, np.hstack([r.z, Z0[:, k1:]]), r
+
+
 def run_estimate(patient: Patient, params, method: str, start: str = "nominal", seed: int | None = None,
                  opts: solve.SolverOptions = solve.SolverOptions(), progress=None, starts: int = 1,
                  batch: str = "sequential", flows: str = "quasi-steady", volumes: str = "estimated",
-                 p_pat: str = "tied") -> dict:
+                 p_pat: str = "tied", keep: int | None = None) -> dict:
+    """The whole estimate as a JSON-ready dict. ``starts`` > 1: ``start`` then a Latin
+    hypercube (:func:`starting_points`); with ``keep`` < ``starts`` (default: 2) only the
+    ``keep`` best after the screen (:func:`screen_starts`) are fitted to the end, ``keep`` >=
+    ``starts`` fits every start."""
     import time
 
     from . import fit as F
@@ -549,14 +582,28 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     params = list(params)
     if starts < 1:
         raise InputError(f"--starts: must be >= 1, got {starts}")
+    keep = min(DEFAULT_KEEP if keep is None else keep, starts)
+    if keep < 1:
+        raise InputError(f"--keep: must be >= 1, got {keep}")
     pr, ic = build_problem(patient, params, opts, flows, volumes, p_pat)
     Z0 = starting_points(pr, params, start, seed, starts)
-    res = fit_problem(pr, Z0, method, progress, batch)
-    final = res.history[-1] if len(res.history) else np.full(starts, np.nan)
-    best = int(np.nanargmin(final))
-    z, z0 = res.z[best], Z0[best]
-    same = [j for j in range(starts) if abs(final[j] - final[best]) <= SAME_COST * final[best]
+    kept, Zfit, scr = np.arange(starts), Z0, None
+    if keep < starts:
+        kept, Zs, scr = screen_starts(pr, Z0, keep, progress, batch)
+        Zfit = Zs[kept]
+    res = fit_problem(pr, Zfit, method, progress, batch)
+    final = res.history[-1] if len(res.history) else np.full(len(kept), np.nan)
+    b = int(np.nanargmin(final))  # among the fitted starts
+    best = int(kept[b])  # among all starts
+    z, z0 = res.z[b], Z0[best]
+    same = [int(kept[j]) for j in range(len(kept)) if abs(final[j] - final[b]) <= SAME_COST * final[b]
             and np.max(np.abs(res.z[j] - z)) <= SAME_Z]
+    history = res.history[:, b] if scr is None else np.concatenate([scr.history[:, best], res.history[:, b]])
+    phases = [(ph, best) for ph in (scr.phases if scr is not None else [])] + [(ph, b) for ph in res.phases]
+    final_all = np.full(starts, np.nan)
+    final_all[kept] = final
+    solves_all = sum(int(np.sum(ph.evaluations)) for ph in res.phases) + (
+        0 if scr is None else sum(int(np.sum(ph.evaluations)) for ph in scr.phases))
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
     theta = lo + z * (hi - lo)
     theta0 = lo + z0 * (hi - lo)
@@ -606,27 +653,33 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         "noise_model": unc.noise_model,
         "correlation": {"names": list(names),
                         "matrix": [[_finite_or_none(v) for v in row] for row in unc.correlation]},
-        "cost": float(final[best]),
-        "mse": float(final[best] / n_res),
-        "cost_history": [float(c) for c in res.history[:, best]],
-        "phases": [{"name": ph.name, "iterations": int(ph.iterations[best]), "evaluations": int(ph.evaluations[best]),
-                    "stopped_by": ph.stopped_by[best], "compile_s": ph.compile_s, "run_s": ph.run_s}
-                   for ph in res.phases],
-        "iterations": int(sum(ph.iterations[best] for ph in res.phases)),
-        "function_evaluations": int(sum(ph.evaluations[best] for ph in res.phases)),
-        "stopped_by": [ph.stopped_by[best] for ph in res.phases if ph.stopped_by[best] != "not needed"][-1],
+        "cost": float(final[b]),
+        "mse": float(final[b] / n_res),
+        "n_residuals": n_res,
+        "cost_at_truth": None if truth is None else truth_cost(patient, pr, params),
+        "cost_history": [float(c) for c in history],
+        "phases": [{"name": ph.name, "iterations": int(ph.iterations[j]), "evaluations": int(ph.evaluations[j]),
+                    "stopped_by": ph.stopped_by[j], "compile_s": ph.compile_s, "run_s": ph.run_s}
+                   for ph, j in phases],
+        "iterations": int(sum(ph.iterations[j] for ph, j in phases)),
+        "function_evaluations": int(sum(ph.evaluations[j] for ph, j in phases)),
+        "stopped_by": [ph.stopped_by[j] for ph, j in phases if ph.stopped_by[j] != "not needed"][-1],
         "multistart": {
             "starts": starts,
             "batch": batch,
+            "kept": [int(j) for j in kept],
+            "screen_iterations": None if scr is None else F.SCREEN_ITERATIONS,
+            "screen_costs": None if scr is None else [_finite_or_none(c) for c in scr.history[-1]],
             "best": best,
             "reached_best_minimum": len(same),
             "same_minimum_rule": f"cost within {SAME_COST:g} relative and scaled estimates within {SAME_Z:g}",
-            "final_costs": [_finite_or_none(c) for c in final],
+            "final_costs": [_finite_or_none(c) for c in final_all],
+            "model_solves_all_starts": solves_all,
             "scaled_starts": [[float(v) for v in row] for row in Z0],
         },
         "timing_s": {
-            "compile": float(sum(ph.compile_s for ph in res.phases)),
-            "run": float(sum(ph.run_s for ph in res.phases)),
+            "compile": float(sum(ph.compile_s for ph, _ in phases)),
+            "run": float(sum(ph.run_s for ph, _ in phases)),
         },
         "initial_state": {s: float(v) for s, v in zip(reg.STATES, np.asarray(x0))},
         "initial_state_source": ic.source,

@@ -69,6 +69,14 @@ LM_MAX = 100
 #: lower the cost by ~1e-3 relative (benchmarks/results/paper_tables_volumes-measured_p-pat-estimated_history_healthy.png),
 #: about half a unit of chi-square at this noise, which moves the poorly determined parameters.
 GN_FIRST_ORDER, STATIONARY, STATIONARY_STEPS = 1e-2, 1e-6, 10
+#: Multi-start screen (``cvfit estimate --starts N --keep K``): every start first takes this many
+#: Levenberg-Marquardt iterations (initial volumes held, the same compiled step as ``lm``'s first
+#: stage), and only the K with the lowest cost then run the whole method. 16 starts fitted in full
+#: on 3 healthy / aortic-stenosis D2 seeds whose `mid` fit is a local minimum (an uncommitted
+#: trial): keeping the 2 best after 12 iterations kept a start that reached the best of the 16 in
+#: all 3; after 6 or 8 iterations, in 2 of 3 (the good starts of aortic stenosis seed 7 still rank
+#: low then). benchmarks/multistart.py measures it.
+SCREEN_ITERATIONS = 12
 
 
 class Phase(NamedTuple):
@@ -320,8 +328,9 @@ def _lm(pr, z0, progress):
 
 
 def fit(pr: Problem, Z0, method: str, progress: Progress | None = None) -> FitResult:
-    """Run ``method`` (one of :data:`METHODS`) from scaled starts ``Z0`` ((N, k) or (k,)),
-    all N starts batched through every model solve."""
+    """Run ``method`` (one of :data:`METHODS`, or ``screen``: :data:`SCREEN_ITERATIONS`
+    Levenberg-Marquardt iterations) from scaled starts ``Z0`` ((N, k) or (k,)), all N starts
+    batched through every model solve."""
     ad = jax.value_and_grad(cost)
     Z = np.atleast_2d(np.asarray(Z0, dtype=float))
     phases, hist = [], []
@@ -337,6 +346,10 @@ def fit(pr: Problem, Z0, method: str, progress: Progress | None = None) -> FitRe
         Z, h, ph = _adam(pr, Z, ADAM_ITERS, ad, "Adam", progress, early_stop=True)
     elif method == "fd-adam":
         Z, h, ph = _adam(pr, Z, ADAM_ITERS, _fd_value_and_grad, "FD-Adam", progress, early_stop=True)
+    elif method == "screen":
+        Z, h, ph, _ = _least_squares(pr, Z, optx.LevenbergMarquardt(rtol=QN_RTOL, atol=QN_ATOL),
+                                     "Levenberg-Marquardt", progress, SCREEN_ITERATIONS + 1)
+        ph = ph._replace(name=f"screen ({SCREEN_ITERATIONS} Levenberg-Marquardt iterations)")
     elif method == "lm":
         Z, h, lm_phases = _lm(pr, Z, progress)
         return FitResult(Z, np.array(h).reshape(len(h), Z.shape[0]), lm_phases)

@@ -154,10 +154,16 @@ def print_estimate(res: dict) -> None:
     c.print(head)
     ms = res.get("multistart")
     if ms and ms["starts"] > 1:
-        c.print(f"{ms['starts']} starts: best is #{ms['best']}; {ms['reached_best_minimum']} of {ms['starts']} reached "
+        n_fit = len(ms.get("kept", range(ms["starts"])))
+        head = f"{ms['starts']} starts"
+        if ms.get("screen_iterations"):
+            head += (f" screened ({ms['screen_iterations']} Levenberg-Marquardt iterations each), the {n_fit} lowest-cost "
+                     f"(#{', #'.join(str(j) for j in ms['kept'])}) fitted to the end")
+        c.print(f"{head}: best is #{ms['best']}; {ms['reached_best_minimum']} of {n_fit} reached "
                 f"the same minimum ({ms['same_minimum_rule']})", highlight=False)
     tm = res["timing_s"]
-    c.print(f"cost {res['cost']:.5g} (MSE {res['mse']:.3g}), {res['iterations']} iterations, "
+    at_truth = (f"; at the truth {res['cost_at_truth']:.5g}" if res.get("cost_at_truth") is not None else "")
+    c.print(f"cost {res['cost']:.5g} (MSE {res['mse']:.3g}{at_truth}), {res['iterations']} iterations, "
             f"{res['function_evaluations']} model solves; stopped: {res['stopped_by']}; "
             f"time {tm['total']:.1f} s (compile {tm['compile']:.1f} s, run {tm['run']:.1f} s)", highlight=False)
 

@@ -322,6 +322,7 @@ def test_non_finite_and_negative_volume(tmp_path):
     (["--initial-flows", "mean"], "--initial-flows: unknown rule 'mean'"),
     (["--initial-volumes", "free"], "--initial-volumes: unknown rule 'free'"),
     (["--initial-p-pat", "free"], "--initial-p-pat: unknown rule 'free'"),
+    (["--starts", "4", "--keep", "0"], "--keep: must be >= 1, got 0"),
     (["--plot", "x.jpg"], "--plot: x.jpg must end in .png"),
     (["--plot", "/nonexistent/dir/x.png"], "--plot: directory /nonexistent/dir does not exist"),
 ])
@@ -351,22 +352,39 @@ def test_known_parameter_cannot_be_estimated(tmp_path):
     assert r.exit_code == 2 and "AR_ao_max is in the patient's known_parameters" in r.stderr
 
 
-@pytest.mark.parametrize("batch", ["sequential", "vmap"])
-def test_multistart_finds_the_best_minimum(noisy_d2, batch):
-    """Four LM starts, one after the other or in one vmapped run: the reported start has the
+def test_multistart_vmap_finds_the_best_minimum(noisy_d2):
+    """Two LM starts in one vmapped run, both fitted to the end: the reported start has the
     lowest final cost, and start 0 reproduces the same start fitted alone."""
-    starts = 4 if batch == "sequential" else 2  # a vmapped batch is slow on a CPU: keep it small
-    r4 = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=starts, batch=batch)
-    ms = r4["multistart"]
+    r2 = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=2, batch="vmap")
+    ms = r2["multistart"]
     costs = np.array(ms["final_costs"])
-    assert ms["starts"] == starts and ms["best"] == int(np.argmin(costs)) and r4["cost"] == pytest.approx(costs.min())
-    assert 1 <= ms["reached_best_minimum"] <= starts
+    assert ms["starts"] == 2 and ms["kept"] == [0, 1] and ms["screen_iterations"] is None
+    assert ms["best"] == int(np.argmin(costs)) and r2["cost"] == pytest.approx(costs.min())
+    assert 1 <= ms["reached_best_minimum"] <= 2
     r1 = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1)
     assert r1["multistart"]["final_costs"][0] == pytest.approx(costs[0], rel=1e-3)
     pr, _ = E.build_problem(noisy_d2, PARAMS)
     Z = E.starting_points(pr, PARAMS, "mid", 1, 4)
     assert Z.shape == (4, 19) and np.all(Z[0] == 0.5) and np.all((Z[1:] >= 0.05) & (Z[1:] <= 0.95))
     assert np.all(Z[:, 15:] == 0.5)  # the estimated initial volumes start at the data's values
+
+
+def test_multistart_screen_fits_only_the_best_starts(noisy_d2):
+    """Four starts, screened, two kept (the default): the kept ones are the two lowest screen
+    costs, only they have a final cost, the best is the lowest of those, and the reported
+    history and phases begin with the best start's screen."""
+    r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=4)
+    ms = r["multistart"]
+    screen = np.array(ms["screen_costs"], dtype=float)
+    assert ms["screen_iterations"] == F.SCREEN_ITERATIONS and len(ms["kept"]) == E.DEFAULT_KEEP == 2
+    assert ms["kept"] == sorted(np.argsort(screen)[:2].tolist())
+    final = ms["final_costs"]
+    assert [j for j in range(4) if final[j] is not None] == ms["kept"]
+    assert ms["best"] in ms["kept"] and r["cost"] == pytest.approx(min(final[j] for j in ms["kept"]))
+    assert r["phases"][0]["name"].startswith("screen") and r["phases"][0]["iterations"] == F.SCREEN_ITERATIONS
+    assert len(r["cost_history"]) >= r["iterations"]  # a start that stopped first is padded with its last cost
+    assert r["cost_history"][F.SCREEN_ITERATIONS - 1] == pytest.approx(screen[ms["best"]])
+    assert ms["model_solves_all_starts"] >= 4 * F.SCREEN_ITERATIONS + r["function_evaluations"] - F.SCREEN_ITERATIONS - 1
 
 
 def test_several_patients_write_one_result_each_and_a_summary(tmp_path):
