@@ -2,7 +2,7 @@
 
     python benchmarks/multistart.py [--method lm] [--configs 1,4k4,4k2,16k2,16k16]
                                     [--instances healthy:0,aortic_stenosis:7,healthy:6]
-                                    [--vmap-configs 4k4] [--patients 1,4,16]
+                                    [--batch parallel] [--vmap-configs 4k4] [--patients 1,4,16]
 
 Every instance is a D2 file (case:seed), the study's parameters, start `mid` plus a seeded
 Latin hypercube (``cvfit estimate --starts N --keep K``; config ``N`` alone or ``NkN`` fits all
@@ -11,9 +11,10 @@ first healthy D2 seed and two seeds whose `mid` fit ends in a local minimum
 (benchmarks/results/paper_tables.md). For each instance and config: wall time and its ratio to
 the one-start fit of the same instance, model solves over all starts, the best cost against the
 cost at the truth, and the elastance APEs and MAPE. Everything is compiled before timing (a
-2-start, 1-kept run of a separate seed). Patients: healthy D2 seeds 0..N-1 fitted one after the
-other with the same compiled programs, as ``cvfit estimate a.json b.json ...`` does. Writes
-``benchmarks/results/multistart.md`` / ``.json``.
+2-start, 1-kept run of a separate seed). Patients: healthy D2 seeds 0..N-1 fitted with the same
+compiled programs as ``cvfit estimate a.json b.json ... --batch B`` does. Writes
+``benchmarks/results/multistart.md`` / ``.json`` (``multistart_<batch>.*`` for a ``--batch``
+other than parallel). Run it on an otherwise idle machine: ``parallel`` uses every core.
 """
 
 from __future__ import annotations
@@ -42,12 +43,13 @@ def main() -> None:
     ap.add_argument("--method", default="lm")
     ap.add_argument("--configs", default="1,4k4,4k2,16k2,16k16", help="N (every start fitted) or NkK (K kept)")
     ap.add_argument("--instances", default="healthy:0,aortic_stenosis:7,healthy:6", help="D2 case:seed,...")
+    ap.add_argument("--batch", default="parallel", help="cvfit estimate --batch for the configs")
     ap.add_argument("--vmap-configs", default="", help="configs also run with --batch vmap (first instance only)")
     ap.add_argument("--patients", default="1,4,16")
     a = ap.parse_args()
     import cvfit
     from cvfit import registry as reg
-    from cvfit.estimate import run_estimate
+    from cvfit.estimate import run_estimate, run_estimates
     from cvfit.schema import load_case
     from cvfit.synth import synthesize
 
@@ -74,7 +76,7 @@ def main() -> None:
     insts = [(c, int(s)) for c, s in (x.split(":") for x in a.instances.split(",") if x)]
     for i, (case, seed) in enumerate(insts):
         pat = synthesize(load_case(case), "D2", seed)
-        runs = [(cfg, "sequential") for cfg in configs] + ([(cfg, "vmap") for cfg in a.vmap_configs.split(",") if cfg]
+        runs = [(cfg, a.batch) for cfg in configs] + ([(cfg, "vmap") for cfg in a.vmap_configs.split(",") if cfg]
                                                             if i == 0 else [])
         for cfg, batch in runs:
             rows.append({"case": case, "seed": seed, **one(pat, cfg, batch)})
@@ -85,7 +87,7 @@ def main() -> None:
         pats = {s: synthesize(load_case("healthy"), "D2", s) for s in range(max(ns))}
         for n in ns:
             t = time.perf_counter()
-            rs = [run_estimate(pats[s], params, a.method, start="mid") for s in range(n)]
+            rs = run_estimates([pats[s] for s in range(n)], params, a.method, a.batch, start="mid")
             apes = {p: [next(x["ape_percent"] for x in r["parameters"] if x["name"] == p) for r in rs]
                     for p in ("E_lv_s", "E_lv_d")}
             prow.append({"patients": n, "wall_s": time.perf_counter() - t,
@@ -104,20 +106,21 @@ def main() -> None:
          "| starts at the best minimum | E_lv_s APE % | E_lv_d APE % | MAPE % |",
          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        base = next(x["wall_s"] for x in rows if (x["case"], x["seed"], x["starts"], x["batch"]) == (r["case"], r["seed"], 1, "sequential"))
+        base = next(x["wall_s"] for x in rows if (x["case"], x["seed"], x["starts"]) == (r["case"], r["seed"], 1))
         L.append(f"| {r['case']} {r['seed']} | {r['starts']} | {r['kept']} | {r['batch']} | {r['wall_s']:.1f} | "
                  f"{r['wall_s'] / base:.2f} | {r['model_solves']} | {r['cost']:.4f} | {r['cost_truth']:.4f} | "
                  f"{'yes' if r['cost'] <= r['cost_truth'] * (1 + 1e-6) else 'no'} | {r['reached_best']} of {r['kept']} | "
                  f"{r['E_lv_s_ape']:.2f} | {r['E_lv_d_ape']:.2f} | {r['mape']:.2f} |")
     if prow:
-        L += ["", "Patients (healthy D2 seeds 0..N-1, one start each, one after the other, compiled programs shared):", "",
+        L += ["", f"Patients (healthy D2 seeds 0..N-1, one start each, compiled programs shared, `--batch {a.batch}`):", "",
               "| patients | wall s | ratio to one patient | median E_lv_s APE % | median E_lv_d APE % |", "|---|---|---|---|---|"]
         for r in prow:
             L.append(f"| {r['patients']} | {r['wall_s']:.1f} | {r['wall_s'] / prow[0]['wall_s']:.1f} | "
                      f"{r['E_lv_s_ape_median']:.2f} | {r['E_lv_d_ape_median']:.2f} |")
     out = ROOT / "benchmarks" / "results"
-    (out / "multistart.md").write_text("\n".join(L) + "\n")
-    (out / "multistart.json").write_text(json.dumps({"command": cmd, "commit": commit, "rows": rows, "patients": prow},
+    stem = "multistart" + ("" if a.batch == "parallel" else f"_{a.batch}")
+    (out / f"{stem}.md").write_text("\n".join(L) + "\n")
+    (out / f"{stem}.json").write_text(json.dumps({"command": cmd, "commit": commit, "rows": rows, "patients": prow},
                                                     indent=1) + "\n")
     print("\n".join(L))
 

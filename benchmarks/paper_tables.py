@@ -144,6 +144,28 @@ def run_cell(task: dict) -> dict:
             "commit": task["commit"]}
 
 
+def refresh_truth_costs(done: dict, commit: str) -> None:
+    """Recompute ``cost_truth`` of every stored fit in place (``cost_truth_commit`` says when):
+    the same file, unknowns and rules as the fit, no fit."""
+    from cvfit import estimate as E
+    from cvfit import registry as reg
+    from cvfit.schema import load_case
+    from cvfit.synth import synthesize
+
+    pats = {}
+    for i, r in enumerate(done.values()):
+        params = list(reg.PAPER_SUBSET) if r["subset"] == "paper" else list(E.default_parameters())
+        seed = r["seed"]
+        f = (r["case"], r["dataset"], seed)
+        if f not in pats:
+            pats[f] = synthesize(load_case(r["case"]), r["dataset"], seed, noise=seed is not None)
+        pat = pats[f]
+        pr, _ = E.build_problem(pat, params, flows=r["flows"], volumes=r.get("volumes", "measured"),
+                                p_pat=r.get("p_pat", "estimated"))
+        old, r["cost_truth"], r["cost_truth_commit"] = r["cost_truth"], E.truth_cost(pat, pr, params), commit
+        print(f"[{i + 1}/{len(done)}] {key(r)}: cost at truth {old:.6g} -> {r['cost_truth']:.6g}", flush=True)
+
+
 def key(t: dict) -> tuple:
     return (t["case"], t["dataset"], t["method"], t["subset"], t["start"], t["flows"], t.get("volumes", "measured"),
             t.get("p_pat", "estimated"), t["seed"])
@@ -413,6 +435,9 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--fresh", action="store_true", help="ignore fits stored by earlier runs")
     ap.add_argument("--tables-only", action="store_true", help="write the tables from the stored fits, run nothing")
+    ap.add_argument("--refresh-truth-costs", action="store_true",
+                    help="recompute every stored fit's cost at the truth with cvfit.estimate.truth_cost (jitted, as "
+                         "the fits' costs are; fits stored before it have an un-jitted one), then go on")
     a = ap.parse_args()
 
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
@@ -451,6 +476,9 @@ def main() -> None:
             done[key(r)] = r
     elif a.fresh and store.exists():
         store.unlink()
+    if a.refresh_truth_costs:
+        refresh_truth_costs(done, commit)
+        store.write_text("".join(json.dumps(r) + "\n" for r in done.values()))
     todo = [] if a.tables_only else [t for t in tasks if key(t) not in done]
     cost = {"fd-adam": 6, "adam": 2}
     todo.sort(key=lambda t: -cost.get(parse_method(t["method"])[0], 1) * parse_method(t["method"])[2])

@@ -191,14 +191,14 @@ def sensitivity(
 
 @app.command()
 def estimate(
-    patients: Annotated[list[str], typer.Argument(help="Patient file(s) (cvfit.patient/1), or - for stdin. Several files are fitted one after the other with the same compiled programs; --out is then a directory.")],
+    patients: Annotated[list[str], typer.Argument(help="Patient file(s) (cvfit.patient/1), or - for stdin. Several files share the compiled programs and are fitted as --batch says (parallel: as many at once as the CPU has cores); --out is then a directory.")],
     method: Annotated[str, typer.Option("--method", "-m", help="adam-lbfgs (50 Adam steps, then L-BFGS), adam (1000 steps), fd-adam (Adam on finite differences, the study's baseline) or lm (Levenberg-Marquardt, then Gauss-Newton where it stalls).")] = "adam-lbfgs",
     params: Annotated[Optional[str], typer.Option("--params", help="Parameters to estimate: 'default' (the cvfit sensitivity subset), 'paper' (eq. 28) or a comma-separated list. The initial pressures P_PVN, P_SVN, P_PS (and P_PAT with --initial-p-pat estimated) are always estimated.")] = "default",
     start: Annotated[str, typer.Option("--start", help="Starting point: mid (middle of every bound), nominal (registry values) or random (needs --seed).")] = "mid",
     seed: Annotated[Optional[int], typer.Option("--seed", help="Seed for --start random and for the extra --starts.")] = None,
     starts: Annotated[int, typer.Option("--starts", help="Number of starts: --start, then a seeded Latin hypercube, screened as --keep says and run as --batch says; the best is reported.")] = 1,
     keep: Annotated[Optional[int], typer.Option("--keep", help="With --starts N: every start first takes 12 Levenberg-Marquardt iterations (initial volumes held) and only the KEEP lowest-cost ones are fitted to the end (default 2); KEEP >= N fits every start.")] = None,
-    batch: Annotated[str, typer.Option("--batch", help="How --starts run: sequential (fastest on a CPU) or vmap (one batched run; for accelerators).")] = "sequential",
+    batch: Annotated[str, typer.Option("--batch", help="How --starts run: parallel (as many at once as the CPU has cores), sequential (one after the other) or vmap (one batched run; for accelerators).")] = "parallel",
     initial_flows: Annotated[str, typer.Option("--initial-flows", help="Arterial flows Q_SAT, Q_PAT at t = 0: quasi-steady (pressure drop / series resistance at the current estimate) or paper (stroke volume / T, the study's rule).")] = "quasi-steady",
     initial_volumes: Annotated[str, typer.Option("--initial-volumes", help="Chamber volumes at t = 0: estimated (unknowns started at the measured values and bounded to within 25 % of them, held for a first stage of the fit; a volume known only from a scalar counts as one weighted residual when its SD and every channel's noise_sd are stated, else stays at the scalar) or measured (held at the data's values, the study's rule).")] = "estimated",
     initial_p_pat: Annotated[str, typer.Option("--initial-p-pat", help="Pulmonary artery pressure at t = 0: tied (= the estimated pulmonary sinus pressure P_PS(0): the valve is closed at end-diastole, as the study sets P_AS(0) = P_SAT(0); 15 unknowns with --params paper, table 4's rows) or estimated (a separate unknown, eq. 28 as written: 16).")] = "tied",
@@ -211,7 +211,7 @@ def estimate(
     """Estimate LV elastances (and the other parameters) from one measured beat per patient."""
 
     def work():
-        from .estimate import default_parameters, run_estimate
+        from .estimate import default_parameters, run_estimates
         from .schema import Patient, load
         from .solve import SolverOptions
 
@@ -236,8 +236,10 @@ def estimate(
         check_flows(initial_flows)
         check_volumes(initial_volumes)
         check_p_pat(initial_p_pat)
-        if batch not in ("sequential", "vmap"):
-            raise InputError(f"--batch: unknown mode {batch!r}; choose sequential or vmap")
+        from .fit import BATCHES
+
+        if batch not in BATCHES:
+            raise InputError(f"--batch: unknown mode {batch!r}; choose {', '.join(BATCHES)}")
         if start == "random" and seed is None:
             raise InputError("--seed: required with --start random")
         for name, v in (("--rtol", rtol), ("--atol", atol)):
@@ -256,11 +258,10 @@ def estimate(
         pats = [load(Patient, f) for f in patients]  # every file validated before any fit
         from .report import estimate_progress, plot_estimate, print_estimate, print_summary
 
-        results = []
-        for pat in pats:
-            with estimate_progress(enabled=not quiet) as prog:
-                results.append(run_estimate(pat, names, method, start, seed, SolverOptions(rtol=rtol, atol=atol),
-                                            prog, starts, batch, initial_flows, initial_volumes, initial_p_pat, keep))
+        with estimate_progress(enabled=not quiet) as prog:
+            results = run_estimates(pats, names, method, batch, prog, start=start, seed=seed,
+                                    opts=SolverOptions(rtol=rtol, atol=atol), starts=starts, flows=initial_flows,
+                                    volumes=initial_volumes, p_pat=initial_p_pat, keep=keep)
         if not several:
             emit(results[0], out, plot, quiet, plot_estimate, print_estimate)
             return

@@ -530,7 +530,7 @@ DEFAULT_KEEP = 2
 SAME_COST, SAME_Z = 1e-3, 0.02
 
 
-def fit_problem(pr: Problem, Z0, method: str, progress=None, batch: str = "sequential"):
+def fit_problem(pr: Problem, Z0, method: str, progress=None, batch: str = "parallel"):
     """Fit from starts ``Z0``. With estimated initial volumes, in two stages
     (:data:`cvfit.fit.STAGES`): with every volume held at its measured value, then, from there,
     with them free -- for ``lm`` the whole method twice, for ``adam-lbfgs`` the Adam warm-up
@@ -549,7 +549,7 @@ def fit_problem(pr: Problem, Z0, method: str, progress=None, batch: str = "seque
                        list(r1.phases) + [ph._replace(name=ph.name + " (initial volumes free)") for ph in r2.phases])
 
 
-def screen_starts(pr: Problem, Z0, keep: int, progress=None, batch: str = "sequential"):
+def screen_starts(pr: Problem, Z0, keep: int, progress=None, batch: str = "parallel"):
     """The multi-start screen: :data:`cvfit.fit.SCREEN_ITERATIONS` Levenberg-Marquardt
     iterations from every start in ``Z0`` with the initial volumes held, then the ``keep``
     starts with the lowest cost (a non-finite cost ranks last). Returns (kept start indices,
@@ -566,7 +566,7 @@ def screen_starts(pr: Problem, Z0, keep: int, progress=None, batch: str = "seque
 
 def run_estimate(patient: Patient, params, method: str, start: str = "nominal", seed: int | None = None,
                  opts: solve.SolverOptions = solve.SolverOptions(), progress=None, starts: int = 1,
-                 batch: str = "sequential", flows: str = "quasi-steady", volumes: str = "estimated",
+                 batch: str = "parallel", flows: str = "quasi-steady", volumes: str = "estimated",
                  p_pat: str = "tied", keep: int | None = None) -> dict:
     """The whole estimate as a JSON-ready dict. ``starts`` > 1: ``start`` then a Latin
     hypercube (:func:`starting_points`); with ``keep`` < ``starts`` (default: 2) only the
@@ -699,6 +699,22 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     }
     out["timing_s"]["total"] = time.perf_counter() - t_all
     return out
+
+
+def run_estimates(patients, params, method: str, batch: str = "parallel", progress=None, **kw) -> list[dict]:
+    """:func:`run_estimate` for several patients, the compiled programs shared (same shapes
+    compile once). ``batch`` ``parallel``: as many patients at once as the CPU has cores
+    (threads), else one after the other; it is passed on for each patient's starts too."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(p):
+        return run_estimate(p, params, method, progress=progress, batch=batch, **kw)
+
+    if batch == "parallel" and len(patients) > 1:
+        with ThreadPoolExecutor(min(os.cpu_count() or 1, len(patients))) as ex:
+            return list(ex.map(one, patients))
+    return [one(p) for p in patients]
 
 
 if __name__ == "__main__":  # pragma: no cover - maintenance entry point

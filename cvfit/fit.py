@@ -9,7 +9,10 @@ derivative-based methods, 2k + 1 plain solves (batched with ``jax.vmap``) for ``
 
 from __future__ import annotations
 
+import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, NamedTuple
 
 import equinox as eqx
@@ -101,6 +104,7 @@ Progress = Callable[[str, int, float], None]
 
 
 _COMPILED: dict = {}
+_COMPILE_LOCK = threading.Lock()  # starts fitted on parallel threads compile each program once
 
 
 def _aot(tag: str, f, *args):
@@ -109,12 +113,13 @@ def _aot(tag: str, f, *args):
     nothing). Returns (compiled, seconds spent compiling now)."""
     leaves, tree = jax.tree.flatten(eqx.filter(args, eqx.is_array))
     key = (tag, str(tree), tuple((x.shape, str(x.dtype)) for x in leaves))
-    if key in _COMPILED:
-        return _COMPILED[key], 0.0
-    t = time.perf_counter()
-    compiled = eqx.filter_jit(f).lower(*args).compile()
-    _COMPILED[key] = compiled
-    return compiled, time.perf_counter() - t
+    with _COMPILE_LOCK:
+        if key in _COMPILED:
+            return _COMPILED[key], 0.0
+        t = time.perf_counter()
+        compiled = eqx.filter_jit(f).lower(*args).compile()
+        _COMPILED[key] = compiled
+        return compiled, time.perf_counter() - t
 
 
 def _logit(z):
@@ -360,19 +365,29 @@ def fit(pr: Problem, Z0, method: str, progress: Progress | None = None) -> FitRe
     return FitResult(Z, np.array(hist).reshape(len(hist), Z.shape[0]), phases)
 
 
-def fit_starts(pr: Problem, Z0, method: str, progress: Progress | None = None, batch: str = "sequential") -> FitResult:
-    """Several starts: ``vmap`` fits them in one batched run (every model solve a batched
-    diffrax solve); ``sequential`` fits them one after the other with the same compiled steps.
-    On this 2-core CPU a vmapped sensitivity solve of 4 starts took 3.7x one solve and 16 took
-    15.4x (benchmarks/design_measurements.py), and 4 LM starts 29 s batched against 12 s one
-    after another (benchmarks/results/multistart.md as committed in 9104a6e): the batch steps in lockstep, each element's valve
-    events forcing small steps on all. So ``sequential`` is the default here."""
+#: How ``fit_starts`` runs several starts (``cvfit estimate --batch``).
+BATCHES = ("parallel", "sequential", "vmap")
+
+
+def fit_starts(pr: Problem, Z0, method: str, progress: Progress | None = None, batch: str = "parallel") -> FitResult:
+    """Several starts. ``parallel``: each start is its own fit, as many at once as the CPU has
+    cores (threads; a compiled step releases the GIL); ``sequential``: one after the other;
+    ``vmap``: one batched run, every model solve a batched diffrax solve. All three use the
+    same compiled steps per start shape, so a start's result does not depend on the mode except
+    under ``vmap``. On this 2-core CPU a vmapped sensitivity solve of 4 starts took 3.7x one
+    solve and 16 took 15.4x (benchmarks/design_measurements.py), and 4 LM starts 29 s batched
+    against 12 s one after another (benchmarks/results/multistart.md as committed in 9104a6e):
+    the batch steps in lockstep, each element's valve events forcing small steps on all."""
     Z0 = np.atleast_2d(np.asarray(Z0, dtype=float))
+    if batch not in BATCHES:
+        raise ValueError(f"batch must be one of {BATCHES}, got {batch!r}")
     if batch == "vmap" or Z0.shape[0] == 1:
         return fit(pr, Z0, method, progress)
-    if batch != "sequential":
-        raise ValueError(f"batch must be 'vmap' or 'sequential', got {batch!r}")
-    parts = [fit(pr, Z0[j:j + 1], method, progress) for j in range(Z0.shape[0])]
+    if batch == "sequential":
+        parts = [fit(pr, Z0[j:j + 1], method, progress) for j in range(Z0.shape[0])]
+    else:
+        with ThreadPoolExecutor(min(os.cpu_count() or 1, Z0.shape[0])) as ex:
+            parts = list(ex.map(lambda j: fit(pr, Z0[j:j + 1], method, progress), range(Z0.shape[0])))
     T = max(len(r.history) for r in parts)
     hist = np.column_stack([np.concatenate([r.history[:, 0], np.full(T - len(r.history), r.history[-1, 0])])
                             for r in parts])

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 from rich.console import Console
 from rich.table import Table
 
@@ -107,12 +109,14 @@ class estimate_progress:
                            console=Console(stderr=True), transient=True)
         self._p.__enter__()
         self._tasks = {}
+        self._lock = threading.Lock()
         return self
 
     def __call__(self, phase: str, it: int, cost: float):
-        if phase not in self._tasks:
-            self._tasks[phase] = self._p.add_task(phase, total=None, cost=cost)
-        self._p.update(self._tasks[phase], completed=it, cost=cost)
+        with self._lock:  # starts and patients fitted on parallel threads report here too
+            if phase not in self._tasks:
+                self._tasks[phase] = self._p.add_task(phase, total=None, cost=cost)
+            self._p.update(self._tasks[phase], completed=it, cost=cost)
 
     def __exit__(self, *exc):
         if self._p is not None:

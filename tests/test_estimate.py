@@ -369,6 +369,18 @@ def test_multistart_vmap_finds_the_best_minimum(noisy_d2):
     assert np.all(Z[:, 15:] == 0.5)  # the estimated initial volumes start at the data's values
 
 
+def test_parallel_starts_match_sequential_ones(noisy_d2):
+    """Starts fitted on parallel threads give bit-for-bit the results of the same starts fitted
+    one after the other (same compiled programs, no shared state)."""
+    pr, _ = E.build_problem(noisy_d2, PARAMS)
+    pr1 = E.volumes_fixed(pr)
+    Z0 = E.starting_points(pr, PARAMS, "mid", 0, 3)[:, :pr1.lower.shape[0]]
+    a = F.fit_starts(pr1, Z0, "screen", batch="sequential")
+    b = F.fit_starts(pr1, Z0, "screen", batch="parallel")
+    assert np.array_equal(a.z, b.z) and np.array_equal(a.history, b.history)
+    assert [ph.iterations for ph in a.phases] == [ph.iterations for ph in b.phases]
+
+
 def test_multistart_screen_fits_only_the_best_starts(noisy_d2):
     """Four starts, screened, two kept (the default): the kept ones are the two lowest screen
     costs, only they have a final cost, the best is the lowest of those, and the reported
