@@ -520,9 +520,10 @@ def starting_points(pr: Problem, params, start: str, seed: int | None, starts: i
     return np.vstack([z0, np.hstack([0.05 + 0.9 * lhs, np.tile(z0[k:], (starts - 1, 1))])])
 
 
-#: Starts fitted to the end after the multi-start screen unless ``--keep`` says otherwise: the
-#: best 2 of 16 after :data:`cvfit.fit.SCREEN_ITERATIONS` iterations included a start that
-#: reached the best of all 16 in each trial of :data:`cvfit.fit.SCREEN_ITERATIONS`'s note.
+#: Starts fitted to the end after the multi-start screen unless ``--keep`` says otherwise (see
+#: :data:`cvfit.fit.SCREEN_ITERATIONS`): two, so that "how many reached the same minimum" still
+#: means something; keeping 1 would have lost aortic stenosis seed 7's best basin in the replay
+#: of that note.
 DEFAULT_KEEP = 2
 
 #: Two starts reached "the same minimum" when their costs agree to this relative tolerance and
