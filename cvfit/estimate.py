@@ -521,9 +521,10 @@ def starting_points(pr: Problem, params, start: str, seed: int | None, starts: i
 
 
 #: Starts fitted to the end after the multi-start screen unless ``--keep`` says otherwise (see
-#: :data:`cvfit.fit.SCREEN_ITERATIONS`): two, so that "how many reached the same minimum" still
-#: means something; keeping 1 would have lost aortic stenosis seed 7's best basin in the replay
-#: of that note.
+#: :data:`cvfit.fit.SCREEN_ITERATIONS`): the ``--start`` point and the best other. Keeping the 2
+#: lowest screen costs whatever they were lost the `mid` fit's basin on healthy D2 seed 7 (cost
+#: 0.0595, below the truth's 0.0638, became 0.1003: benchmarks/results/multistart_screen_best2.jsonl,
+#: lm/16k2 at c53d3e6); the `--start` point is therefore always kept.
 DEFAULT_KEEP = 2
 
 #: Two starts reached "the same minimum" when their costs agree to this relative tolerance and
@@ -552,16 +553,19 @@ def fit_problem(pr: Problem, Z0, method: str, progress=None, batch: str = "paral
 
 def screen_starts(pr: Problem, Z0, keep: int, progress=None, batch: str = "parallel"):
     """The multi-start screen: :data:`cvfit.fit.SCREEN_ITERATIONS` Levenberg-Marquardt
-    iterations from every start in ``Z0`` with the initial volumes held, then the ``keep``
-    starts with the lowest cost (a non-finite cost ranks last). Returns (kept start indices,
-    ascending; the screened points, (N, k); the screen's FitResult)."""
+    iterations from every start in ``Z0`` with the initial volumes held, then ``keep`` starts
+    to fit to the end: start 0 (the ``--start`` point, so that more starts never lose what one
+    start finds) and the ``keep`` - 1 others with the lowest cost (a non-finite cost ranks
+    last). Returns (kept start indices, ascending; the screened points, (N, k); the screen's
+    FitResult)."""
     from . import fit as F
 
     pr1 = volumes_fixed(pr) if pr.volumes else pr
     k1 = pr1.lower.shape[0]
     r = F.fit_starts(pr1, Z0[:, :k1], "screen", progress, batch)
     c = r.history[-1] if len(r.history) else np.full(Z0.shape[0], np.inf)
-    kept = np.sort(np.argsort(np.where(np.isfinite(c), c, np.inf), kind="stable")[:keep])
+    others = 1 + np.argsort(np.where(np.isfinite(c[1:]), c[1:], np.inf), kind="stable")[:keep - 1]
+    kept = np.sort(np.concatenate([[0], others]).astype(int))
     return kept, np.hstack([r.z, Z0[:, k1:]]), r
 
 

@@ -161,7 +161,7 @@ def print_estimate(res: dict) -> None:
         n_fit = len(ms.get("kept", range(ms["starts"])))
         head = f"{ms['starts']} starts"
         if ms.get("screen_iterations"):
-            head += (f" screened ({ms['screen_iterations']} Levenberg-Marquardt iterations each), the {n_fit} lowest-cost "
+            head += (f" screened ({ms['screen_iterations']} Levenberg-Marquardt iterations each), {n_fit} "
                      f"(#{', #'.join(str(j) for j in ms['kept'])}) fitted to the end")
         c.print(f"{head}: best is #{ms['best']}; {ms['reached_best_minimum']} of {n_fit} reached "
                 f"the same minimum ({ms['same_minimum_rule']})", highlight=False)

@@ -382,14 +382,14 @@ def test_parallel_starts_match_sequential_ones(noisy_d2):
 
 
 def test_multistart_screen_fits_only_the_best_starts(noisy_d2):
-    """Four starts, screened, two kept (the default): the kept ones are the two lowest screen
-    costs, only they have a final cost, the best is the lowest of those, and the reported
-    history and phases begin with the best start's screen."""
+    """Four starts, screened, two kept (the default): the --start point and the other with the
+    lowest screen cost; only they have a final cost, the best is the lower of the two, and the
+    reported history and phases begin with the best start's screen."""
     r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=4)
     ms = r["multistart"]
     screen = np.array(ms["screen_costs"], dtype=float)
     assert ms["screen_iterations"] == F.SCREEN_ITERATIONS and len(ms["kept"]) == E.DEFAULT_KEEP == 2
-    assert ms["kept"] == sorted(np.argsort(screen)[:2].tolist())
+    assert ms["kept"] == [0, 1 + int(np.argmin(screen[1:]))]
     final = ms["final_costs"]
     assert [j for j in range(4) if final[j] is not None] == ms["kept"]
     assert ms["best"] in ms["kept"] and r["cost"] == pytest.approx(min(final[j] for j in ms["kept"]))
