@@ -521,10 +521,11 @@ def starting_points(pr: Problem, params, start: str, seed: int | None, starts: i
 
 
 #: Starts fitted to the end after the multi-start screen unless ``--keep`` says otherwise (see
-#: :data:`cvfit.fit.SCREEN_ITERATIONS`): the ``--start`` point and the best other. Keeping the 2
-#: lowest screen costs whatever they were lost the `mid` fit's basin on healthy D2 seed 7 (cost
-#: 0.0595, below the truth's 0.0638, became 0.1003: benchmarks/results/multistart_screen_best2.jsonl,
-#: lm/16k2 at c53d3e6); the `--start` point is therefore always kept.
+#: :data:`cvfit.fit.SCREEN_ITERATIONS`): the ``--start`` point and the best other, so that more
+#: starts never end above what ``--starts 1`` finds (test). Keeping the 2 lowest screen costs
+#: whatever they were lost the `mid` fit's basin on healthy D2 seed 7 (cost 0.0595, below the
+#: truth's 0.0638, became 0.1003: benchmarks/results/multistart_screen_best2.jsonl, lm/16k2 at
+#: c53d3e6).
 DEFAULT_KEEP = 2
 
 #: Two starts reached "the same minimum" when their costs agree to this relative tolerance and
@@ -557,7 +558,8 @@ def screen_starts(pr: Problem, Z0, keep: int, progress=None, batch: str = "paral
     to fit to the end: start 0 (the ``--start`` point, so that more starts never lose what one
     start finds) and the ``keep`` - 1 others with the lowest cost (a non-finite cost ranks
     last). Returns (kept start indices, ascending; the screened points, (N, k); the screen's
-    FitResult)."""
+    FitResult). The screen only chooses: :func:`run_estimate` fits the kept starts from their
+    starting points."""
     from . import fit as F
 
     pr1 = volumes_fixed(pr) if pr.volumes else pr
@@ -575,8 +577,8 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
                  p_pat: str = "tied", keep: int | None = None) -> dict:
     """The whole estimate as a JSON-ready dict. ``starts`` > 1: ``start`` then a Latin
     hypercube (:func:`starting_points`); with ``keep`` < ``starts`` (default: 2) only the
-    ``keep`` best after the screen (:func:`screen_starts`) are fitted to the end, ``keep`` >=
-    ``starts`` fits every start."""
+    ``keep`` chosen by the screen (:func:`screen_starts`) are fitted, each from its starting
+    point, ``keep`` >= ``starts`` fits every start."""
     import time
 
     from . import fit as F
@@ -592,23 +594,27 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         raise InputError(f"--keep: must be >= 1, got {keep}")
     pr, ic = build_problem(patient, params, opts, flows, volumes, p_pat)
     Z0 = starting_points(pr, params, start, seed, starts)
-    kept, Zfit, scr = np.arange(starts), Z0, None
+    kept, scr = np.arange(starts), None
     if keep < starts:
-        kept, Zs, scr = screen_starts(pr, Z0, keep, progress, batch)
-        Zfit = Zs[kept]
-    res = fit_problem(pr, Zfit, method, progress, batch)
+        kept, _, scr = screen_starts(pr, Z0, keep, progress, batch)
+    # each kept start is fitted from its own starting point, exactly as a fit of that start
+    # alone would be: continuing from the screened point instead (LM restarted with its initial
+    # damping) took healthy D2 seed 7's `mid` fit from cost 0.0595 to 0.1003
+    res = fit_problem(pr, Z0[kept], method, progress, batch)
     final = res.history[-1] if len(res.history) else np.full(len(kept), np.nan)
     b = int(np.nanargmin(final))  # among the fitted starts
     best = int(kept[b])  # among all starts
     z, z0 = res.z[b], Z0[best]
     same = [int(kept[j]) for j in range(len(kept)) if abs(final[j] - final[b]) <= SAME_COST * final[b]
             and np.max(np.abs(res.z[j] - z)) <= SAME_Z]
-    history = res.history[:, b] if scr is None else np.concatenate([scr.history[:, best], res.history[:, b]])
-    phases = [(ph, best) for ph in (scr.phases if scr is not None else [])] + [(ph, b) for ph in res.phases]
+    history = res.history[:, b]
+    phases = [(ph, b) for ph in res.phases]
     final_all = np.full(starts, np.nan)
     final_all[kept] = final
     solves_all = sum(int(np.sum(ph.evaluations)) for ph in res.phases) + (
         0 if scr is None else sum(int(np.sum(ph.evaluations)) for ph in scr.phases))
+    screen_time = {"compile": 0.0, "run": 0.0} if scr is None else {
+        "compile": sum(ph.compile_s for ph in scr.phases), "run": sum(ph.run_s for ph in scr.phases)}
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
     theta = lo + z * (hi - lo)
     theta0 = lo + z0 * (hi - lo)
@@ -683,8 +689,8 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             "scaled_starts": [[float(v) for v in row] for row in Z0],
         },
         "timing_s": {
-            "compile": float(sum(ph.compile_s for ph, _ in phases)),
-            "run": float(sum(ph.run_s for ph, _ in phases)),
+            "compile": float(screen_time["compile"] + sum(ph.compile_s for ph, _ in phases)),
+            "run": float(screen_time["run"] + sum(ph.run_s for ph, _ in phases)),
         },
         "initial_state": {s: float(v) for s, v in zip(reg.STATES, np.asarray(x0))},
         "initial_state_source": ic.source,

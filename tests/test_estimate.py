@@ -384,8 +384,9 @@ def test_parallel_starts_match_sequential_ones(noisy_d2):
 def test_multistart_screen_fits_only_the_best_starts(noisy_d2):
     """Four starts, screened, two kept (the default): the --start point and the other with the
     lowest screen cost; only they have a final cost, the best is the lower of the two, and the
-    reported history and phases begin with the best start's screen."""
+    --start point's fit is exactly the one-start fit, so more starts never end above it."""
     r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=4)
+    r1 = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1)
     ms = r["multistart"]
     screen = np.array(ms["screen_costs"], dtype=float)
     assert ms["screen_iterations"] == F.SCREEN_ITERATIONS and len(ms["kept"]) == E.DEFAULT_KEEP == 2
@@ -393,10 +394,9 @@ def test_multistart_screen_fits_only_the_best_starts(noisy_d2):
     final = ms["final_costs"]
     assert [j for j in range(4) if final[j] is not None] == ms["kept"]
     assert ms["best"] in ms["kept"] and r["cost"] == pytest.approx(min(final[j] for j in ms["kept"]))
-    assert r["phases"][0]["name"].startswith("screen") and r["phases"][0]["iterations"] == F.SCREEN_ITERATIONS
+    assert final[0] == r1["cost"] and r["cost"] <= r1["cost"]
     assert len(r["cost_history"]) >= r["iterations"]  # a start that stopped first is padded with its last cost
-    assert r["cost_history"][F.SCREEN_ITERATIONS - 1] == pytest.approx(screen[ms["best"]])
-    assert ms["model_solves_all_starts"] >= 4 * F.SCREEN_ITERATIONS + r["function_evaluations"] - F.SCREEN_ITERATIONS - 1
+    assert ms["model_solves_all_starts"] >= 4 * (F.SCREEN_ITERATIONS + 1) + r["function_evaluations"]
 
 
 def test_several_patients_write_one_result_each_and_a_summary(tmp_path):
