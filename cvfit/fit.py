@@ -74,11 +74,12 @@ LM_MAX = 100
 GN_FIRST_ORDER, STATIONARY, STATIONARY_STEPS = 1e-2, 1e-6, 10
 #: Multi-start screen (``cvfit estimate --starts N --keep K``): every start first takes this many
 #: Levenberg-Marquardt iterations (initial volumes held, the same compiled step as ``lm``'s first
-#: stage), and only the K with the lowest cost then run the whole method. On five D2 files, four
-#: with a `mid` fit in a local minimum, 16 starts with 2 kept reached the best cost of 16 full
-#: fits on 4 and took 1.9-2.9x one fit on 2 cores (16 full fits: 9.9-13.7x;
-#: benchmarks/results/multistart.md). Replaying 16 full fits' histories (an uncommitted trial),
-#: 6 or 8 iterations ranked the good starts of aortic stenosis seed 7 too low (docs/model.md 32a).
+#: stage); the ``--start`` point and the K - 1 others with the lowest cost are then fitted with
+#: the whole method from their starting points. On six D2 files, five with a `mid` fit in a
+#: local minimum, 16 starts with 2 kept reached the best cost of 16 full fits on 5 and took
+#: 1.8-2.4x one fit on 2 cores (16 full fits: 8.3-13.0x; benchmarks/results/multistart.md).
+#: Replaying 16 full fits' histories (an uncommitted trial), 6 or 8 iterations ranked the good
+#: starts of aortic stenosis seed 7 too low (docs/model.md 32a).
 SCREEN_ITERATIONS = 12
 
 
