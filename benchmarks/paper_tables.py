@@ -166,6 +166,12 @@ def refresh_truth_costs(done: dict, commit: str) -> None:
         print(f"[{i + 1}/{len(done)}] {key(r)}: cost at truth {old:.6g} -> {r['cost_truth']:.6g}", flush=True)
 
 
+def covered(r: dict, a) -> bool:
+    """Whether stored fit ``r`` was run under the rules the tables of this invocation cover."""
+    return (r["start"] == a.start and r["flows"] == a.initial_flows and r.get("volumes", "measured") == a.initial_volumes
+            and r.get("p_pat", "estimated") == a.initial_p_pat)
+
+
 def key(t: dict) -> tuple:
     return (t["case"], t["dataset"], t["method"], t["subset"], t["start"], t["flows"], t.get("volumes", "measured"),
             t.get("p_pat", "estimated"), t["seed"])
@@ -436,8 +442,9 @@ def main() -> None:
     ap.add_argument("--fresh", action="store_true", help="ignore fits stored by earlier runs")
     ap.add_argument("--tables-only", action="store_true", help="write the tables from the stored fits, run nothing")
     ap.add_argument("--refresh-truth-costs", action="store_true",
-                    help="recompute every stored fit's cost at the truth with cvfit.estimate.truth_cost (jitted, as "
-                         "the fits' costs are; fits stored before it have an un-jitted one), then go on")
+                    help="recompute the cost at the truth of the stored fits these tables cover with "
+                         "cvfit.estimate.truth_cost (jitted, as the fits' costs are; fits stored before it have an "
+                         "un-jitted one), then go on")
     a = ap.parse_args()
 
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
@@ -476,8 +483,8 @@ def main() -> None:
             done[key(r)] = r
     elif a.fresh and store.exists():
         store.unlink()
-    if a.refresh_truth_costs:
-        refresh_truth_costs(done, commit)
+    if a.refresh_truth_costs:  # the fits these tables cover; older rules' fits keep their values
+        refresh_truth_costs({k: r for k, r in done.items() if covered(r, a)}, commit)
         store.write_text("".join(json.dumps(r) + "\n" for r in done.values()))
     todo = [] if a.tables_only else [t for t in tasks if key(t) not in done]
     cost = {"fd-adam": 6, "adam": 2}
@@ -502,8 +509,7 @@ def main() -> None:
                       f"cost {r['cost']:.4g} (truth {r['cost_truth']:.4g}) {r['wall_s']:.0f} s", flush=True)
     wall = time.perf_counter() - t0
     # the tables cover every stored fit of this start and flow rule (this run's and earlier runs')
-    recs = [r for r in done.values() if r["start"] == a.start and r["flows"] == a.initial_flows
-            and r.get("volumes", "measured") == a.initial_volumes and r.get("p_pat", "estimated") == a.initial_p_pat]
+    recs = [r for r in done.values() if covered(r, a)]
     commits = sorted({r["commit"] for r in recs})
     md, res = tables(recs, a, commits, wall)
     stem = ("paper_tables" + ("" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")
