@@ -11,7 +11,7 @@ first healthy D2 seed and two seeds whose `mid` fit ends in a local minimum
 (benchmarks/results/paper_tables.md). For each instance and config: wall time and its ratio to
 the one-start fit of the same instance, model solves over all starts, the best cost against the
 cost at the truth, and the elastance APEs and MAPE. Everything is compiled before timing (a
-2-start, 1-kept run of a separate seed). Patients: healthy D2 seeds 0..N-1 fitted with the same
+3-start, 2-kept run of a separate seed). Patients: healthy D2 seeds 0..N-1 fitted with the same
 compiled programs as ``cvfit estimate a.json b.json ... --batch B`` does. Writes
 ``benchmarks/results/multistart.md`` / ``.json`` (``multistart_<batch>.*`` for a ``--batch``
 other than parallel). Run it on an otherwise idle machine: ``parallel`` uses every core.
@@ -59,7 +59,7 @@ def main() -> None:
     configs = [c for c in a.configs.split(",") if c]
     if "1" not in configs:
         configs.insert(0, "1")  # the denominator of every ratio
-    run_estimate(synthesize(load_case("healthy"), "D2", 999), params, a.method, start="mid", seed=0, starts=2, keep=1)
+    run_estimate(synthesize(load_case("healthy"), "D2", 999), params, a.method, start="mid", seed=0, starts=3, keep=2)
 
     def one(pat, cfg, batch):
         n, k = parse_config(cfg)

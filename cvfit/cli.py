@@ -229,8 +229,8 @@ def estimate(
             raise InputError(f"--seed: must be >= 0, got {seed}")
         if starts < 1 or starts > 256:
             raise InputError(f"--starts: must be in 1..256, got {starts}")
-        if keep is not None and keep < 1:
-            raise InputError(f"--keep: must be >= 1, got {keep}")
+        if keep is not None and (keep < 1 or (starts > 1 and keep < 2)):
+            raise InputError(f"--keep: must be >= 2 with --starts > 1 (the --start point and at least one other), got {keep}")
         from .estimate import check_flows, check_p_pat, check_volumes
 
         check_flows(initial_flows)

@@ -554,12 +554,11 @@ def fit_problem(pr: Problem, Z0, method: str, progress=None, batch: str = "paral
 
 def screen_starts(pr: Problem, Z0, keep: int, progress=None, batch: str = "parallel"):
     """The multi-start screen: :data:`cvfit.fit.SCREEN_ITERATIONS` Levenberg-Marquardt
-    iterations from every start in ``Z0`` with the initial volumes held, then ``keep`` starts
-    to fit to the end: start 0 (the ``--start`` point, so that more starts never lose what one
-    start finds) and the ``keep`` - 1 others with the lowest cost (a non-finite cost ranks
-    last). Returns (kept start indices, ascending; the screened points, (N, k); the screen's
+    iterations from every start in ``Z0`` with the initial volumes held, then the ``keep``
+    starts to fit: start 0 (the ``--start`` point) and the ``keep`` - 1 others with the lowest
+    cost (a non-finite cost ranks last). Returns (kept start indices, ascending; the screen's
     FitResult). The screen only chooses: :func:`run_estimate` fits the kept starts from their
-    starting points."""
+    starting points, so start 0's fit is the one-start fit and more starts never end above it."""
     from . import fit as F
 
     pr1 = volumes_fixed(pr) if pr.volumes else pr
@@ -568,7 +567,7 @@ def screen_starts(pr: Problem, Z0, keep: int, progress=None, batch: str = "paral
     c = r.history[-1] if len(r.history) else np.full(Z0.shape[0], np.inf)
     others = 1 + np.argsort(np.where(np.isfinite(c[1:]), c[1:], np.inf), kind="stable")[:keep - 1]
     kept = np.sort(np.concatenate([[0], others]).astype(int))
-    return kept, np.hstack([r.z, Z0[:, k1:]]), r
+    return kept, r
 
 
 def run_estimate(patient: Patient, params, method: str, start: str = "nominal", seed: int | None = None,
@@ -589,14 +588,14 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     params = list(params)
     if starts < 1:
         raise InputError(f"--starts: must be >= 1, got {starts}")
+    if keep is not None and (keep < 1 or (starts > 1 and keep < 2)):
+        raise InputError(f"--keep: must be >= 2 with --starts > 1 (the --start point and at least one other), got {keep}")
     keep = min(DEFAULT_KEEP if keep is None else keep, starts)
-    if keep < 1:
-        raise InputError(f"--keep: must be >= 1, got {keep}")
     pr, ic = build_problem(patient, params, opts, flows, volumes, p_pat)
     Z0 = starting_points(pr, params, start, seed, starts)
     kept, scr = np.arange(starts), None
     if keep < starts:
-        kept, _, scr = screen_starts(pr, Z0, keep, progress, batch)
+        kept, scr = screen_starts(pr, Z0, keep, progress, batch)
     # each kept start is fitted from its own starting point, exactly as a fit of that start
     # alone would be: continuing from the screened point instead (LM restarted with its initial
     # damping) took healthy D2 seed 7's `mid` fit from cost 0.0595 to 0.1003

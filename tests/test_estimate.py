@@ -322,7 +322,7 @@ def test_non_finite_and_negative_volume(tmp_path):
     (["--initial-flows", "mean"], "--initial-flows: unknown rule 'mean'"),
     (["--initial-volumes", "free"], "--initial-volumes: unknown rule 'free'"),
     (["--initial-p-pat", "free"], "--initial-p-pat: unknown rule 'free'"),
-    (["--starts", "4", "--keep", "0"], "--keep: must be >= 1, got 0"),
+    (["--starts", "4", "--keep", "1"], "--keep: must be >= 2 with --starts > 1"),
     (["--plot", "x.jpg"], "--plot: x.jpg must end in .png"),
     (["--plot", "/nonexistent/dir/x.png"], "--plot: directory /nonexistent/dir does not exist"),
 ])
