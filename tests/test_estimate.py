@@ -381,7 +381,7 @@ def test_parallel_starts_match_sequential_ones(noisy_d2):
     assert [ph.iterations for ph in a.phases] == [ph.iterations for ph in b.phases]
 
 
-def test_multistart_screen_fits_only_the_best_starts(noisy_d2):
+def test_multistart_screen_keeps_the_start_and_the_best_other(noisy_d2):
     """Four starts, screened, two kept (the default): the --start point and the other with the
     lowest screen cost; only they have a final cost, the best is the lower of the two, and the
     --start point's fit is exactly the one-start fit, so more starts never end above it."""
