@@ -229,10 +229,9 @@ def estimate(
             raise InputError(f"--seed: must be >= 0, got {seed}")
         if starts < 1 or starts > 256:
             raise InputError(f"--starts: must be in 1..256, got {starts}")
-        if keep is not None and (keep < 1 or (starts > 1 and keep < 2)):
-            raise InputError(f"--keep: must be >= 2 with --starts > 1 (the --start point and at least one other), got {keep}")
-        from .estimate import check_flows, check_p_pat, check_volumes
+        from .estimate import check_flows, check_keep, check_p_pat, check_volumes
 
+        check_keep(starts, keep)
         check_flows(initial_flows)
         check_volumes(initial_volumes)
         check_p_pat(initial_p_pat)

@@ -415,8 +415,9 @@ def truth_cost(patient: Patient, pr: Problem, params) -> float:
     """The cost (eq. 19-22) at a synthetic file's truth (:func:`truth_point`), one plain solve.
     A fit that ends above it is in a local minimum or unfinished; below it, the rest of its
     error is the noise's. Jitted, as the fits' costs are: on healthy D2 seed 0 the un-jitted
-    value differs by 1.6e-3 relative (0.067740 vs 0.067633), the adaptive solve turning
-    round-off in the initial state into a different step sequence."""
+    value paper_tables stored before ``--refresh-truth-costs`` was 0.067740, this one 0.067633
+    (1.6e-3 relative), the adaptive solve turning round-off in the initial state into a
+    different step sequence."""
     return float(jax.jit(cost)(jnp.asarray(truth_point(patient, pr, params)), pr))
 
 
@@ -552,6 +553,13 @@ def fit_problem(pr: Problem, Z0, method: str, progress=None, batch: str = "paral
                        list(r1.phases) + [ph._replace(name=ph.name + " (initial volumes free)") for ph in r2.phases])
 
 
+def check_keep(starts: int, keep: int | None) -> None:
+    """InputError unless ``keep`` (None: :data:`DEFAULT_KEEP`) can be used with ``starts``: with
+    several starts the ``--start`` point and at least one other are fitted."""
+    if keep is not None and (keep < 1 or (starts > 1 and keep < 2)):
+        raise InputError(f"--keep: must be >= 2 with --starts > 1 (the --start point and at least one other), got {keep}")
+
+
 def screen_starts(pr: Problem, Z0, keep: int, progress=None, batch: str = "parallel"):
     """The multi-start screen: :data:`cvfit.fit.SCREEN_ITERATIONS` Levenberg-Marquardt
     iterations from every start in ``Z0`` with the initial volumes held, then the ``keep``
@@ -588,8 +596,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     params = list(params)
     if starts < 1:
         raise InputError(f"--starts: must be >= 1, got {starts}")
-    if keep is not None and (keep < 1 or (starts > 1 and keep < 2)):
-        raise InputError(f"--keep: must be >= 2 with --starts > 1 (the --start point and at least one other), got {keep}")
+    check_keep(starts, keep)
     keep = min(DEFAULT_KEEP if keep is None else keep, starts)
     pr, ic = build_problem(patient, params, opts, flows, volumes, p_pat)
     Z0 = starting_points(pr, params, start, seed, starts)
