@@ -39,6 +39,7 @@ import datetime
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -168,13 +169,50 @@ def refresh_truth_costs(done: dict, commit: str) -> None:
 
 def covered(r: dict, a) -> bool:
     """Whether stored fit ``r`` was run under the rules the tables of this invocation cover."""
+    return same_rules(r, a) and lbfgs_max(r) == current_lbfgs_max(r["method"])
+
+
+def same_rules(r: dict, a) -> bool:
+    """Whether ``r`` ran from this invocation's start and initial-state rules (any L-BFGS limit)."""
     return (r["start"] == a.start and r["flows"] == a.initial_flows and r.get("volumes", "measured") == a.initial_volumes
             and r.get("p_pat", "estimated") == a.initial_p_pat)
 
 
+#: L-BFGS's step limit before cvfit.fit.LBFGS_MAX existed (cvfit.fit.QN_MAX): fits stored without
+#: ``lbfgs_max`` ran under it.
+OLD_LBFGS_MAX = 500
+
+
+def lbfgs_max(t: dict) -> int | None:
+    """The L-BFGS step limit fit ``t`` ran (or runs) under; None for a method without L-BFGS."""
+    if parse_method(t["method"])[0] != "adam-lbfgs":
+        return None
+    return t.get("lbfgs_max", OLD_LBFGS_MAX)
+
+
+def current_lbfgs_max(method: str) -> int | None:
+    from cvfit import fit as F
+
+    return F.LBFGS_MAX if parse_method(method)[0] == "adam-lbfgs" else None
+
+
+def workers(r: dict) -> int:
+    """How many fits ran at once when ``r`` was run (from its command where not stored)."""
+    if "workers" in r:
+        return r["workers"]
+    m = re.search(r"--workers (\d+)", r["command"])
+    return int(m.group(1)) if m else 2  # the option's default
+
+
+def _last_stop(r: dict) -> str:
+    """Why the last optimiser phase of fit ``r`` stopped (its best start's, for several starts)."""
+    s = r["stopped_by"][-1]
+    return s if isinstance(s, str) else s[0]
+
+
 def key(t: dict) -> tuple:
     return (t["case"], t["dataset"], t["method"], t["subset"], t["start"], t["flows"], t.get("volumes", "measured"),
-            t.get("p_pat", "estimated"), t["seed"])
+            t.get("p_pat", "estimated"), t["seed"], lbfgs_max(t))
 
 
 # ---- tables ---------------------------------------------------------------------------------------
@@ -190,7 +228,7 @@ def _ms(vals):
     return f"{np.mean(v):.2f}" if len(v) == 1 else f"{np.mean(v):.2f} ± {np.std(v):.2f}"
 
 
-def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[str, dict]:
+def tables(recs: list[dict], a, commits: list[str], wall_total: float, superseded: list[dict] = ()) -> tuple[str, dict]:
     noisy = [r for r in recs if r["seed"] is not None]
     clean = [r for r in recs if r["seed"] is None]
     cases = [c for c in CASES if any(r["case"] == c for r in recs)]
@@ -224,7 +262,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
     L = ["# The study's tables 4 and 5, reproduced", "",
          "Commands (each stored fit names the one that ran it; the tables cover all of them): "
          + "; ".join(f"`{c}`" for c in cmds) + f" · commit{'s' if len(commits) > 1 else ''} {', '.join(commits)} · "
-         f"{platform.machine()} {os.cpu_count()} cores, {a.workers} worker process(es) · "
+         f"{platform.machine()} {os.cpu_count()} cores, fits run {'/'.join(map(str, sorted({workers(r) for r in recs})))} at once (`--workers`) · "
          f"{datetime.date.today().isoformat()} · this run's wall time {wall_total / 60:.1f} min "
          f"(fits reused from earlier runs of the same cells are not timed again).", "",
          f"Cells: mean ± SD over the noise seeds stored for the cell (seeds {seeds[0]}..{seeds[-1]}; how many "
@@ -283,17 +321,17 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
 
     # run time
     L += ["## Run time per fit (mean over all cells of the method)", "",
-          "| method | fits | wall s | compile s | iterations | model solves | study: iterations, wall s (M1) |",
-          "|---|---|---|---|---|---|---|"]
+          "| method | fits | fits at once | wall s | compile s | iterations | model solves | study: iterations, wall s (M1) |",
+          "|---|---|---|---|---|---|---|---|"]
     for m in methods:
         rs = sel(method=m, subset="paper")
         if not rs:
             continue
         sm = STUDY_TIME.get(STUDY_METHOD.get(m, ""))
-        L.append(f"| {m} | {len(rs)} | {np.mean([r['wall_s'] for r in rs]):.1f} | {np.mean([r['compile_s'] for r in rs]):.1f} | "
+        L.append(f"| {m} | {len(rs)} | {'/'.join(map(str, sorted({workers(r) for r in rs})))} | {np.mean([r['wall_s'] for r in rs]):.1f} | {np.mean([r['compile_s'] for r in rs]):.1f} | "
                  f"{np.mean([r['iterations'] for r in rs]):.0f} | {np.mean([r['evaluations'] for r in rs]):.0f} | "
                  f"{'-' if sm is None else f'{sm[0]}, {sm[1]:g}'} |")
-    L += ["", f"Timings are per fit with {a.workers} fit(s) running at once on the {os.cpu_count()} cores; "
+    L += ["", f"Timings are per fit with `fits at once` fits running at once on the {os.cpu_count()} cores; "
           "`model solves` counts one sensitivity solve (or, for fd-adam, one batch of 2k + 1 plain solves) per "
           "evaluation.", ""]
 
@@ -372,6 +410,32 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float) -> tuple[
                         return " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d")) if rs else "-"
                     L.append(f"| {c} | {d} | {m} | {_ms([r['mape_all'] for r in rp])} | {_ms([r['mape_all'] for r in rd])} | "
                              f"{el(rp)} | {el(rd)} |")
+        L.append("")
+
+    # L-BFGS to its own test against the fits stored under the older step limit, seed for seed
+    pairs = {}
+    for r in superseded:
+        new_r = next((x for x in recs if x["method"] == r["method"] and x["subset"] == r["subset"]
+                      and (x["case"], x["dataset"], x["seed"]) == (r["case"], r["dataset"], r["seed"])), None)
+        if new_r is not None and r["seed"] is not None:
+            pairs.setdefault((r["case"], r["dataset"], r["method"], lbfgs_max(r), lbfgs_max(new_r)), []).append((r, new_r))
+    if pairs:
+        L += ["## L-BFGS to its own test against the old step limit", "",
+              "The same files, start and rules, seed for seed: adam-lbfgs with L-BFGS stopped at the old limit "
+              "(stored fits) and with the current one (`cvfit.fit.LBFGS_MAX`). `by its test` = fits whose L-BFGS "
+              "stopped by its convergence test, not by the limit; costs are relative to the cost at the truth.", "",
+              "| case | dataset | method | limit | seeds | iterations (mean; max) | by its test | cost / truth's (median) | fits at or below the truth's cost | MAPE | E_lv_s / E_lv_d median APE | wall s |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for (c, d, m, lo, hi), ps in pairs.items():
+            for lim, rs in ((lo, [p[0] for p in ps]), (hi, [p[1] for p in ps])):
+                its = [r["iterations"] for r in rs]
+                test = sum(not _last_stop(r).startswith("iteration limit") for r in rs)
+                ratio = np.median([r["cost"] / r["cost_truth"] for r in rs])
+                below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
+                el = " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d"))
+                L.append(f"| {c} | {d} | {m} | {lim} | {len(rs)} | {np.mean(its):.0f}; {max(its)} | {test}/{len(rs)} | "
+                         f"{ratio:.4f} | {below}/{len(rs)} | {_ms([r['mape_table4'] for r in rs])} | {el} | "
+                         f"{np.mean([r['wall_s'] for r in rs]):.1f} |")
         L.append("")
 
     # bar summary
@@ -457,8 +521,8 @@ def main() -> None:
     def add(case, ds, m, subset, seed):
         tasks.append({"case": case, "dataset": ds, "method": m, "subset": subset, "start": a.start, "seed": seed,
                       "flows": a.initial_flows, "volumes": a.initial_volumes, "p_pat": a.initial_p_pat,
-                      "commit": commit,
-                      "command": cmd})
+                      "commit": commit, "command": cmd, "workers": a.workers,
+                      **({} if current_lbfgs_max(m) is None else {"lbfgs_max": current_lbfgs_max(m)})})
 
     if a.quick:
         for c in CASES:
@@ -510,8 +574,9 @@ def main() -> None:
     wall = time.perf_counter() - t0
     # the tables cover every stored fit of this start and flow rule (this run's and earlier runs')
     recs = [r for r in done.values() if covered(r, a)]
+    superseded = [r for r in done.values() if same_rules(r, a) and not covered(r, a)]
     commits = sorted({r["commit"] for r in recs})
-    md, res = tables(recs, a, commits, wall)
+    md, res = tables(recs, a, commits, wall, superseded)
     stem = ("paper_tables" + ("" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")
             + ("" if a.initial_p_pat == "tied" else f"_p-pat-{a.initial_p_pat}"))
     pngs = history_plots(recs, stem)

@@ -41,6 +41,11 @@ ADAM_ITERS = 1000  # the study's Adam-only and FD runs
 #: Adam stops early when the cost has fallen by less than this fraction over ADAM_WINDOW steps.
 ADAM_FTOL, ADAM_WINDOW = 1e-6, 50
 QN_RTOL, QN_ATOL, QN_MAX = 1e-7, 1e-9, 500  # L-BFGS and LM termination (optimistix Cauchy test)
+#: L-BFGS step limit. At 500 (QN_MAX) every adam-lbfgs fit of the paper tables stopped at the
+#: limit, not at a minimum: on healthy D2, run on to its own test, L-BFGS took 697 steps from
+#: seed 0 and 1,087 from seed 2, and the cost fell a further 0.1 % and 1.4 % (seed 2: 0.0646 to
+#: 0.0637, about 7 units of chi-square at this noise). The intervals assume a minimum.
+LBFGS_MAX = 2000
 #: L-BFGS memory: optimistix's default of 10 pairs. 30 was tried (benchmarks/design_measurements.py):
 #: on the healthy D2 fit from `mid` it took 257 iterations instead of 268 but stopped in a worse
 #: local minimum (cost 0.110 vs 0.0796), so it bought nothing.
@@ -308,7 +313,7 @@ def _optimistix(pr: Problem, Z0, solver, fn, f_struct, value_of, name: str, prog
 def _lbfgs(pr, z0, progress):
     fn = lambda u, pr: (_u_cost(u, pr), None)  # noqa: E731
     return _optimistix(pr, z0, optx.LBFGS(rtol=QN_RTOL, atol=QN_ATOL, history_length=LBFGS_HISTORY), fn, jax.ShapeDtypeStruct((), jnp.float64),
-                       lambda s: s.f_info.f, "L-BFGS", progress)
+                       lambda s: s.f_info.f, "L-BFGS", progress, LBFGS_MAX)
 
 
 def _least_squares(pr, z0, solver, name, progress, max_steps=QN_MAX, first_order_stop=None, stationary_steps=None):
