@@ -204,6 +204,13 @@ def workers(r: dict) -> int:
     return int(m.group(1)) if m else 2  # the option's default
 
 
+def _covers(r: dict, p: str) -> bool:
+    """Whether fit ``r``'s 95 % interval of ``p`` (estimate ± 1.96 SD) holds the truth; no interval
+    (an unidentifiable direction) counts as not holding it."""
+    sd = r["sd_rel"][p]
+    return sd is not None and r["ape"][p] <= 1.96 * sd
+
+
 def _last_stop(r: dict) -> str:
     """Why the last optimiser phase of fit ``r`` stopped (its best start's, for several starts)."""
     s = r["stopped_by"][-1]
@@ -424,8 +431,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "The same files, start and rules, seed for seed: adam-lbfgs with L-BFGS stopped at the old limit "
               "(stored fits) and with the current one (`cvfit.fit.LBFGS_MAX`). `by its test` = fits whose L-BFGS "
               "stopped by its convergence test, not by the limit; costs are relative to the cost at the truth.", "",
-              "| case | dataset | method | limit | seeds | iterations (mean; max) | by its test | cost / truth's (median) | fits at or below the truth's cost | MAPE | E_lv_s / E_lv_d median APE | wall s |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "| case | dataset | method | limit | seeds | iterations (mean; max) | by its test | cost / truth's (median) | fits at or below the truth's cost | MAPE | E_lv_s / E_lv_d median APE | 95 % intervals holding the truth (table-4 rows pooled; lowest row) | wall s |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for (c, d, m, lo, hi), ps in pairs.items():
             for lim, rs in ((lo, [p[0] for p in ps]), (hi, [p[1] for p in ps])):
                 its = [r["iterations"] for r in rs]
@@ -433,8 +440,11 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                 ratio = np.median([r["cost"] / r["cost_truth"] for r in rs])
                 below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
                 el = " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d"))
+                cov = {p: np.mean([_covers(r, p) for r in rs]) for p in TABLE4_ROWS}
+                low = min(cov, key=cov.get)
                 L.append(f"| {c} | {d} | {m} | {lim} | {len(rs)} | {np.mean(its):.0f}; {max(its)} | {test}/{len(rs)} | "
                          f"{ratio:.4f} | {below}/{len(rs)} | {_ms([r['mape_table4'] for r in rs])} | {el} | "
+                         f"{100 * np.mean(list(cov.values())):.0f} %; {low} {100 * cov[low]:.0f} % | "
                          f"{np.mean([r['wall_s'] for r in rs]):.1f} |")
         L.append("")
 
