@@ -431,7 +431,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "The same files, start and rules, seed for seed: adam-lbfgs with L-BFGS stopped at the old limit "
               "(stored fits) and with the current one (`cvfit.fit.LBFGS_MAX`). `by its test` = fits whose L-BFGS "
               "stopped by its convergence test, not by the limit; costs are relative to the cost at the truth.", "",
-              "| case | dataset | method | limit | seeds | iterations (mean; max) | by its test | cost / truth's (median) | fits at or below the truth's cost | MAPE | E_lv_s / E_lv_d median APE | 95 % intervals holding the truth (table-4 rows pooled; lowest row) | wall s |",
+              "| case | dataset | method | limit | seeds | iterations (mean; max) | by its test | cost / truth's (median) | fits at or below the truth's cost | MAPE | E_lv_s / E_lv_d median APE | 95 % intervals holding the truth (table-4 rows pooled; lowest row) | wall s (fits at once) |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for (c, d, m, lo, hi), ps in pairs.items():
             for lim, rs in ((lo, [p[0] for p in ps]), (hi, [p[1] for p in ps])):
@@ -445,7 +445,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                 L.append(f"| {c} | {d} | {m} | {lim} | {len(rs)} | {np.mean(its):.0f}; {max(its)} | {test}/{len(rs)} | "
                          f"{ratio:.4f} | {below}/{len(rs)} | {_ms([r['mape_table4'] for r in rs])} | {el} | "
                          f"{100 * np.mean(list(cov.values())):.0f} %; {low} {100 * cov[low]:.0f} % | "
-                         f"{np.mean([r['wall_s'] for r in rs]):.1f} |")
+                         f"{np.mean([r['wall_s'] for r in rs]):.1f} ({'/'.join(map(str, sorted({workers(r) for r in rs})))}) |")
         L.append("")
 
     # bar summary
