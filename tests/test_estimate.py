@@ -220,10 +220,10 @@ def test_noise_free_data_recovers_the_elastances(clean_d3, method):
     res = F.fit(pr, z0, method)
     assert res.z.shape == (1, z0.size) and res.history.shape[1] == 1
     theta = np.asarray(pr.lower) + res.z[0] * np.asarray(pr.upper - pr.lower)
-    # adam-lbfgs is the study's method and stops at its 500-step L-BFGS limit: at 1ea1f8f it ended
-    # at cost 4e-5 (from 22) with E_lv_s 0.53 % off (0.50 % with P_PAT(0) free, at cost 7e-3;
-    # both from an uncommitted run of this fit)
-    tol = 0.005 if method == "lm" else 0.01
+    # adam-lbfgs: stopped at the old 500-step L-BFGS limit it ended at cost 4e-5 (from 22) with
+    # E_lv_s 0.53 % off (at 1ea1f8f); run to its own test (1,132 L-BFGS steps at 8758ff7) at cost
+    # 8e-7 with E_lv_s 0.047 % and E_lv_d 0.010 % off (both from an uncommitted run of this fit)
+    tol = 0.005
     for i, n in enumerate(("E_lv_s", "E_lv_d")):
         true = clean_d3.truth.parameters[n]
         assert abs(theta[i] - true) / true < tol, (method, n, theta[i], true)
