@@ -349,9 +349,10 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
           "the data's); the median MSE and the truth's; the MAPE an unbiased estimator would have with "
           "these data (median over seeds of the mean over table-4 rows of 0.674 × the fit's own standard "
           "error, `predicted`); and the MAPE of the noise-free fit (the truth is then the global minimum, "
-          "cost 0).", "",
-          "| case | dataset | method | cost ≤ truth | MSE fit | MSE truth | MAPE | predicted MAPE | noise-free MAPE | noise-free MSE | verdict |",
-          "|---|---|---|---|---|---|---|---|---|---|---|"]
+          "cost 0); `seeds ≤ study`: in how many seeds this fit's own MAPE is at or below the study's one-draw "
+          "number.", "",
+          "| case | dataset | method | cost ≤ truth | MSE fit | MSE truth | MAPE | seeds ≤ study | predicted MAPE | noise-free MAPE | noise-free MSE | verdict |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for c, d, m, rs in paper_cells():
         below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
         mape = float(np.mean([r["mape_table4"] for r in rs]))
@@ -361,6 +362,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         nf_mape = nf[0]["mape_table4"] if nf else None
         nf_mse = nf[0]["mse"] if nf else None
         s = study(c, d, m)
+        le_study = "-" if s is None else f"{sum(r['mape_table4'] <= s for r in rs)}/{len(rs)}"
         if below == len(rs):
             verdict = "data: every fit is at least as good as the truth"
         else:
@@ -371,7 +373,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         if s is not None and pred > s:
             verdict += f"; the study's {s:g} is below what these data allow an unbiased estimator ({pred:.1f})"
         L.append(f"| {c} | {d} | {m} | {below}/{len(rs)} | {np.median([r['mse'] for r in rs]):.2e} | "
-                 f"{np.median([r['cost_truth'] / r['n_residuals'] for r in rs]):.2e} | {mape:.2f} | {pred:.1f} | "
+                 f"{np.median([r['cost_truth'] / r['n_residuals'] for r in rs]):.2e} | {mape:.2f} | "
+                 f"{le_study} | {pred:.1f} | "
                  f"{_fmt(nf_mape)} | {'-' if nf_mse is None else f'{nf_mse:.1e}'} | {verdict} |")
         res["cells"].append({"case": c, "dataset": d, "method": m, "subset": "paper", "fits": len(rs),
                              "mape_mean": mape, "mape_sd": float(np.std([r["mape_table4"] for r in rs])),
@@ -447,6 +450,18 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                          f"{100 * np.mean(list(cov.values())):.0f} %; {low} {100 * cov[low]:.0f} % | "
                          f"{np.mean([r['wall_s'] for r in rs]):.1f} ({'/'.join(map(str, sorted({workers(r) for r in rs})))}) |")
         L.append("")
+        for d in sorted({k[1] for k in pairs}):
+            ps = [p for k, v in pairs.items() if k[1] == d for p in v]
+            lims = sorted({(lbfgs_max(o), lbfgs_max(n)) for o, n in ps})
+            names = [n for n in ps[0][0]["sd_rel"] if all(n in o["sd_rel"] and n in x["sd_rel"] for o, x in ps)]
+            n_fits = len(ps)
+            lo, hi = (100 * max(0, 0.95 - 1.96 * np.sqrt(0.95 * 0.05 / n_fits)), 100 * min(1, 0.95 + 1.96 * np.sqrt(0.95 * 0.05 / n_fits)))
+            L += [f"{d}, every case: how often each unknown's 95 % interval holds the truth ({n_fits} fits per limit; "
+                  f"with {n_fits} fits a calibrated interval reads {lo:.0f}–{hi:.0f} %).", "",
+                  "| limit | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+            for i, lim in enumerate(lims[0]):
+                L.append(f"| {lim} | " + " | ".join(f"{100 * np.mean([_covers(p[i], n) for p in ps]):.0f}" for n in names) + " |")
+            L.append("")
 
     # bar summary
     lb = [x for x in res["cells"] if x["method"] == "adam-lbfgs" and x["study_mape"] is not None]
