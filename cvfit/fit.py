@@ -41,10 +41,13 @@ ADAM_ITERS = 1000  # the study's Adam-only and FD runs
 #: Adam stops early when the cost has fallen by less than this fraction over ADAM_WINDOW steps.
 ADAM_FTOL, ADAM_WINDOW = 1e-6, 50
 QN_RTOL, QN_ATOL, QN_MAX = 1e-7, 1e-9, 500  # L-BFGS and LM termination (optimistix Cauchy test)
-#: L-BFGS step limit. At 500 (QN_MAX) every adam-lbfgs fit of the paper tables stopped at the
-#: limit, not at a minimum: on healthy D2, run on to its own test, L-BFGS took 697 steps from
-#: seed 0 and 1,087 from seed 2, and the cost fell a further 0.1 % and 1.4 % (seed 2: 0.0646 to
-#: 0.0637, about 7 units of chi-square at this noise). The intervals assume a minimum.
+#: L-BFGS step limit. At 500 (QN_MAX) 41 of the 60 adam-lbfgs D2/D3 fits of the paper tables
+#: (10 seeds per cell) stopped at the limit, every healthy D2 fit among them; at 2000 all 60 stop
+#: by the test above, after 531-1,041 iterations on average per cell (Adam's 50 included; at
+#: most 1,714). D2
+#: MAPE fell in every case (healthy 15.3 to 12.2 %, aortic stenosis 23.5 to 22.5, mitral
+#: regurgitation 20.3 to 17.7); D3 moved < 0.2 (benchmarks/results/paper_tables.md, "L-BFGS
+#: to its own test"). The intervals assume a minimum.
 LBFGS_MAX = 2000
 #: L-BFGS memory: optimistix's default of 10 pairs. 30 was tried (benchmarks/design_measurements.py):
 #: on the healthy D2 fit from `mid` it took 257 iterations instead of 268 but stopped in a worse
