@@ -43,8 +43,8 @@ ADAM_FTOL, ADAM_WINDOW = 1e-6, 50
 QN_RTOL, QN_ATOL, QN_MAX = 1e-7, 1e-9, 500  # L-BFGS and LM termination (optimistix Cauchy test)
 #: L-BFGS step limit. At 500 (QN_MAX) 41 of the 60 adam-lbfgs D2/D3 fits of the paper tables
 #: (10 seeds per cell) stopped at the limit, every healthy D2 fit among them; at 2000 all 60 stop
-#: by the test above, after 531-1,041 iterations on average per cell (Adam's 50 included; at
-#: most 1,714). D2
+#: by the test above (3 then fail the first-order check, GTOL), after 531-1,041 iterations on
+#: average per cell (Adam's 50 included; at most 1,714); on D1, 29 of 30. D2
 #: MAPE fell in every case (healthy 15.3 to 12.2 %, aortic stenosis 23.5 to 22.5, mitral
 #: regurgitation 20.3 to 17.7); D3 moved < 0.2 (benchmarks/results/paper_tables.md, "L-BFGS
 #: to its own test"). The intervals assume a minimum.
