@@ -29,7 +29,10 @@ or extended run resumes; ``--fresh`` starts over); the tables go to ``paper_tabl
 ``--initial-volumes measured`` (the study's fixed initial volumes; fits stored before that option
 existed count as such) to ``paper_tables_volumes-measured*``, and fits with ``--initial-p-pat
 estimated`` (eq. 28's 16 unknowns, P_PAT(0) free; fits stored before that option existed count as
-such) to ``paper_tables*_p-pat-estimated.*``. The only typed numbers are the study's.
+such) to ``paper_tables*_p-pat-estimated.*``. adam-lbfgs fits are also keyed by the L-BFGS step
+limit they ran under (``cvfit.fit.LBFGS_MAX``; fits stored without it ran under 500): the tables
+cover the current limit's, and a section compares them seed for seed with the older limit's,
+which stay in the store. The only typed numbers are the study's.
 """
 
 from __future__ import annotations
