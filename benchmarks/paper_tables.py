@@ -442,7 +442,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         for (c, d, m, lo, hi), ps in pairs.items():
             for lim, rs in ((lo, [p[0] for p in ps]), (hi, [p[1] for p in ps])):
                 its = [r["iterations"] for r in rs]
-                test = sum(not _last_stop(r).startswith("iteration limit") for r in rs)
+                test = sum(_last_stop(r).startswith(("converged", "stalled")) for r in rs)
                 ratio = np.median([r["cost"] / r["cost_truth"] for r in rs])
                 below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
                 el = " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d"))
@@ -453,18 +453,26 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                          f"{100 * np.mean(list(cov.values())):.0f} %; {low} {100 * cov[low]:.0f} % | "
                          f"{np.mean([r['wall_s'] for r in rs]):.1f} ({'/'.join(map(str, sorted({workers(r) for r in rs})))}) |")
         L.append("")
-        for d in sorted({k[1] for k in pairs}):
-            ps = [p for k, v in pairs.items() if k[1] == d for p in v]
-            lims = sorted({(lbfgs_max(o), lbfgs_max(n)) for o, n in ps})
-            names = [n for n in ps[0][0]["sd_rel"] if all(n in o["sd_rel"] and n in x["sd_rel"] for o, x in ps)]
-            n_fits = len(ps)
-            lo, hi = (100 * max(0, 0.95 - 1.96 * np.sqrt(0.95 * 0.05 / n_fits)), 100 * min(1, 0.95 + 1.96 * np.sqrt(0.95 * 0.05 / n_fits)))
-            L += [f"{d}, every case: how often each unknown's 95 % interval holds the truth ({n_fits} fits per limit; "
-                  f"with {n_fits} fits a calibrated interval reads {lo:.0f}–{hi:.0f} %).", "",
-                  "| limit | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
-            for i, lim in enumerate(lims[0]):
-                L.append(f"| {lim} | " + " | ".join(f"{100 * np.mean([_covers(p[i], n) for p in ps]):.0f}" for n in names) + " |")
-            L.append("")
+
+    # how often each unknown's interval holds the truth, per dataset, pooled over the cases
+    old = [r for r in superseded if r["seed"] is not None and r["subset"] == "paper"]
+    for d in dsets:
+        groups = [(m, sel(dataset=d, method=m, subset="paper")) for m in methods]
+        groups += [(f"{m} (L-BFGS limit {lim})", rs) for (m, lim) in sorted({(r["method"], lbfgs_max(r)) for r in old})
+                   if (rs := [r for r in old if r["dataset"] == d and r["method"] == m and lbfgs_max(r) == lim])]
+        groups = [(g, rs) for g, rs in groups if len(rs) >= 10]
+        if not groups:
+            continue
+        names = [n for n in groups[0][1][0]["sd_rel"] if all(n in r["sd_rel"] for _, rs in groups for r in rs)]
+        L += [f"### {d}, every case: how often each unknown's 95 % interval holds the truth (%)", "",
+              "Methods with 10 or more fits. `calibrated` = the range a calibrated 95 % interval reads over that many fits.", "",
+              "| method | fits | calibrated | " + " | ".join(names) + " |", "|---" * (len(names) + 3) + "|"]
+        for g, rs in groups:
+            n_fits = len(rs)
+            half = 1.96 * np.sqrt(0.95 * 0.05 / n_fits)
+            L.append(f"| {g} | {n_fits} | {100 * max(0, 0.95 - half):.0f}–{100 * min(1, 0.95 + half):.0f} | "
+                     + " | ".join(f"{100 * np.mean([_covers(r, n) for r in rs]):.0f}" for n in names) + " |")
+        L.append("")
 
     # bar summary
     lb = [x for x in res["cells"] if x["method"] == "adam-lbfgs" and x["study_mape"] is not None]
