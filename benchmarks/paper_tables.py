@@ -456,6 +456,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
 
     # how often each unknown's interval holds the truth, per dataset, pooled over the cases
     old = [r for r in superseded if r["seed"] is not None and r["subset"] == "paper"]
+    L += ["## How often the 95 % intervals hold the truth", ""]
     for d in dsets:
         groups = [(m, sel(dataset=d, method=m, subset="paper")) for m in methods]
         groups += [(f"{m} (L-BFGS limit {lim})", rs) for (m, lim) in sorted({(r["method"], lbfgs_max(r)) for r in old})
@@ -464,7 +465,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         if not groups:
             continue
         names = [n for n in groups[0][1][0]["sd_rel"] if all(n in r["sd_rel"] for _, rs in groups for r in rs)]
-        L += [f"### {d}, every case: how often each unknown's 95 % interval holds the truth (%)", "",
+        L += [f"### {d}, every case (%)", "",
               "Methods with 10 or more fits. `calibrated` = the range a calibrated 95 % interval reads over that many fits.", "",
               "| method | fits | calibrated | " + " | ".join(names) + " |", "|---" * (len(names) + 3) + "|"]
         for g, rs in groups:
