@@ -129,7 +129,7 @@ def run_cell(task: dict) -> dict:
     vol = task.get("volumes", "measured")
     pp = task.get("p_pat", "estimated")
     r = E.run_estimate(pat, params, method, start=task["start"], seed=0, starts=starts, flows=task["flows"],
-                       volumes=vol, p_pat=pp, keep=keep)
+                       volumes=vol, p_pat=pp, keep=keep, valve_check=task.get("valve_check", "report"))
     wall = time.perf_counter() - t
     names = r["estimated"]
     n_res = r["n_residuals"]
@@ -138,7 +138,14 @@ def run_cell(task: dict) -> dict:
     ape = {n: rows[n]["ape_percent"] for n in names}
     sd_rel = {n: (None if rows[n]["sd"] is None else 100.0 * rows[n]["sd"] / abs(rows[n]["truth"])) for n in names}
     t4 = [ape[n] for n in TABLE4_ROWS if n in ape]
-    return {**task, "wall_s": wall, "iterations": r["iterations"], "evaluations": r["function_evaluations"],
+    vc = r["valve_check"]
+    rep_ = vc["repair"]
+    return {**task, "estimate": {n: rows[n]["estimate"] for n in names},
+            "valve_t0": {"misfit_sd": {c["valve"]: c["misfit_sd"] for c in vc["at_t0"]},
+                         "misfit_sd_before_repair": None if rep_ is None else {c["valve"]: c["misfit_sd"] for c in rep_["checks_before"]},
+                         "repaired": None if rep_ is None else rep_["valves"],
+                         "repair_adopted": None if rep_ is None else rep_["adopted"],
+                         "cost_before_repair": None if rep_ is None else rep_["cost_before"]}, "wall_s": wall, "iterations": r["iterations"], "evaluations": r["function_evaluations"],
             "compile_s": r["timing_s"]["compile"], "run_s": r["timing_s"]["run"], "cost": r["cost"],
             "mse": r["mse"], "cost_truth": cost_truth, "n_residuals": n_res,
             "ape": ape, "sd_rel": sd_rel, "mape_table4": float(np.mean(t4)), "mape_all": r["mape_percent"],
@@ -172,7 +179,20 @@ def refresh_truth_costs(done: dict, commit: str) -> None:
 
 def covered(r: dict, a) -> bool:
     """Whether stored fit ``r`` was run under the rules the tables of this invocation cover."""
-    return same_rules(r, a) and lbfgs_max(r) == current_lbfgs_max(r["method"])
+    return (same_rules(r, a) and lbfgs_max(r) == current_lbfgs_max(r["method"])
+            and valve_rule(r) in (None, a.valve_check))
+
+
+#: Marks a method's D2/D3 fits stored before ``--valve-check`` existed (no repair), shown in the
+#: tables where a cell has none under the current rule.
+NO_REPAIR = "†"
+
+
+def valve_rule(t: dict) -> str | None:
+    """The t = 0 valve rule fit ``t`` ran under (``cvfit estimate --valve-check``; fits stored
+    before it existed had none, which is ``report``'s outcome); None on D1, which has no flow
+    channel to check (both rules give the same fit)."""
+    return None if t["dataset"] == "D1" else t.get("valve_check", "report")
 
 
 def same_rules(r: dict, a) -> bool:
@@ -222,7 +242,7 @@ def _last_stop(r: dict) -> str:
 
 def key(t: dict) -> tuple:
     return (t["case"], t["dataset"], t["method"], t["subset"], t["start"], t["flows"], t.get("volumes", "measured"),
-            t.get("p_pat", "estimated"), t["seed"], lbfgs_max(t))
+            t.get("p_pat", "estimated"), t["seed"], lbfgs_max(t), valve_rule(t))
 
 
 # ---- tables ---------------------------------------------------------------------------------------
@@ -244,7 +264,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     cases = [c for c in CASES if any(r["case"] == c for r in recs)]
     dsets = [d for d in DATASETS if any(r["dataset"] == d for r in recs)]
     order = {m: i for i, m in enumerate(METHODS)}
-    methods = sorted(dict.fromkeys(r["method"] for r in recs), key=lambda m: (order.get(parse_method(m)[0], 9), m))
+    methods = sorted(dict.fromkeys(r["method"] for r in recs),
+                     key=lambda m: (order.get(parse_method(m.removesuffix(NO_REPAIR))[0], 9), m.removesuffix(NO_REPAIR), m))
     subsets = list(dict.fromkeys(r["subset"] for r in recs))
     seeds = sorted({r["seed"] for r in noisy})
 
@@ -261,7 +282,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                         yield c, d, m, rs
 
     def study(case, ds, m, what="MAPE"):
-        sm = STUDY_METHOD.get(m)
+        sm = STUDY_METHOD.get(m.removesuffix(NO_REPAIR))
         if sm is None:
             return None
         if what == "MAPE":
@@ -278,7 +299,9 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
          f"Cells: mean ± SD over the noise seeds stored for the cell (seeds {seeds[0]}..{seeds[-1]}; how many "
          "each cell has is the denominator of `cost ≤ truth` below) of the absolute "
          f"percentage error (eq. 30), every fit from start `{a.start}`, arterial flows at t = 0 "
-         f"`{a.initial_flows}`, chamber volumes at t = 0 `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}` (docs/model.md), "
+         f"`{a.initial_flows}`, chamber volumes at t = 0 `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`, "
+         f"t = 0 valve check `{a.valve_check}` (docs/model.md; `{NO_REPAIR}` after a method = D2/D3 fits stored before "
+         "the check existed, without its repair, shown where a cell has no fit under the current rule), "
          + ("unknowns: table 4's 15 rows (`paper`: eq. 28 with P_PAT(0) = P_PS(0)). "
             if a.initial_p_pat == "tied" else
             "unknowns: eq. 28 (`paper`, 16; MAPE over table 4's 15 rows, P_PAT left out as the study did). ")
@@ -286,7 +309,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
          "(one draw). Method `m/N` = N starts, each fitted to the end, the best kept; `m/NkK` = N starts "
          "screened (cvfit estimate --starts N --keep K), the K best fitted to the end.", ""]
     res = {"commits": commits, "commands": cmds, "seeds": seeds, "start": a.start, "initial_flows": a.initial_flows,
-           "initial_volumes": a.initial_volumes, "initial_p_pat": a.initial_p_pat, "cells": []}
+           "initial_volumes": a.initial_volumes, "initial_p_pat": a.initial_p_pat, "valve_check": a.valve_check,
+           "cells": []}
 
     # table 4 layout
     if "healthy" in cases:
@@ -337,7 +361,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         rs = sel(method=m, subset="paper")
         if not rs:
             continue
-        sm = STUDY_TIME.get(STUDY_METHOD.get(m, ""))
+        sm = STUDY_TIME.get(STUDY_METHOD.get(m.removesuffix(NO_REPAIR), ""))
         L.append(f"| {m} | {len(rs)} | {'/'.join(map(str, sorted({workers(r) for r in rs})))} | {np.mean([r['wall_s'] for r in rs]):.1f} | {np.mean([r['compile_s'] for r in rs]):.1f} | "
                  f"{np.mean([r['iterations'] for r in rs]):.0f} | {np.mean([r['evaluations'] for r in rs]):.0f} | "
                  f"{'-' if sm is None else f'{sm[0]}, {sm[1]:g}'} |")
@@ -426,11 +450,19 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         L.append("")
 
     # L-BFGS to its own test against the fits stored under the older step limit, seed for seed
+    # (under the same t = 0 valve rule on both sides)
+    def partner(r, pool, **want):
+        return next((x for x in pool if x["method"] == r["method"] and x["subset"] == r["subset"]
+                     and (x["case"], x["dataset"], x["seed"]) == (r["case"], r["dataset"], r["seed"])
+                     and all(f(x) == v for f, v in want.values())), None)
+
+    pool = list(recs) + list(superseded)
     pairs = {}
     for r in superseded:
-        new_r = next((x for x in recs if x["method"] == r["method"] and x["subset"] == r["subset"]
-                      and (x["case"], x["dataset"], x["seed"]) == (r["case"], r["dataset"], r["seed"])), None)
-        if new_r is not None and r["seed"] is not None:
+        if r["seed"] is None or lbfgs_max(r) == current_lbfgs_max(r["method"]):
+            continue
+        new_r = partner(r, pool, lim=(lbfgs_max, current_lbfgs_max(r["method"])), valve=(valve_rule, valve_rule(r)))
+        if new_r is not None:
             pairs.setdefault((r["case"], r["dataset"], r["method"], lbfgs_max(r), lbfgs_max(new_r)), []).append((r, new_r))
     if pairs:
         L += ["## L-BFGS to its own test against the old step limit", "",
@@ -454,13 +486,52 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                          f"{np.mean([r['wall_s'] for r in rs]):.1f} ({'/'.join(map(str, sorted({workers(r) for r in rs})))}) |")
         L.append("")
 
+    # the t = 0 valve check: the fits stored without repair against this run's rule, seed for seed
+    vpairs = {}
+    for r in superseded:
+        if r["seed"] is None or lbfgs_max(r) != current_lbfgs_max(r["method"]) or valve_rule(r) in (None, a.valve_check):
+            continue
+        new_r = partner(r, recs)
+        if new_r is not None:
+            vpairs.setdefault((r["case"], r["dataset"], r["method"], valve_rule(r), valve_rule(new_r)), []).append((r, new_r))
+    if vpairs:
+        rh = ("P_SVN", "E_rv_d", "P_PS", "R_PAT")
+        L += ["## The t = 0 valve check (`cvfit estimate --valve-check`), seed for seed", "",
+              "The same files, start, rules and L-BFGS limit: fits without the repair (`report`; stored before the option "
+              "existed) and with it (`repair`: where the model's mitral or tricuspid flow at t = 0 misses the flow "
+              "channel's first sample by more than `cvfit.estimate.VALVE_T0_LIMIT` noise SDs, the atrium's V(0) is set "
+              "from the valve law and the method's last stage refits; the lower cost is kept; docs/model.md 22d). "
+              "`repaired` = fits where it refitted (adopted: the refit's cost was lower).", "",
+              "| case | dataset | method | rule | seeds | repaired (adopted) | cost / truth's (median) | fits at or below the truth's cost | MAPE | E_lv_s / E_lv_d median APE | "
+              + " / ".join(rh) + " intervals holding the truth | iterations (mean) | wall s (fits at once) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for (c, d, m, r_old, r_new), ps in vpairs.items():
+            for rule, rs in ((r_old, [p[0] for p in ps]), (r_new, [p[1] for p in ps])):
+                vt = [r.get("valve_t0") for r in rs]
+                fixed = "-" if any(v is None for v in vt) else (
+                    f"{sum(v['repaired'] is not None for v in vt)} ({sum(bool(v['repair_adopted']) for v in vt)})")
+                below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
+                el = " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d"))
+                L.append(f"| {c} | {d} | {m} | {rule} | {len(rs)} | {fixed} | {np.median([r['cost'] / r['cost_truth'] for r in rs]):.4f} | "
+                         f"{below}/{len(rs)} | {_ms([r['mape_table4'] for r in rs])} | {el} | "
+                         + " / ".join(f"{100 * np.mean([_covers(r, p) for r in rs]):.0f}" for p in rh) + " | "
+                         f"{np.mean([r['iterations'] for r in rs]):.0f} | "
+                         f"{np.mean([r['wall_s'] for r in rs]):.1f} ({'/'.join(map(str, sorted({workers(r) for r in rs})))}) |")
+        L.append("")
+
     # how often each unknown's interval holds the truth, per dataset, pooled over the cases
     old = [r for r in superseded if r["seed"] is not None and r["subset"] == "paper"]
+
+    def label(r):
+        parts = ([f"L-BFGS limit {lbfgs_max(r)}"] if lbfgs_max(r) != current_lbfgs_max(r["method"]) else []) + (
+            [f"valve check {valve_rule(r)}"] if valve_rule(r) not in (None, a.valve_check) else [])
+        return f"{r['method']} ({', '.join(parts)})"
+
     L += ["## How often the 95 % intervals hold the truth", ""]
     for d in dsets:
         groups = [(m, sel(dataset=d, method=m, subset="paper")) for m in methods]
-        groups += [(f"{m} (L-BFGS limit {lim})", rs) for (m, lim) in sorted({(r["method"], lbfgs_max(r)) for r in old})
-                   if (rs := [r for r in old if r["dataset"] == d and r["method"] == m and lbfgs_max(r) == lim])]
+        groups += [(g, rs) for g in sorted({label(r) for r in old})
+                   if (rs := [r for r in old if r["dataset"] == d and label(r) == g])]
         groups = [(g, rs) for g, rs in groups if len(rs) >= 10]
         if not groups:
             continue
@@ -538,6 +609,8 @@ def main() -> None:
     ap.add_argument("--initial-p-pat", default="tied",
                     help="P_PAT(0) rule (cvfit estimate --initial-p-pat); `estimated` (eq. 28's 16 unknowns; fits "
                          "stored before that option existed count as such) writes ..._p-pat-estimated.md")
+    ap.add_argument("--valve-check", default="repair", help="cvfit estimate --valve-check (repair or report; fits "
+                    "stored before the option existed count as report)")
     ap.add_argument("--noise-free", action="store_true", help="also one noise-free fit per cell")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--fresh", action="store_true", help="ignore fits stored by earlier runs")
@@ -558,7 +631,7 @@ def main() -> None:
     def add(case, ds, m, subset, seed):
         tasks.append({"case": case, "dataset": ds, "method": m, "subset": subset, "start": a.start, "seed": seed,
                       "flows": a.initial_flows, "volumes": a.initial_volumes, "p_pat": a.initial_p_pat,
-                      "commit": commit, "command": cmd, "workers": a.workers,
+                      "commit": commit, "command": cmd, "workers": a.workers, "valve_check": a.valve_check,
                       **({} if current_lbfgs_max(m) is None else {"lbfgs_max": current_lbfgs_max(m)})})
 
     if a.quick:
@@ -612,10 +685,15 @@ def main() -> None:
     # the tables cover every stored fit of this start and flow rule (this run's and earlier runs')
     recs = [r for r in done.values() if covered(r, a)]
     superseded = [r for r in done.values() if same_rules(r, a) and not covered(r, a)]
+    if a.valve_check == "repair":  # cells not yet rerun under the repair show their older fits, marked
+        have = {key(r)[:-1] for r in recs}
+        recs += [dict(r, method=r["method"] + NO_REPAIR) for r in superseded
+                 if lbfgs_max(r) == current_lbfgs_max(r["method"]) and valve_rule(r) == "report" and key(r)[:-1] not in have]
     commits = sorted({r["commit"] for r in recs})
     md, res = tables(recs, a, commits, wall, superseded)
     stem = ("paper_tables" + ("" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")
-            + ("" if a.initial_p_pat == "tied" else f"_p-pat-{a.initial_p_pat}"))
+            + ("" if a.initial_p_pat == "tied" else f"_p-pat-{a.initial_p_pat}")
+            + ("" if a.valve_check == "repair" else f"_valve-{a.valve_check}"))
     pngs = history_plots(recs, stem)
     md += "\nMSE histories (seed 0): " + ", ".join(f"`{p}`" for p in pngs) + "\n" if pngs else ""
     (OUT / f"{stem}.md").write_text(md)

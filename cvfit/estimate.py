@@ -508,6 +508,96 @@ def at_estimate(patient: Patient, pr: Problem, names, theta, z, ic: InitialState
     return np.asarray(ys), unc
 
 
+#: How a fit treats the atrioventricular valves at t = 0 (``--valve-check``, docs/model.md 22d).
+#: t = 0 is the onset of ventricular activation, end-diastole, when the mitral and tricuspid
+#: valves close: at the healthy truth the tricuspid is still open by 0.013 mmHg, carrying
+#: 45.8 mL/s. Whether it is open at t = 0 is set by the initial atrial volume (a 3 % change of
+#: V_ra(0) moves P_ra(0) by ~0.6 mmHg), and a fit can end with it closed, the model's first
+#: Q_ti sample 0 against ~44 mL/s measured (about 18 noise SDs): on healthy D2, 20 of 50 lm fits
+#: from `mid` did, 7 of them above the truth's cost (of 9 such fits in all), and their
+#: right-heart initial state is biased (P_SVN +2.7 %; benchmarks/valve_t0.py). ``repair``
+#: (default): when the model's t = 0 flow of a valve with a flow channel misses the channel's
+#: first sample by more than VALVE_T0_LIMIT noise SDs and its atrium's V(0) is estimated, set
+#: that V(0) so that the valve law gives the measured flow (closed form), refit from there with
+#: the method's last stage and keep the lower cost. ``report``: only report the check.
+VALVE_CHECKS = ("repair", "report")
+#: Misfit of a valve's t = 0 flow, in noise SDs, above which ``repair`` refits. Noise alone
+#: exceeds 4 SDs with probability 6e-5; a needless refit costs time, never the estimate (the
+#: lower cost is kept).
+VALVE_T0_LIMIT = 4.0
+#: (flow channel, valve, upstream chamber, downstream chamber): the atrioventricular valves.
+_AV_VALVES = (("Q_mi", "mi", "la", "lv"), ("Q_ti", "ti", "ra", "rv"))
+_CH_POS = {"lv": 0, "la": 1, "rv": 2, "ra": 3}  # order of model.pressures_and_flows' pressures
+_VALVES = ("mi", "ao", "ti", "po")  # order of its valve flows
+
+
+def check_valve_check(rule: str) -> None:
+    """InputError unless ``rule`` is one of :data:`VALVE_CHECKS`."""
+    if rule not in VALVE_CHECKS:
+        raise InputError(f"--valve-check: unknown rule {rule!r}; choose one of {', '.join(VALVE_CHECKS)}")
+
+
+def valve_checks(patient: Patient, pr: Problem, z) -> list[dict]:
+    """The model's atrioventricular valve flows at t = 0 against each flow channel's first
+    sample: ``misfit_sd`` = (model - measured) / noise SD, the SD the channel states, else the
+    RMS of the channel's residuals at ``z`` (one solve). ``repairable``: the sample is at t = 0
+    and the atrium's V(0) is an unknown. Channels sampled from t > 0 are not checked."""
+    names_ch = list(patient.channels)
+    todo = [v for v in _AV_VALVES if v[0] in patient.channels and patient.channels[v[0]].t[0] == 0.0]
+    if not todo:
+        return []
+    p, x0 = point(jnp.asarray(z), pr)
+    _, F = model.pressures_and_flows(0.0, x0, p)
+    r = None
+    out = []
+    for chan, valve, up, _ in todo:
+        c = patient.channels[chan]
+        q_model = float(F[_VALVES.index(valve)])
+        sd = c.noise_sd
+        how = "stated noise_sd"
+        if sd is None:
+            if r is None:
+                r = np.asarray(jax.jit(residuals)(jnp.asarray(z), pr))
+            i = names_ch.index(chan)
+            n_t = pr.data.shape[1]
+            sd = float(np.sqrt(np.mean(r[i * n_t:(i + 1) * n_t] ** 2)) * float(pr.scale[i]))
+            how = "RMS of the channel's residuals"
+        out.append({"valve": valve, "channel": chan, "model_flow": q_model, "measured": float(c.values[0]),
+                    "noise_sd": sd, "noise_sd_from": how,
+                    "misfit_sd": (q_model - float(c.values[0])) / sd if sd > 0 else float("inf"),
+                    "atrium": f"V_{up}", "repairable": f"V_{up}" in pr.volumes})
+    return out
+
+
+def valve_repaired(pr: Problem, z, check: dict) -> np.ndarray:
+    """``z`` with the atrium's V(0) set so that the valve law at t = 0 gives the measured flow
+    ``q``: ``P_a(0) = P_v(0) + dP``, ``dP = (q / (CQ AR_max))^2`` for ``q >= 0``, ``-(q / (CQ
+    AR_min))^2`` for a leaking valve (AR_min > 0), and for a competent one (no backward flow)
+    the present pressure difference mirrored to the closed side; then ``V_a(0) = V_a0 + (P_a(0)
+    - P_0) / e_a(0)`` (eq. 1, linear in V_a), clipped to its bounds. (The exact square root is
+    inverted; the model's regularised one differs by < (delta / dP)^2 / 4.)"""
+    z = np.array(z, dtype=float)
+    p, x0 = point(jnp.asarray(z), pr)
+    P_ch, _ = model.pressures_and_flows(0.0, x0, p)
+    e = np.asarray(model.elastances(0.0, p))
+    valve, up = check["valve"], check["atrium"][2:]
+    down = next(d for _, v, _, d in _AV_VALVES if v == valve)
+    ia, iv = _CH_POS[up], _CH_POS[down]
+    P = lambda n: float(p[reg.index(n)])
+    q, cq = check["measured"], P(f"CQ_{valve}")
+    if q >= 0:
+        dp = (q / (cq * P(f"AR_{valve}_max"))) ** 2
+    elif P(f"AR_{valve}_min") > 0:
+        dp = -((q / (cq * P(f"AR_{valve}_min"))) ** 2)
+    else:
+        dp = -abs(float(P_ch[ia] - P_ch[iv]))
+    V = P(f"V_{up}0") + (float(P_ch[iv]) + dp - P("P_0")) / e[ia]
+    j = pr.lower.shape[0] - len(pr.volumes) + pr.volumes.index(check["atrium"])  # volumes come last in z
+    lo, hi = float(pr.lower[j]), float(pr.upper[j])
+    z[j] = np.clip((V - lo) / (hi - lo), Z_EPS, 1 - Z_EPS)
+    return z
+
+
 def starting_points(pr: Problem, params, start: str, seed: int | None, starts: int) -> np.ndarray:
     """(starts, k) scaled starting points: ``start`` first, then a seeded Latin hypercube over
     [0.05, 0.95]^k (scipy.stats.qmc)."""
@@ -581,11 +671,11 @@ def screen_starts(pr: Problem, Z0, keep: int, progress=None, batch: str = "paral
 def run_estimate(patient: Patient, params, method: str, start: str = "nominal", seed: int | None = None,
                  opts: solve.SolverOptions = solve.SolverOptions(), progress=None, starts: int = 1,
                  batch: str = "parallel", flows: str = "quasi-steady", volumes: str = "estimated",
-                 p_pat: str = "tied", keep: int | None = None) -> dict:
+                 p_pat: str = "tied", keep: int | None = None, valve_check: str = "repair") -> dict:
     """The whole estimate as a JSON-ready dict. ``starts`` > 1: ``start`` then a Latin
     hypercube (:func:`starting_points`); with ``keep`` < ``starts`` (default: 2) only the
     ``keep`` chosen by the screen (:func:`screen_starts`) are fitted, each from its starting
-    point, ``keep`` >= ``starts`` fits every start."""
+    point, ``keep`` >= ``starts`` fits every start. ``valve_check``: :data:`VALVE_CHECKS`."""
     import time
 
     from . import fit as F
@@ -597,6 +687,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     if starts < 1:
         raise InputError(f"--starts: must be >= 1, got {starts}")
     check_keep(starts, keep)
+    check_valve_check(valve_check)
     keep = min(DEFAULT_KEEP if keep is None else keep, starts)
     pr, ic = build_problem(patient, params, opts, flows, volumes, p_pat)
     Z0 = starting_points(pr, params, start, seed, starts)
@@ -615,10 +706,33 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             and np.max(np.abs(res.z[j] - z)) <= SAME_Z]
     history = res.history[:, b]
     phases = [(ph, b) for ph in res.phases]
+    final_cost = float(final[b])
+    stopped_by = [ph.stopped_by[b] for ph in res.phases if ph.stopped_by[b] != "not needed"][-1]
+    # the atrioventricular valves at t = 0 against the flow channels' first samples (VALVE_CHECKS)
+    checks = valve_checks(patient, pr, z)
+    repair = None
+    todo = [c for c in checks if c["repairable"] and abs(c["misfit_sd"]) > VALVE_T0_LIMIT]
+    if valve_check == "repair" and todo:
+        zr = z
+        for c in todo:
+            zr = valve_repaired(pr, zr, c)
+        rr = F.fit_starts(pr, zr[None], F.STAGES[method][1], progress, batch)
+        c_new = float(rr.history[-1, 0]) if len(rr.history) else float("inf")
+        adopted = bool(c_new < final_cost)
+        repair = {"valves": [c["valve"] for c in todo], "cost_before": final_cost, "cost_after": _finite_or_none(c_new),
+                  "adopted": adopted, "scaled_start": [float(v) for v in zr]}
+        phases += [(ph._replace(name=ph.name + " (t = 0 valve repair)"), 0) for ph in rr.phases]
+        repair["checks_before"] = checks
+        if adopted:
+            z, final_cost = rr.z[0], c_new
+            history = np.concatenate([history, rr.history[:, 0]])
+            stopped_by = [ph.stopped_by[0] for ph in rr.phases if ph.stopped_by[0] != "not needed"][-1]
+            checks = valve_checks(patient, pr, z)
     final_all = np.full(starts, np.nan)
     final_all[kept] = final
     solves_all = sum(int(np.sum(ph.evaluations)) for ph in res.phases) + (
-        0 if scr is None else sum(int(np.sum(ph.evaluations)) for ph in scr.phases))
+        0 if scr is None else sum(int(np.sum(ph.evaluations)) for ph in scr.phases)) + (
+        0 if repair is None else sum(int(np.sum(ph.evaluations)) for ph in rr.phases))
     screen_time = {"compile": 0.0, "run": 0.0} if scr is None else {
         "compile": sum(ph.compile_s for ph in scr.phases), "run": sum(ph.run_s for ph in scr.phases)}
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
@@ -670,8 +784,8 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         "noise_model": unc.noise_model,
         "correlation": {"names": list(names),
                         "matrix": [[_finite_or_none(v) for v in row] for row in unc.correlation]},
-        "cost": float(final[b]),
-        "mse": float(final[b] / n_res),
+        "cost": final_cost,
+        "mse": final_cost / n_res,
         "n_residuals": n_res,
         "cost_at_truth": None if truth is None else truth_cost(patient, pr, params),
         "cost_history": [float(c) for c in history],
@@ -680,7 +794,8 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
                    for ph, j in phases],
         "iterations": int(sum(ph.iterations[j] for ph, j in phases)),
         "function_evaluations": int(sum(ph.evaluations[j] for ph, j in phases)),
-        "stopped_by": [ph.stopped_by[j] for ph, j in phases if ph.stopped_by[j] != "not needed"][-1],
+        "stopped_by": stopped_by,
+        "valve_check": {"rule": valve_check, "limit_sd": VALVE_T0_LIMIT, "at_t0": checks, "repair": repair},
         "multistart": {
             "starts": starts,
             "batch": batch,

@@ -165,6 +165,19 @@ def print_estimate(res: dict) -> None:
                      f"(#{', #'.join(str(j) for j in ms['kept'])}) fitted to the end")
         c.print(f"{head}: best is #{ms['best']}; {ms['reached_best_minimum']} of {n_fit} reached "
                 f"the same minimum ({ms['same_minimum_rule']})", highlight=False)
+    vc = res.get("valve_check")
+    if vc:
+        rep = vc.get("repair")
+        if rep:
+            what = "adopted" if rep["adopted"] else "not adopted (higher cost)"
+            c.print(f"t = 0 valve repair ({', '.join(rep['valves'])}): refitted with the atrial V(0) from the valve law, "
+                    f"cost {rep['cost_before']:.5g} -> {rep['cost_after'] if rep['cost_after'] is None else format(rep['cost_after'], '.5g')}, {what}",
+                    highlight=False)
+        for ch in vc["at_t0"]:
+            if abs(ch["misfit_sd"]) > vc["limit_sd"]:
+                c.print(f"[bold]! t = 0:[/] model {ch['channel']} {ch['model_flow']:.3g} mL/s against {ch['measured']:.3g} "
+                        f"measured ({ch['misfit_sd']:+.1f} noise SDs): the fit may be in a local minimum "
+                        f"and the {'right' if ch['valve'] == 'ti' else 'left'}-heart intervals too narrow; try --starts", highlight=False)
     tm = res["timing_s"]
     at_truth = (f"; at the truth {res['cost_at_truth']:.5g}" if res.get("cost_at_truth") is not None else "")
     c.print(f"cost {res['cost']:.5g} (MSE {res['mse']:.3g}{at_truth}), {res['iterations']} iterations, "
