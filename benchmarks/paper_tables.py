@@ -183,9 +183,19 @@ def covered(r: dict, a) -> bool:
             and valve_rule(r) in (None, a.valve_check))
 
 
-#: Marks a method's D2/D3 fits stored before ``--valve-check`` existed (no repair), shown in the
-#: tables where a cell has none under the current rule.
+#: Marks a D2/D3 cell whose fits were all stored before ``--valve-check`` existed (no repair),
+#: shown in the tables while the cell has none under the current rule.
 NO_REPAIR = "†"
+
+
+def cell(r: dict) -> tuple:
+    """The table cell of fit ``r``: (case, dataset, method, subset, noisy or not)."""
+    return r["case"], r["dataset"], r["method"], r["subset"], r["seed"] is None
+
+
+def mark(rs) -> str:
+    """:data:`NO_REPAIR` if any of fits ``rs`` ran without the t = 0 valve repair of the current rule."""
+    return NO_REPAIR if any(r.get("no_repair") for r in rs) else ""
 
 
 def valve_rule(t: dict) -> str | None:
@@ -264,8 +274,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     cases = [c for c in CASES if any(r["case"] == c for r in recs)]
     dsets = [d for d in DATASETS if any(r["dataset"] == d for r in recs)]
     order = {m: i for i, m in enumerate(METHODS)}
-    methods = sorted(dict.fromkeys(r["method"] for r in recs),
-                     key=lambda m: (order.get(parse_method(m.removesuffix(NO_REPAIR))[0], 9), m.removesuffix(NO_REPAIR), m))
+    methods = sorted(dict.fromkeys(r["method"] for r in recs), key=lambda m: (order.get(parse_method(m)[0], 9), m))
     subsets = list(dict.fromkeys(r["subset"] for r in recs))
     seeds = sorted({r["seed"] for r in noisy})
 
@@ -282,7 +291,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                         yield c, d, m, rs
 
     def study(case, ds, m, what="MAPE"):
-        sm = STUDY_METHOD.get(m.removesuffix(NO_REPAIR))
+        sm = STUDY_METHOD.get(m)
         if sm is None:
             return None
         if what == "MAPE":
@@ -300,8 +309,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
          "each cell has is the denominator of `cost ≤ truth` below) of the absolute "
          f"percentage error (eq. 30), every fit from start `{a.start}`, arterial flows at t = 0 "
          f"`{a.initial_flows}`, chamber volumes at t = 0 `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`, "
-         f"t = 0 valve check `{a.valve_check}` (docs/model.md; `{NO_REPAIR}` after a method = D2/D3 fits stored before "
-         "the check existed, without its repair, shown where a cell has no fit under the current rule), "
+         f"t = 0 valve check `{a.valve_check}` (docs/model.md; `{NO_REPAIR}` = a D2/D3 cell not yet rerun under it: its "
+         "fits were stored before the check existed and ran without the repair), "
          + ("unknowns: table 4's 15 rows (`paper`: eq. 28 with P_PAT(0) = P_PS(0)). "
             if a.initial_p_pat == "tied" else
             "unknowns: eq. 28 (`paper`, 16; MAPE over table 4's 15 rows, P_PAT left out as the study did). ")
@@ -324,7 +333,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                 rs = sel(case="healthy", dataset=d, method=m, subset="paper")
                 v = _ms([r["mape_table4"] if p == "MAPE" else r["ape"].get(p) for r in rs])
                 s = study("healthy", d, m, p)
-                cells.append(v + (f" ({s:g})" if s is not None else ""))
+                cells.append(v + mark(rs) + (f" ({s:g})" if s is not None else ""))
             L.append(f"| {'**MAPE**' if p == 'MAPE' else p} | " + " | ".join(cells) + " |")
         L.append("")
 
@@ -337,7 +346,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
             for m in methods:
                 rs = sel(case=c, dataset=d, method=m, subset="paper")
                 s = study(c, d, m)
-                cells.append(_ms([r["mape_table4"] for r in rs]) + (f" ({s:g})" if s is not None else ""))
+                cells.append(_ms([r["mape_table4"] for r in rs]) + mark(rs) + (f" ({s:g})" if s is not None else ""))
             L.append(f"| {c} | {d} | " + " | ".join(cells) + " |")
     L.append("")
 
@@ -349,7 +358,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         med = [float(np.median([r["ape"][p] for r in rs])) for p in ("E_lv_s", "E_lv_d")]
         bar = ELASTANCE_BAR.get(d)
         ok = "-" if bar is None else ("met" if max(med) <= bar else "missed")
-        L.append(f"| {c} | {d} | {m} | {med[0]:.2f} | {_ms([r['ape']['E_lv_s'] for r in rs])} | {med[1]:.2f} | "
+        L.append(f"| {c} | {d} | {m}{mark(rs)} | {med[0]:.2f} | {_ms([r['ape']['E_lv_s'] for r in rs])} | {med[1]:.2f} | "
                  f"{_ms([r['ape']['E_lv_d'] for r in rs])} | {ok} |")
     L.append("")
 
@@ -361,8 +370,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         rs = sel(method=m, subset="paper")
         if not rs:
             continue
-        sm = STUDY_TIME.get(STUDY_METHOD.get(m.removesuffix(NO_REPAIR), ""))
-        L.append(f"| {m} | {len(rs)} | {'/'.join(map(str, sorted({workers(r) for r in rs})))} | {np.mean([r['wall_s'] for r in rs]):.1f} | {np.mean([r['compile_s'] for r in rs]):.1f} | "
+        sm = STUDY_TIME.get(STUDY_METHOD.get(m, ""))
+        L.append(f"| {m}{' (with ' + NO_REPAIR + ' cells)' if mark(rs) else ''} | {len(rs)} | {'/'.join(map(str, sorted({workers(r) for r in rs})))} | {np.mean([r['wall_s'] for r in rs]):.1f} | {np.mean([r['compile_s'] for r in rs]):.1f} | "
                  f"{np.mean([r['iterations'] for r in rs]):.0f} | {np.mean([r['evaluations'] for r in rs]):.0f} | "
                  f"{'-' if sm is None else f'{sm[0]}, {sm[1]:g}'} |")
     L += ["", f"Timings are per fit with `fits at once` fits running at once on the {os.cpu_count()} cores; "
@@ -399,11 +408,12 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                         "similar cost (compare the other methods' MSE)")
         if s is not None and pred > s:
             verdict += f"; the study's {s:g} is below what these data allow an unbiased estimator ({pred:.1f})"
-        L.append(f"| {c} | {d} | {m} | {below}/{len(rs)} | {np.median([r['mse'] for r in rs]):.2e} | "
+        L.append(f"| {c} | {d} | {m}{mark(rs)} | {below}/{len(rs)} | {np.median([r['mse'] for r in rs]):.2e} | "
                  f"{np.median([r['cost_truth'] / r['n_residuals'] for r in rs]):.2e} | {mape:.2f} | "
                  f"{le_study} | {pred:.1f} | "
                  f"{_fmt(nf_mape)} | {'-' if nf_mse is None else f'{nf_mse:.1e}'} | {verdict} |")
         res["cells"].append({"case": c, "dataset": d, "method": m, "subset": "paper", "fits": len(rs),
+                             "valve_repair": not mark(rs),
                              "mape_mean": mape, "mape_sd": float(np.std([r["mape_table4"] for r in rs])),
                              "study_mape": s, "cost_at_or_below_truth": below, "predicted_mape": pred,
                              "noise_free_mape": nf_mape,
@@ -456,7 +466,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                      and (x["case"], x["dataset"], x["seed"]) == (r["case"], r["dataset"], r["seed"])
                      and all(f(x) == v for f, v in want.values())), None)
 
-    pool = list(recs) + list(superseded)
+    current = [x for x in recs if not x.get("no_repair")]
+    pool = current + list(superseded)
     pairs = {}
     for r in superseded:
         if r["seed"] is None or lbfgs_max(r) == current_lbfgs_max(r["method"]):
@@ -491,7 +502,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     for r in superseded:
         if r["seed"] is None or lbfgs_max(r) != current_lbfgs_max(r["method"]) or valve_rule(r) in (None, a.valve_check):
             continue
-        new_r = partner(r, recs)
+        new_r = partner(r, current)
         if new_r is not None:
             vpairs.setdefault((r["case"], r["dataset"], r["method"], valve_rule(r), valve_rule(new_r)), []).append((r, new_r))
     if vpairs:
@@ -529,7 +540,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
 
     L += ["## How often the 95 % intervals hold the truth", ""]
     for d in dsets:
-        groups = [(m, sel(dataset=d, method=m, subset="paper")) for m in methods]
+        groups = [(m, rs) for m in methods
+                  if (rs := [r for r in sel(dataset=d, method=m, subset="paper") if not r.get("no_repair")])]
         groups += [(g, rs) for g in sorted({label(r) for r in old})
                    if (rs := [r for r in old if r["dataset"] == d and label(r) == g])]
         groups = [(g, rs) for g, rs in groups if len(rs) >= 10]
@@ -544,6 +556,52 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
             half = 1.96 * np.sqrt(0.95 * 0.05 / n_fits)
             L.append(f"| {g} | {n_fits} | {100 * max(0, 0.95 - half):.0f}–{100 * min(1, 0.95 + half):.0f} | "
                      + " | ".join(f"{100 * np.mean([_covers(r, n) for r in rs]):.0f}" for n in names) + " |")
+        L.append("")
+
+    # adam-lbfgs against lm on the same files: one minimum or two
+    both = [(x, y) for x in sel(method="adam-lbfgs", subset="paper") if "estimate" in x
+            for y in sel(method="lm", subset="paper") if "estimate" in y
+            and (y["case"], y["dataset"], y["seed"]) == (x["case"], x["dataset"], x["seed"])]
+    if both:
+        from cvfit.schema import load_case
+        from cvfit.synth import synthesize
+
+        truth = {}  # (case, dataset) -> true parameters and initial state (noise-free file)
+        for x, _ in both:
+            if (x["case"], x["dataset"]) not in truth:
+                t = synthesize(load_case(x["case"]), x["dataset"], None, noise=False).truth
+                truth[x["case"], x["dataset"]] = {**t.parameters, **t.initial_state}
+        L += ["## adam-lbfgs against lm, file for file", "",
+              "The same files (fits that store their estimates). `same basin` = every table-4 unknown within one "
+              "standard error of the other fit's (the larger of the two fits' SDs): the same minimum as far as the data "
+              "can tell; "
+              "`two minima below the truth` = not the same basin, both at or below the cost at the truth: the data do not "
+              "single out one point, and an interval drawn round either cannot describe that; `elsewhere` = the other "
+              "files (one fit above the truth's cost), by which method's cost is lower.", "",
+              "| case | dataset | files | same basin | adam-lbfgs cost / lm's there (median; range) | two minima below the truth | of them: seeds | adam-lbfgs lower elsewhere | lm lower elsewhere |",
+              "|---|---|---|---|---|---|---|---|---|"]
+        for c in cases:
+            for d in dsets:
+                ps = [(x, y) for x, y in both if x["case"] == c and x["dataset"] == d]
+                if not ps:
+                    continue
+
+                def same(x, y):
+                    tv = truth[x["case"], x["dataset"]]
+
+                    def sd(r, n):
+                        return np.inf if r["sd_rel"][n] is None else r["sd_rel"][n] / 100 * abs(tv[n])
+                    return all(abs(x["estimate"][n] - y["estimate"][n]) <= max(sd(x, n), sd(y, n)) for n in TABLE4_ROWS)
+
+                sm = [(x, y) for x, y in ps if same(x, y)]
+                ratios = [x["cost"] / y["cost"] for x, y in sm]
+                two = [(x, y) for x, y in ps if not same(x, y) and x["cost"] <= x["cost_truth"] * (1 + 1e-6)
+                       and y["cost"] <= y["cost_truth"] * (1 + 1e-6)]
+                rest = [(x, y) for x, y in ps if not same(x, y) and (x, y) not in two]
+                L.append(f"| {c} | {d} | {len(ps)} | {len(sm)} | "
+                         + (f"{np.median(ratios):.5f}; {min(ratios):.5f}–{max(ratios):.5f}" if ratios else "-") + " | "
+                         f"{len(two)} | {', '.join(str(x['seed']) for x, _ in two) or '-'} | "
+                         f"{sum(x['cost'] < y['cost'] for x, y in rest)} | {sum(x['cost'] > y['cost'] for x, y in rest)} |")
         L.append("")
 
     # bar summary
@@ -686,9 +744,9 @@ def main() -> None:
     recs = [r for r in done.values() if covered(r, a)]
     superseded = [r for r in done.values() if same_rules(r, a) and not covered(r, a)]
     if a.valve_check == "repair":  # cells not yet rerun under the repair show their older fits, marked
-        have = {key(r)[:-1] for r in recs}
-        recs += [dict(r, method=r["method"] + NO_REPAIR) for r in superseded
-                 if lbfgs_max(r) == current_lbfgs_max(r["method"]) and valve_rule(r) == "report" and key(r)[:-1] not in have]
+        have = {cell(r) for r in recs}
+        recs += [dict(r, no_repair=True) for r in superseded
+                 if lbfgs_max(r) == current_lbfgs_max(r["method"]) and valve_rule(r) == "report" and cell(r) not in have]
     commits = sorted({r["commit"] for r in recs})
     md, res = tables(recs, a, commits, wall, superseded)
     stem = ("paper_tables" + ("" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")

@@ -46,6 +46,73 @@ def _truth_z(pat, pr, params):
     return E.truth_point(pat, pr, params)
 
 
+@pytest.fixture(scope="module")
+def lm_mid_no_repair(noisy_d2):
+    """One LM fit of healthy D2 seed 0 from `mid` without the t = 0 valve repair: it ends with
+    the tricuspid valve closed at t = 0 (docs/model.md 22d)."""
+    return E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1, valve_check="report")
+
+
+def _with_volume(pr, z, name, factor):
+    """``z`` with estimated initial volume ``name`` scaled by ``factor``."""
+    j = pr.lower.shape[0] - len(pr.volumes) + pr.volumes.index(name)
+    lo, hi = float(pr.lower[j]), float(pr.upper[j])
+    z = np.array(z, dtype=float)
+    z[j] = ((lo + z[j] * (hi - lo)) * factor - lo) / (hi - lo)
+    return z, j
+
+
+def _check(pat, pr, z, valve):
+    return next(c for c in E.valve_checks(pat, pr, z) if c["valve"] == valve)
+
+
+@pytest.mark.parametrize("case,valve,factor", [
+    ("healthy", "ti", 0.97),  # tricuspid open by 0.013 mmHg at the truth: 3 % less V_ra(0) closes it
+    ("healthy", "mi", 1.24),  # mitral closed by 2.4 mmHg (competent) at the truth: 24 % more V_la(0) opens it
+    ("mitral_regurgitation", "mi", 1.10),  # closed and leaking 32 mL/s backwards at the truth
+])
+def test_valve_repair_gives_the_measured_flow_at_t0(case, valve, factor):
+    """At the truth of a noisy D2 file each atrioventricular valve's t = 0 flow is within noise
+    of the channel's first sample; a wrong atrial V(0) takes it > 4 noise SDs off, and
+    :func:`valve_repaired` (the valve law inverted for the atrial volume) brings it back: to the
+    sample itself where the sample fixes it (open valve, leaking valve), to the closed side where
+    it does not (a competent closed valve passes nothing)."""
+    pat = _synth(case, "--dataset", "D2", "--seed", "0")
+    pr, _ = E.build_problem(pat, PARAMS)
+    zt = _truth_z(pat, pr, PARAMS)
+    atrium = {"mi": "V_la", "ti": "V_ra"}[valve]
+    assert abs(_check(pat, pr, zt, valve)["misfit_sd"]) < 2
+    z_bad, j = _with_volume(pr, zt, atrium, factor)
+    bad = _check(pat, pr, z_bad, valve)
+    assert bad["repairable"] and abs(bad["misfit_sd"]) > E.VALVE_T0_LIMIT, bad
+    z_rep = E.valve_repaired(pr, z_bad, bad)
+    assert np.all(np.delete(z_rep, j) == np.delete(z_bad, j))  # only the atrium's V(0) moves
+    after = _check(pat, pr, z_rep, valve)
+    if case == "healthy" and valve == "mi":
+        assert after["model_flow"] == 0.0  # closed again
+    else:
+        assert abs(after["model_flow"] - after["measured"]) < 0.1 * after["noise_sd"], after
+
+
+def test_valve_repair_takes_a_fit_out_of_the_closed_tricuspid_minimum(noisy_d2, lm_mid_no_repair):
+    """Healthy D2 seed 0, LM from `mid`: without the repair the fit ends with the tricuspid
+    closed at t = 0 (model flow 0 against 44 mL/s measured, ~18 noise SDs) at a cost above the
+    truth's -- a local minimum; with it (the default) the refit ends below the truth's cost with
+    the t = 0 flow within noise. Measured at 360948b: 0.1059 -> 0.0663, truth 0.0676."""
+    r0 = lm_mid_no_repair
+    ti0 = next(c for c in r0["valve_check"]["at_t0"] if c["valve"] == "ti")
+    assert ti0["model_flow"] == 0.0 and ti0["misfit_sd"] < -E.VALVE_T0_LIMIT, ti0
+    assert r0["cost"] > r0["cost_at_truth"] and r0["valve_check"]["repair"] is None
+    r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1)
+    rep = r["valve_check"]["repair"]
+    assert rep["valves"] == ["ti"] and rep["adopted"] and rep["cost_before"] == r0["cost"]
+    assert r["cost"] == rep["cost_after"] < r["cost_at_truth"] < r0["cost"]
+    ti = next(c for c in r["valve_check"]["at_t0"] if c["valve"] == "ti")
+    assert abs(ti["misfit_sd"]) < E.VALVE_T0_LIMIT, ti
+    assert r["phases"][-1]["name"].endswith("(t = 0 valve repair)")
+    assert r["iterations"] == sum(ph["iterations"] for ph in r["phases"]) > r0["iterations"]
+
+
 def test_gradient_and_jacobian_match_finite_differences(noisy_d2):
     pr, _ = E.build_problem(noisy_d2, PARAMS)
     tight, _ = E.build_problem(noisy_d2, PARAMS, solve.SolverOptions(rtol=1e-11, atol=1e-11))
@@ -251,7 +318,8 @@ def test_pipe_synth_into_estimate(tmp_path):
     kinds = [row["kind"] for row in res["parameters"]]
     assert kinds == ["parameter"] * 12 + ["initial pressure"] * 3 + ["initial volume"] * 4, kinds
     assert res["estimated_initial_volumes"] == ["V_la", "V_lv", "V_ra", "V_rv"] and res["mape_percent"] is not None
-    assert res["phases"][-1]["name"].endswith("(initial volumes free)"), res["phases"]
+    assert res["phases"][-1]["name"].endswith(("(initial volumes free)", "(t = 0 valve repair)")), res["phases"]
+    assert res["valve_check"]["rule"] == "repair" and [c["valve"] for c in res["valve_check"]["at_t0"]] == ["mi", "ti"]
     assert res["stopped_by"] and res["function_evaluations"] >= res["iterations"] >= 1
     assert res["timing_s"]["compile"] > 0 and res["timing_s"]["run"] > 0
     assert png.read_bytes()[:4] == b"\x89PNG"
@@ -322,6 +390,7 @@ def test_non_finite_and_negative_volume(tmp_path):
     (["--initial-flows", "mean"], "--initial-flows: unknown rule 'mean'"),
     (["--initial-volumes", "free"], "--initial-volumes: unknown rule 'free'"),
     (["--initial-p-pat", "free"], "--initial-p-pat: unknown rule 'free'"),
+    (["--valve-check", "fix"], "--valve-check: unknown rule 'fix'"),
     (["--starts", "4", "--keep", "1"], "--keep: must be >= 2 with --starts > 1"),
     (["--plot", "x.jpg"], "--plot: x.jpg must end in .png"),
     (["--plot", "/nonexistent/dir/x.png"], "--plot: directory /nonexistent/dir does not exist"),
@@ -352,16 +421,17 @@ def test_known_parameter_cannot_be_estimated(tmp_path):
     assert r.exit_code == 2 and "AR_ao_max is in the patient's known_parameters" in r.stderr
 
 
-def test_multistart_vmap_finds_the_best_minimum(noisy_d2):
+def test_multistart_vmap_finds_the_best_minimum(noisy_d2, lm_mid_no_repair):
     """Two LM starts in one vmapped run, both fitted to the end: the reported start has the
-    lowest final cost, and start 0 reproduces the same start fitted alone."""
-    r2 = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=2, batch="vmap")
+    lowest final cost, and start 0 reproduces the same start fitted alone. (Without the t = 0
+    valve repair, which would refit the best start after the selection tested here.)"""
+    r2 = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=2, batch="vmap", valve_check="report")
     ms = r2["multistart"]
     costs = np.array(ms["final_costs"])
     assert ms["starts"] == 2 and ms["kept"] == [0, 1] and ms["screen_iterations"] is None
     assert ms["best"] == int(np.argmin(costs)) and r2["cost"] == pytest.approx(costs.min())
     assert 1 <= ms["reached_best_minimum"] <= 2
-    r1 = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1)
+    r1 = lm_mid_no_repair
     assert r1["multistart"]["final_costs"][0] == pytest.approx(costs[0], rel=1e-3)
     pr, _ = E.build_problem(noisy_d2, PARAMS)
     Z = E.starting_points(pr, PARAMS, "mid", 1, 4)
@@ -381,12 +451,13 @@ def test_parallel_starts_match_sequential_ones(noisy_d2):
     assert [ph.iterations for ph in a.phases] == [ph.iterations for ph in b.phases]
 
 
-def test_multistart_screen_keeps_the_start_and_the_best_other(noisy_d2):
+def test_multistart_screen_keeps_the_start_and_the_best_other(noisy_d2, lm_mid_no_repair):
     """Four starts, screened, two kept (the default): the --start point and the other with the
     lowest screen cost; only they have a final cost, the best is the lower of the two, and the
-    --start point's fit is exactly the one-start fit, so more starts never end above it."""
-    r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=4)
-    r1 = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1)
+    --start point's fit is exactly the one-start fit, so more starts never end above it.
+    (Without the t = 0 valve repair, which would refit the best start after the selection.)"""
+    r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=4, valve_check="report")
+    r1 = lm_mid_no_repair
     ms = r["multistart"]
     screen = np.array(ms["screen_costs"], dtype=float)
     assert ms["screen_iterations"] == F.SCREEN_ITERATIONS and len(ms["kept"]) == E.DEFAULT_KEEP == 2
