@@ -600,7 +600,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                 rest = [(x, y) for x, y in ps if not same(x, y) and (x, y) not in two]
                 L.append(f"| {c} | {d} | {len(ps)} | {len(sm)} | "
                          + (f"{np.median(ratios):.5f}; {min(ratios):.5f}–{max(ratios):.5f}" if ratios else "-") + " | "
-                         f"{len(two)} | {', '.join(str(x['seed']) for x, _ in two) or '-'} | "
+                         f"{len(two)} | {', '.join(str(sd) for sd in sorted(x['seed'] for x, _ in two)) or '-'} | "
                          f"{sum(x['cost'] < y['cost'] for x, y in rest)} | {sum(x['cost'] > y['cost'] for x, y in rest)} |")
         L.append("")
 
