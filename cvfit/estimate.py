@@ -540,8 +540,8 @@ def check_valve_check(rule: str) -> None:
 def valve_checks(patient: Patient, pr: Problem, z) -> list[dict]:
     """The model's atrioventricular valve flows at t = 0 against each flow channel's first
     sample: ``misfit_sd`` = (model - measured) / noise SD, the SD the channel states, else the
-    RMS of the channel's residuals at ``z`` (one solve). ``repairable``: the sample is at t = 0
-    and the atrium's V(0) is an unknown. Channels sampled from t > 0 are not checked."""
+    RMS of the channel's residuals at ``z`` (one solve; None if that is 0). ``repairable``: the
+    atrium's V(0) is an unknown. Channels sampled from t > 0 are not checked."""
     names_ch = list(patient.channels)
     todo = [v for v in _AV_VALVES if v[0] in patient.channels and patient.channels[v[0]].t[0] == 0.0]
     if not todo:
@@ -564,7 +564,7 @@ def valve_checks(patient: Patient, pr: Problem, z) -> list[dict]:
             how = "RMS of the channel's residuals"
         out.append({"valve": valve, "channel": chan, "model_flow": q_model, "measured": float(c.values[0]),
                     "noise_sd": sd, "noise_sd_from": how,
-                    "misfit_sd": (q_model - float(c.values[0])) / sd if sd > 0 else float("inf"),
+                    "misfit_sd": (q_model - float(c.values[0])) / sd if sd > 0 else None,
                     "atrium": f"V_{up}", "repairable": f"V_{up}" in pr.volumes})
     return out
 
@@ -711,7 +711,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     # the atrioventricular valves at t = 0 against the flow channels' first samples (VALVE_CHECKS)
     checks = valve_checks(patient, pr, z)
     repair = None
-    todo = [c for c in checks if c["repairable"] and abs(c["misfit_sd"]) > VALVE_T0_LIMIT]
+    todo = [c for c in checks if c["repairable"] and c["misfit_sd"] is not None and abs(c["misfit_sd"]) > VALVE_T0_LIMIT]
     if valve_check == "repair" and todo:
         zr = z
         for c in todo:

@@ -170,14 +170,15 @@ def print_estimate(res: dict) -> None:
         rep = vc.get("repair")
         if rep:
             what = "adopted" if rep["adopted"] else "not adopted (higher cost)"
+            after = "a failed solve" if rep["cost_after"] is None else f"{rep['cost_after']:.5g}"
             c.print(f"t = 0 valve repair ({', '.join(rep['valves'])}): refitted with the atrial V(0) from the valve law, "
-                    f"cost {rep['cost_before']:.5g} -> {rep['cost_after'] if rep['cost_after'] is None else format(rep['cost_after'], '.5g')}, {what}",
-                    highlight=False)
+                    f"cost {rep['cost_before']:.5g} -> {after}, {what}", highlight=False)
         for ch in vc["at_t0"]:
-            if abs(ch["misfit_sd"]) > vc["limit_sd"]:
-                c.print(f"[bold]! t = 0:[/] model {ch['channel']} {ch['model_flow']:.3g} mL/s against {ch['measured']:.3g} "
-                        f"measured ({ch['misfit_sd']:+.1f} noise SDs): the fit may be in a local minimum "
-                        f"and the {'right' if ch['valve'] == 'ti' else 'left'}-heart intervals too narrow; try --starts", highlight=False)
+            if ch["misfit_sd"] is not None and abs(ch["misfit_sd"]) > vc["limit_sd"]:
+                c.print(f"[bold]! t = 0:[/] model {ch['channel']} {ch['model_flow'] + 0.0:.3g} mL/s against {ch['measured']:.3g} "
+                        f"measured ({ch['misfit_sd']:+.1f} noise SDs): the fit may be in a local minimum, its "
+                        f"{'right' if ch['valve'] == 'ti' else 'left'}-heart estimates biased (docs/model.md §22d); "
+                        "try --starts", highlight=False)
     tm = res["timing_s"]
     at_truth = (f"; at the truth {res['cost_at_truth']:.5g}" if res.get("cost_at_truth") is not None else "")
     c.print(f"cost {res['cost']:.5g} (MSE {res['mse']:.3g}{at_truth}), {res['iterations']} iterations, "

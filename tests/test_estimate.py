@@ -94,7 +94,7 @@ def test_valve_repair_gives_the_measured_flow_at_t0(case, valve, factor):
         assert abs(after["model_flow"] - after["measured"]) < 0.1 * after["noise_sd"], after
 
 
-def test_valve_repair_takes_a_fit_out_of_the_closed_tricuspid_minimum(noisy_d2, lm_mid_no_repair):
+def test_valve_repair_takes_a_fit_out_of_the_closed_tricuspid_minimum(noisy_d2, lm_mid_no_repair, capsys):
     """Healthy D2 seed 0, LM from `mid`: without the repair the fit ends with the tricuspid
     closed at t = 0 (model flow 0 against 44 mL/s measured, ~18 noise SDs) at a cost above the
     truth's -- a local minimum; with it (the default) the refit ends below the truth's cost with
@@ -111,6 +111,13 @@ def test_valve_repair_takes_a_fit_out_of_the_closed_tricuspid_minimum(noisy_d2, 
     assert abs(ti["misfit_sd"]) < E.VALVE_T0_LIMIT, ti
     assert r["phases"][-1]["name"].endswith("(t = 0 valve repair)")
     assert r["iterations"] == sum(ph["iterations"] for ph in r["phases"]) > r0["iterations"]
+    from cvfit.report import print_estimate
+
+    print_estimate(r0)  # the table warns about the shut valve ...
+    assert "! t = 0: model Q_ti 0 mL/s against 44 measured" in " ".join(capsys.readouterr().err.split())
+    print_estimate(r)  # ... and reports the repair
+    err = " ".join(capsys.readouterr().err.split())
+    assert "t = 0 valve repair (ti)" in err and "adopted" in err and "! t = 0" not in err
 
 
 def test_gradient_and_jacobian_match_finite_differences(noisy_d2):
