@@ -69,8 +69,11 @@ def main() -> None:
     clean = synthesize(case, args["dataset"], None, noise=False)
     x_true = np.array([clean.truth.initial_state[s] for s in reg.STATES])
     p_true = case.parameter_vector()
-    P_ch, Fl = model.pressures_and_flows(0.0, jnp.asarray(x_true), jnp.asarray(p_true))
-    truth_valves = {"mi": (float(P_ch[1] - P_ch[0]), float(Fl[0])), "ti": (float(P_ch[3] - P_ch[2]), float(Fl[2]))}
+    _, Fl = model.pressures_and_flows(0.0, jnp.asarray(x_true), jnp.asarray(p_true))
+    dp_true = E.av_pressure_differences(jnp.asarray(p_true), jnp.asarray(x_true))
+    truth_valves = {"mi": (dp_true["mi"], float(Fl[0])), "ti": (dp_true["ti"], float(Fl[2]))}
+    # how far P_ra(0) moves for a 3 % change of V_ra(0) (eq. 1: e_ra(0) x dV)
+    dP_ra_3pct = float(model.elastances(0.0, jnp.asarray(p_true))[3]) * 0.03 * clean.truth.initial_state["V_ra"]
 
     fits = []
     for run in src["runs"]:
@@ -81,20 +84,16 @@ def main() -> None:
         est = {row["name"]: row for row in run["rows"]}
         lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
         z = (np.array([est[n]["estimate"] for n in names]) - lo) / (hi - lo)
-        checks = {c["valve"]: c for c in E.valve_checks(pat, pr, z)}
-        p, x0 = E.point(jnp.asarray(z), pr)
-        P_ch, _ = model.pressures_and_flows(0.0, x0, p)
-        dp = {"mi": float(P_ch[1] - P_ch[0]), "ti": float(P_ch[3] - P_ch[2])}
+        found = E.valve_checks(pat, pr, z)
+        checks = {c["valve"]: c for c in found}
         _, _, J, _, _ = jac(jnp.asarray(z), pr, jnp.zeros((0, len(reg.STATES))))
         sv = np.linalg.svd(np.asarray(J), compute_uv=False)
-        rec = {"seed": seed, "cost": run["cost"], "cost_truth": run["cost_truth"], "dp_t0": dp,
+        rec = {"seed": seed, "cost": run["cost"], "cost_truth": run["cost_truth"],
+               "dp_t0": {v: c["dp_mmHg"] for v, c in checks.items()},
                "misfit_sd": {v: c["misfit_sd"] for v, c in checks.items()}, "condition": float(sv[0] / sv[-1]),
                "rows": {n: {k: est[n][k] for k in ("estimate", "truth", "ci95")} for n in names}}
-        todo = [c for c in checks.values() if c["repairable"] and abs(c["misfit_sd"]) > E.VALVE_T0_LIMIT]
+        todo, zr = E.valve_repair_start(pr, z, found)
         if todo and not a.no_refit:
-            zr = z
-            for c in todo:
-                zr = E.valve_repaired(pr, zr, c)
             t = time.perf_counter()
             rr = F.fit_starts(pr, zr[None], F.STAGES[args["method"]][1])
             zf = np.asarray(rr.z[0])
@@ -104,21 +103,20 @@ def main() -> None:
                 th, tt = lo + zz * (hi - lo), lo + zt * (hi - lo)
                 return float(np.mean([100 * abs(th[i] / tt[i] - 1) for i, n in enumerate(names) if n in params]))
 
-            p2, x2 = E.point(jnp.asarray(zf), pr)
-            P2, _ = model.pressures_and_flows(0.0, x2, p2)
+            after = E.valve_checks(pat, pr, zf)
             rec["repair"] = {"valves": [c["valve"] for c in todo], "start_cost": float(jcost(jnp.asarray(zr), pr)),
                              "cost": float(rr.history[-1, 0]), "mape_before": mape(z), "mape_after": mape(zf),
-                             "dp_t0_after": {"mi": float(P2[1] - P2[0]), "ti": float(P2[3] - P2[2])},
-                             "misfit_sd_after": {c["valve"]: c["misfit_sd"] for c in E.valve_checks(pat, pr, zf)},
+                             "dp_t0_after": {c["valve"]: c["dp_mmHg"] for c in after},
+                             "misfit_sd_after": {c["valve"]: c["misfit_sd"] for c in after},
                              "iterations": int(sum(ph.iterations[0] for ph in rr.phases)),
                              "wall_s": time.perf_counter() - t}
             print(f"seed {seed}: {rec['cost'] / rec['cost_truth']:.3f} -> {rec['repair']['cost'] / rec['cost_truth']:.3f} "
                   f"x the truth's cost", flush=True)
         fits.append(rec)
-    write(a, src, args, fits, truth_valves, commit, time.perf_counter() - t_start, E.VALVE_T0_LIMIT)
+    write(a, src, args, fits, truth_valves, dP_ra_3pct, commit, time.perf_counter() - t_start, E.VALVE_T0_LIMIT)
 
 
-def write(a, src, args, fits, truth_valves, commit, wall, limit) -> None:
+def write(a, src, args, fits, truth_valves, dP_ra_3pct, commit, wall, limit) -> None:
     out = ROOT / "benchmarks" / "results"
     n = len(fits)
     L = [f"# The atrioventricular valves at t = 0: {args['case']} {args['dataset']}, {args['method']} from `{args['start']}`", "",
@@ -129,7 +127,8 @@ def write(a, src, args, fits, truth_valves, commit, wall, limit) -> None:
          "no t = 0 valve check); the repairs below ran with this commit's code.", "",
          "At the truth (noise-free steady state, t = 0): "
          + "; ".join(f"{v} valve ΔP = {dp:+.4f} mmHg, flow {q:.1f} mL/s" for v, (dp, q) in truth_valves.items())
-         + ". ΔP = upstream − downstream pressure; > 0 is open.", ""]
+         + f". ΔP = upstream − downstream pressure; > 0 is open. A 3 % change of V_ra(0) moves P_ra(0) by "
+         f"{dP_ra_3pct:.2f} mmHg there (e_ra(0) × 0.03 × V_ra(0), eq. 1).", ""]
     for v in ("ti", "mi"):
         groups = [("open", [f for f in fits if f["dp_t0"][v] >= 0]), ("closed", [f for f in fits if f["dp_t0"][v] < 0])]
         groups = [(g, fs) for g, fs in groups if fs]
@@ -173,7 +172,8 @@ def write(a, src, args, fits, truth_valves, commit, wall, limit) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "valve_t0.md").write_text("\n".join(L) + "\n")
     (out / "valve_t0.json").write_text(json.dumps({"commit": commit, "source": str(a.src), "source_commit": src["commit"],
-                                                   "truth_valves": truth_valves, "fits": fits}, indent=1) + "\n")
+                                                   "truth_valves": truth_valves, "dP_ra_3pct_mmHg": dP_ra_3pct,
+                                                   "fits": fits}, indent=1) + "\n")
     print("\n".join(L))
 
 

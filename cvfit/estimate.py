@@ -537,17 +537,26 @@ def check_valve_check(rule: str) -> None:
         raise InputError(f"--valve-check: unknown rule {rule!r}; choose one of {', '.join(VALVE_CHECKS)}")
 
 
+def av_pressure_differences(p, x0) -> dict[str, float]:
+    """Upstream - downstream pressure of each atrioventricular valve at t = 0 [mmHg] (> 0: open)
+    for parameters ``p`` and initial state ``x0``."""
+    P_ch, _ = model.pressures_and_flows(0.0, x0, p)
+    return {v: float(P_ch[_CH_POS[up]] - P_ch[_CH_POS[down]]) for _, v, up, down in _AV_VALVES}
+
+
 def valve_checks(patient: Patient, pr: Problem, z) -> list[dict]:
     """The model's atrioventricular valve flows at t = 0 against each flow channel's first
     sample: ``misfit_sd`` = (model - measured) / noise SD, the SD the channel states, else the
-    RMS of the channel's residuals at ``z`` (one solve; None if that is 0). ``repairable``: the
-    atrium's V(0) is an unknown. Channels sampled from t > 0 are not checked."""
+    RMS of the channel's residuals at ``z`` (one solve; None if that is 0); ``dp_mmHg``: the
+    valve's pressure difference (:func:`av_pressure_differences`). ``repairable``: the atrium's
+    V(0) is an unknown. Channels sampled from t > 0 are not checked."""
     names_ch = list(patient.channels)
     todo = [v for v in _AV_VALVES if v[0] in patient.channels and patient.channels[v[0]].t[0] == 0.0]
     if not todo:
         return []
     p, x0 = point(jnp.asarray(z), pr)
     _, F = model.pressures_and_flows(0.0, x0, p)
+    dp = av_pressure_differences(p, x0)
     r = None
     out = []
     for chan, valve, up, _ in todo:
@@ -562,7 +571,8 @@ def valve_checks(patient: Patient, pr: Problem, z) -> list[dict]:
             n_t = pr.data.shape[1]
             sd = float(np.sqrt(np.mean(r[i * n_t:(i + 1) * n_t] ** 2)) * float(pr.scale[i]))
             how = "RMS of the channel's residuals"
-        out.append({"valve": valve, "channel": chan, "model_flow": q_model, "measured": float(c.values[0]),
+        out.append({"valve": valve, "channel": chan, "model_flow": q_model, "dp_mmHg": dp[valve],
+                    "measured": float(c.values[0]),
                     "noise_sd": sd, "noise_sd_from": how,
                     "misfit_sd": (q_model - float(c.values[0])) / sd if sd > 0 else None,
                     "atrium": f"V_{up}", "repairable": f"V_{up}" in pr.volumes})
@@ -590,12 +600,24 @@ def valve_repaired(pr: Problem, z, check: dict) -> np.ndarray:
     elif P(f"AR_{valve}_min") > 0:
         dp = -((q / (cq * P(f"AR_{valve}_min"))) ** 2)
     else:
-        dp = -abs(float(P_ch[ia] - P_ch[iv]))
+        dp = -abs(av_pressure_differences(p, x0)[valve])
     V = P(f"V_{up}0") + (float(P_ch[iv]) + dp - P("P_0")) / e[ia]
     j = pr.lower.shape[0] - len(pr.volumes) + pr.volumes.index(check["atrium"])  # volumes come last in z
     lo, hi = float(pr.lower[j]), float(pr.upper[j])
     z[j] = np.clip((V - lo) / (hi - lo), Z_EPS, 1 - Z_EPS)
     return z
+
+
+def valve_repair_start(pr: Problem, z, checks: list[dict]):
+    """The checks (:func:`valve_checks`) that call for the repair -- repairable, misfit above
+    :data:`VALVE_T0_LIMIT` -- and ``z`` with each of their atria's V(0) set by
+    :func:`valve_repaired` (None when there are none)."""
+    todo = [c for c in checks if c["repairable"] and c["misfit_sd"] is not None and abs(c["misfit_sd"]) > VALVE_T0_LIMIT]
+    if not todo:
+        return todo, None
+    for c in todo:
+        z = valve_repaired(pr, z, c)
+    return todo, z
 
 
 def starting_points(pr: Problem, params, start: str, seed: int | None, starts: int) -> np.ndarray:
@@ -711,11 +733,8 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     # the atrioventricular valves at t = 0 against the flow channels' first samples (VALVE_CHECKS)
     checks = valve_checks(patient, pr, z)
     repair = None
-    todo = [c for c in checks if c["repairable"] and c["misfit_sd"] is not None and abs(c["misfit_sd"]) > VALVE_T0_LIMIT]
+    todo, zr = valve_repair_start(pr, z, checks)
     if valve_check == "repair" and todo:
-        zr = z
-        for c in todo:
-            zr = valve_repaired(pr, zr, c)
         rr = F.fit_starts(pr, zr[None], F.STAGES[method][1], progress, batch)
         c_new = float(rr.history[-1, 0]) if len(rr.history) else float("inf")
         adopted = bool(c_new < final_cost)
