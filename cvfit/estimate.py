@@ -512,7 +512,7 @@ def at_estimate(patient: Patient, pr: Problem, names, theta, z, ic: InitialState
 #: t = 0 is the onset of ventricular activation, end-diastole, when the mitral and tricuspid
 #: valves close: at the healthy truth the tricuspid is still open by 0.013 mmHg, carrying
 #: 45.8 mL/s. Whether it is open at t = 0 is set by the initial atrial volume (a 3 % change of
-#: V_ra(0) moves P_ra(0) by ~0.6 mmHg), and a fit can end with it closed, the model's first
+#: V_ra(0) moves P_ra(0) by 0.33 mmHg), and a fit can end with it closed, the model's first
 #: Q_ti sample 0 against ~44 mL/s measured (about 18 noise SDs): on healthy D2, 20 of 50 lm fits
 #: from `mid` did, 7 of them above the truth's cost (of 9 such fits in all), and their
 #: right-heart initial state is biased (P_SVN +2.7 %; benchmarks/valve_t0.py). ``repair``
