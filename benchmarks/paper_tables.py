@@ -179,12 +179,13 @@ def refresh_truth_costs(done: dict, commit: str) -> None:
 
 def covered(r: dict, a) -> bool:
     """Whether stored fit ``r`` was run under the rules the tables of this invocation cover."""
-    return (same_rules(r, a) and lbfgs_max(r) == current_lbfgs_max(r["method"])
+    return (same_rules(r, a) and lbfgs_rule(r) == current_lbfgs_rule(r["method"])
             and valve_rule(r) in (None, a.valve_check))
 
 
-#: Marks a D2/D3 cell whose fits were all stored before ``--valve-check`` existed (no repair),
-#: shown in the tables while the cell has none under the current rule.
+#: Marks a cell whose fits were all stored under an older rule -- before ``--valve-check``
+#: existed (no repair; D2/D3) or before adam-lbfgs's Levenberg-Marquardt polish -- shown in the
+#: tables while the cell has none under the current rules.
 NO_REPAIR = "†"
 
 
@@ -194,7 +195,7 @@ def cell(r: dict) -> tuple:
 
 
 def mark(rs) -> str:
-    """:data:`NO_REPAIR` if any of fits ``rs`` ran without the t = 0 valve repair of the current rule."""
+    """:data:`NO_REPAIR` if any of fits ``rs`` ran under an older rule than the current ones."""
     return NO_REPAIR if any(r.get("no_repair") for r in rs) else ""
 
 
@@ -214,19 +215,52 @@ def same_rules(r: dict, a) -> bool:
 #: L-BFGS's step limit before cvfit.fit.LBFGS_MAX existed (cvfit.fit.QN_MAX): fits stored without
 #: ``lbfgs_max`` ran under it.
 OLD_LBFGS_MAX = 500
+#: adam-lbfgs's rules in the order they were introduced: the old step limit, the current one
+#: (cvfit.fit.LBFGS_MAX), and the Levenberg-Marquardt polish after L-BFGS (docs/model.md 26c;
+#: fits stored before it have no ``lbfgs_polish``).
+LBFGS_RULES = ("limit 500", "limit 2000", "limit 2000, LM polish")
 
 
-def lbfgs_max(t: dict) -> int | None:
-    """The L-BFGS step limit fit ``t`` ran (or runs) under; None for a method without L-BFGS."""
+def lbfgs_rule(t: dict) -> str | None:
+    """The L-BFGS rule fit ``t`` ran (or runs) under (:data:`LBFGS_RULES`); None for a method
+    without L-BFGS."""
     if parse_method(t["method"])[0] != "adam-lbfgs":
         return None
-    return t.get("lbfgs_max", OLD_LBFGS_MAX)
+    rule = f"limit {t.get('lbfgs_max', OLD_LBFGS_MAX)}"
+    return rule + (", LM polish" if t.get("lbfgs_polish") == "lm" else "")
 
 
-def current_lbfgs_max(method: str) -> int | None:
+def current_lbfgs_rule(method: str) -> str | None:
     from cvfit import fit as F
 
-    return F.LBFGS_MAX if parse_method(method)[0] == "adam-lbfgs" else None
+    return f"limit {F.LBFGS_MAX}, LM polish" if parse_method(method)[0] == "adam-lbfgs" else None
+
+
+def next_lbfgs_rule(rule: str | None) -> str | None:
+    """The rule that followed ``rule`` (:data:`LBFGS_RULES`), None for the last or none."""
+    if rule is None or rule not in LBFGS_RULES[:-1]:
+        return None
+    return LBFGS_RULES[LBFGS_RULES.index(rule) + 1]
+
+
+def fallback(recs: list, superseded: list, a) -> list:
+    """Fits shown, marked :data:`NO_REPAIR`, for the cells that have none under the current rules:
+    of each such cell's stored fits (same start and initial-state rules, not the old L-BFGS
+    limit), those of the rules closest to the current ones (the L-BFGS rule and the valve rule
+    each current or not), the largest such group where several are equally close."""
+    have = {cell(r) for r in recs}
+    cands: dict = {}
+    for r in superseded:
+        if cell(r) in have or lbfgs_rule(r) == LBFGS_RULES[0] or (a.valve_check != "repair" and valve_rule(r) == "repair"):
+            continue
+        rules = (lbfgs_rule(r), valve_rule(r))
+        cands.setdefault(cell(r), {}).setdefault(rules, []).append(r)
+    out = []
+    for c, groups in cands.items():
+        def close(rules):
+            return ((rules[0] == current_lbfgs_rule(c[2])) + (rules[1] in (None, a.valve_check)), len(groups[rules]))
+        out += [dict(r, no_repair=True) for r in groups[max(groups, key=close)]]
+    return out
 
 
 def workers(r: dict) -> int:
@@ -244,15 +278,16 @@ def _covers(r: dict, p: str) -> bool:
     return sd is not None and r["ape"][p] <= 1.96 * sd
 
 
-def _last_stop(r: dict) -> str:
-    """Why the last optimiser phase of fit ``r`` stopped (its best start's, for several starts)."""
-    s = r["stopped_by"][-1]
+def _lbfgs_stop(r: dict) -> str:
+    """Why adam-lbfgs fit ``r``'s L-BFGS phase stopped (the second, after Adam's; its best
+    start's, for several starts)."""
+    s = r["stopped_by"][1]
     return s if isinstance(s, str) else s[0]
 
 
 def key(t: dict) -> tuple:
     return (t["case"], t["dataset"], t["method"], t["subset"], t["start"], t["flows"], t.get("volumes", "measured"),
-            t.get("p_pat", "estimated"), t["seed"], lbfgs_max(t), valve_rule(t))
+            t.get("p_pat", "estimated"), t["seed"], lbfgs_rule(t), valve_rule(t))
 
 
 # ---- tables ---------------------------------------------------------------------------------------
@@ -309,8 +344,9 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
          "each cell has is the denominator of `cost ≤ truth` below) of the absolute "
          f"percentage error (eq. 30), every fit from start `{a.start}`, arterial flows at t = 0 "
          f"`{a.initial_flows}`, chamber volumes at t = 0 `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`, "
-         f"t = 0 valve check `{a.valve_check}` (docs/model.md; `{NO_REPAIR}` = a D2/D3 cell not yet rerun under it: its "
-         "fits were stored before the check existed and ran without the repair), "
+         f"t = 0 valve check `{a.valve_check}`, adam-lbfgs with its Levenberg–Marquardt polish (docs/model.md 22d, 26c; "
+         f"`{NO_REPAIR}` = a cell not yet rerun under these rules: its fits were stored before the check or the polish "
+         "existed and ran without them), "
          + ("unknowns: table 4's 15 rows (`paper`: eq. 28 with P_PAT(0) = P_PS(0)). "
             if a.initial_p_pat == "tied" else
             "unknowns: eq. 28 (`paper`, 16; MAPE over table 4's 15 rows, P_PAT left out as the study did). ")
@@ -470,22 +506,24 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     pool = current + list(superseded)
     pairs = {}
     for r in superseded:
-        if r["seed"] is None or lbfgs_max(r) == current_lbfgs_max(r["method"]):
+        if r["seed"] is None or next_lbfgs_rule(lbfgs_rule(r)) is None:
             continue
-        new_r = partner(r, pool, lim=(lbfgs_max, current_lbfgs_max(r["method"])), valve=(valve_rule, valve_rule(r)))
+        new_r = partner(r, pool, lim=(lbfgs_rule, next_lbfgs_rule(lbfgs_rule(r))), valve=(valve_rule, valve_rule(r)))
         if new_r is not None:
-            pairs.setdefault((r["case"], r["dataset"], r["method"], lbfgs_max(r), lbfgs_max(new_r)), []).append((r, new_r))
+            pairs.setdefault((r["case"], r["dataset"], r["method"], lbfgs_rule(r), lbfgs_rule(new_r)), []).append((r, new_r))
     if pairs:
-        L += ["## L-BFGS to its own test against the old step limit", "",
-              "The same files, start and rules, seed for seed: adam-lbfgs with L-BFGS stopped at the old limit "
-              "(stored fits) and with the current one (`cvfit.fit.LBFGS_MAX`). `by its test` = fits whose L-BFGS "
-              "stopped by its convergence test, not by the limit; costs are relative to the cost at the truth.", "",
-              "| case | dataset | method | limit | seeds | iterations (mean; max) | by its test | cost / truth's (median) | fits at or below the truth's cost | MAPE | E_lv_s / E_lv_d median APE | 95 % intervals holding the truth (table-4 rows pooled; lowest row) | wall s (fits at once) |",
+        L += ["## adam-lbfgs's L-BFGS rules, one against the next", "",
+              "The same files, start and valve rule, seed for seed: adam-lbfgs under one L-BFGS rule and the next — "
+              "the old step limit against the current one (`cvfit.fit.LBFGS_MAX`), then that against the "
+              "Levenberg–Marquardt polish after L-BFGS (docs/model.md 26c). `by its test` = fits whose L-BFGS "
+              "stopped by its convergence test, not by the limit; `iterations` include the polish's; costs are relative "
+              "to the cost at the truth.", "",
+              "| case | dataset | method | L-BFGS rule | seeds | iterations (mean; max) | by its test | cost / truth's (median) | fits at or below the truth's cost | MAPE | E_lv_s / E_lv_d median APE | 95 % intervals holding the truth (table-4 rows pooled; lowest row) | wall s (fits at once) |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for (c, d, m, lo, hi), ps in pairs.items():
             for lim, rs in ((lo, [p[0] for p in ps]), (hi, [p[1] for p in ps])):
                 its = [r["iterations"] for r in rs]
-                test = sum(_last_stop(r).startswith(("converged", "stalled")) for r in rs)
+                test = sum(_lbfgs_stop(r).startswith(("converged", "stalled")) for r in rs)
                 ratio = np.median([r["cost"] / r["cost_truth"] for r in rs])
                 below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
                 el = " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d"))
@@ -500,9 +538,9 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     # the t = 0 valve check: the fits stored without repair against this run's rule, seed for seed
     vpairs = {}
     for r in superseded:
-        if r["seed"] is None or lbfgs_max(r) != current_lbfgs_max(r["method"]) or valve_rule(r) in (None, a.valve_check):
+        if r["seed"] is None or valve_rule(r) in (None, a.valve_check):
             continue
-        new_r = partner(r, current)
+        new_r = partner(r, pool, lim=(lbfgs_rule, lbfgs_rule(r)), valve=(valve_rule, a.valve_check))
         if new_r is not None:
             vpairs.setdefault((r["case"], r["dataset"], r["method"], valve_rule(r), valve_rule(new_r)), []).append((r, new_r))
     if vpairs:
@@ -534,7 +572,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     old = [r for r in superseded if r["seed"] is not None and r["subset"] == "paper"]
 
     def label(r):
-        parts = ([f"L-BFGS limit {lbfgs_max(r)}"] if lbfgs_max(r) != current_lbfgs_max(r["method"]) else []) + (
+        parts = ([f"L-BFGS {lbfgs_rule(r)}"] if lbfgs_rule(r) != current_lbfgs_rule(r["method"]) else []) + (
             [f"valve check {valve_rule(r)}"] if valve_rule(r) not in (None, a.valve_check) else [])
         return f"{r['method']} ({', '.join(parts)})"
 
@@ -651,6 +689,8 @@ def history_plots(recs: list[dict], stem: str) -> list[str]:
 
 
 def main() -> None:
+    from cvfit import fit as F
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true",
                     help="one seed; adam-lbfgs and lm on D2 and D3 of every case; adam on healthy D2 (12 fits)")
@@ -690,7 +730,7 @@ def main() -> None:
         tasks.append({"case": case, "dataset": ds, "method": m, "subset": subset, "start": a.start, "seed": seed,
                       "flows": a.initial_flows, "volumes": a.initial_volumes, "p_pat": a.initial_p_pat,
                       "commit": commit, "command": cmd, "workers": a.workers, "valve_check": a.valve_check,
-                      **({} if current_lbfgs_max(m) is None else {"lbfgs_max": current_lbfgs_max(m)})})
+                      **({} if current_lbfgs_rule(m) is None else {"lbfgs_max": F.LBFGS_MAX, "lbfgs_polish": "lm"})})
 
     if a.quick:
         for c in CASES:
@@ -743,10 +783,7 @@ def main() -> None:
     # the tables cover every stored fit of this start and flow rule (this run's and earlier runs')
     recs = [r for r in done.values() if covered(r, a)]
     superseded = [r for r in done.values() if same_rules(r, a) and not covered(r, a)]
-    if a.valve_check == "repair":  # cells not yet rerun under the repair show their older fits, marked
-        have = {cell(r) for r in recs}
-        recs += [dict(r, no_repair=True) for r in superseded
-                 if lbfgs_max(r) == current_lbfgs_max(r["method"]) and valve_rule(r) == "report" and cell(r) not in have]
+    recs += fallback(recs, superseded, a)
     commits = sorted({r["commit"] for r in recs})
     md, res = tables(recs, a, commits, wall, superseded)
     stem = ("paper_tables" + ("" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")

@@ -326,6 +326,16 @@ def _least_squares(pr, z0, solver, name, progress, max_steps=QN_MAX, first_order
                        first_order_stop, stationary_steps)
 
 
+def _polish(pr, z0, progress):
+    """Levenberg-Marquardt from where L-BFGS stopped (docs/model.md choice 36): up to
+    :data:`LM_MAX` steps, its Cauchy test. A trust-region method takes only steps that lower
+    the cost, so the polish never ends above its start. Compiled as ``lm``'s and the
+    multi-start screen's LM step (one program). Returns (z, history, phase)."""
+    Z, hist, ph, _ = _least_squares(pr, z0, optx.LevenbergMarquardt(rtol=QN_RTOL, atol=QN_ATOL),
+                                    "Levenberg-Marquardt", progress, LM_MAX)
+    return Z, hist, ph._replace(name="Levenberg-Marquardt (polish)")
+
+
 def _lm(pr, z0, progress):
     """Levenberg-Marquardt; where it stalls (first-order test), Gauss-Newton with a backtracking
     line search goes on from there. Returns (z, history, phases)."""
@@ -348,29 +358,31 @@ def fit(pr: Problem, Z0, method: str, progress: Progress | None = None) -> FitRe
     ad = jax.value_and_grad(cost)
     Z = np.atleast_2d(np.asarray(Z0, dtype=float))
     phases, hist = [], []
+
+    def ran(Z, h, ph):
+        hist.extend(h)
+        phases.append(ph)
+        return Z
+
     if method in ("adam-lbfgs", "adam-warmup"):  # adam-lbfgs = adam-warmup, then lbfgs
-        Z, h, ph = _adam(pr, Z, ADAM_WARMUP, ad, "Adam", progress, early_stop=False)
-        if method == "adam-lbfgs":
-            hist += h
-            phases.append(ph)
-            Z, h, ph, _ = _lbfgs(pr, Z, progress)
-    elif method == "lbfgs":
-        Z, h, ph, _ = _lbfgs(pr, Z, progress)
+        Z = ran(*_adam(pr, Z, ADAM_WARMUP, ad, "Adam", progress, early_stop=False))
+    if method in ("adam-lbfgs", "lbfgs"):  # L-BFGS, then the polish
+        Z = ran(*_lbfgs(pr, Z, progress)[:3])
+        Z = ran(*_polish(pr, Z, progress))
     elif method == "adam":
-        Z, h, ph = _adam(pr, Z, ADAM_ITERS, ad, "Adam", progress, early_stop=True)
+        Z = ran(*_adam(pr, Z, ADAM_ITERS, ad, "Adam", progress, early_stop=True))
     elif method == "fd-adam":
-        Z, h, ph = _adam(pr, Z, ADAM_ITERS, _fd_value_and_grad, "FD-Adam", progress, early_stop=True)
+        Z = ran(*_adam(pr, Z, ADAM_ITERS, _fd_value_and_grad, "FD-Adam", progress, early_stop=True))
     elif method == "screen":
         Z, h, ph, _ = _least_squares(pr, Z, optx.LevenbergMarquardt(rtol=QN_RTOL, atol=QN_ATOL),
                                      "Levenberg-Marquardt", progress, SCREEN_ITERATIONS + 1)
-        ph = ph._replace(name=f"screen ({SCREEN_ITERATIONS} Levenberg-Marquardt iterations)")
+        Z = ran(Z, h, ph._replace(name=f"screen ({SCREEN_ITERATIONS} Levenberg-Marquardt iterations)"))
     elif method == "lm":
         Z, h, lm_phases = _lm(pr, Z, progress)
-        return FitResult(Z, np.array(h).reshape(len(h), Z.shape[0]), lm_phases)
-    else:
+        hist.extend(h)
+        phases.extend(lm_phases)
+    elif method != "adam-warmup":
         raise ValueError(f"unknown method {method!r}")
-    hist += h
-    phases.append(ph)
     return FitResult(Z, np.array(hist).reshape(len(hist), Z.shape[0]), phases)
 
 

@@ -257,18 +257,26 @@ def test_estimated_initial_volume_undoes_a_wrong_first_sample(clean_d3):
 
 
 def test_adam_lbfgs_holds_the_volumes_for_adam_and_frees_them_for_lbfgs(noisy_d2):
-    """With estimated initial volumes, adam-lbfgs is two phases: 50 Adam steps on the problem
-    with the volumes held, then one L-BFGS run with them free, which lowers the cost."""
+    """With estimated initial volumes, adam-lbfgs is 50 Adam steps on the problem with the
+    volumes held, then one L-BFGS run with them free, which lowers the cost, then the
+    Levenberg-Marquardt polish, which ends at or below L-BFGS's end and at a first-order point."""
     params = ["E_lv_s", "E_lv_d"]
     pr, _ = E.build_problem(noisy_d2, params)
     Z0 = E.starting_points(pr, params, "nominal", None, 1)
     res = E.fit_problem(pr, Z0, "adam-lbfgs")
-    assert [ph.name for ph in res.phases] == ["Adam", "L-BFGS (initial volumes free)"], res.phases
+    assert [ph.name for ph in res.phases] == ["Adam", "L-BFGS (initial volumes free)",
+                                             "Levenberg-Marquardt (polish) (initial volumes free)"], res.phases
     assert res.phases[0].iterations == [F.ADAM_WARMUP] and res.z.shape == (1, 9)
     adam_end = res.history[F.ADAM_WARMUP - 1, 0]
-    assert res.history[-1, 0] < adam_end
+    lbfgs_end = res.history[F.ADAM_WARMUP + res.phases[1].iterations[0] - 1, 0]
+    assert lbfgs_end < adam_end
+    # the polish only takes steps that lower the cost; the two optimisers evaluate it through
+    # different solves (plain and sensitivity), which differ by the solver's noise (~1e-5 relative)
+    assert res.history[-1, 0] <= lbfgs_end * (1 + 1e-5), (res.history[-1, 0], lbfgs_end, res.phases[2])
     moved = np.abs(res.z[0, 5:] - 0.5)  # after 2 parameters and 3 initial pressures
     assert np.all(moved > 1e-4), moved  # every volume left its measured value in the L-BFGS run
+    f, g = jax.value_and_grad(lambda u: E.cost(jax.nn.sigmoid(u), pr))(F._logit(jnp.asarray(res.z[0])))
+    assert float(jnp.max(jnp.abs(g))) <= F.GN_FIRST_ORDER * float(f), (float(jnp.max(jnp.abs(g))), float(f))
 
 
 def test_lm_does_not_stop_on_a_false_convergence():
