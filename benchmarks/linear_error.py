@@ -88,7 +88,9 @@ def main() -> None:
         if (r["case"], r["dataset"], r["subset"], r["start"], r.get("volumes"), r.get("p_pat"), r.get("valve_check")) \
                 == (a.case, a.dataset, "paper", "mid", "estimated", "tied", "repair") and "estimate" in r \
                 and r["method"] in ("adam-lbfgs", "lm"):
-            groups.setdefault(f"{r['method']} from `mid`, valve check repair (paper_tables)", {})[r["seed"]] = r["estimate"]
+            polish = ", L-BFGS + LM polish" if r.get("lbfgs_polish") == "lm" else ""
+            g = f"{r['method']} from `mid`, valve check repair{polish} (paper_tables, {r['commit']})"
+            groups.setdefault(g, {})[r["seed"]] = r["estimate"]
 
     seeds = []
     for seed in range(a.seeds):

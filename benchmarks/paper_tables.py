@@ -129,7 +129,8 @@ def run_cell(task: dict) -> dict:
     vol = task.get("volumes", "measured")
     pp = task.get("p_pat", "estimated")
     r = E.run_estimate(pat, params, method, start=task["start"], seed=0, starts=starts, flows=task["flows"],
-                       volumes=vol, p_pat=pp, keep=keep, valve_check=task.get("valve_check", "report"))
+                       volumes=vol, p_pat=pp, keep=keep, valve_check=task.get("valve_check", "report"),
+                       scan=task.get("scan", 0))
     wall = time.perf_counter() - t
     names = r["estimated"]
     n_res = r["n_residuals"]
@@ -139,6 +140,14 @@ def run_cell(task: dict) -> dict:
     sd_rel = {n: (None if rows[n]["sd"] is None else 100.0 * rows[n]["sd"] / abs(rows[n]["truth"])) for n in names}
     t4 = [ape[n] for n in TABLE4_ROWS if n in ape]
     vc = r["valve_check"]
+    sc = r["scan"]
+    refits = [] if sc is None else [x["refit"] for x in sc["rounds"] if x["refit"] is not None]
+    adopted = [f for f in refits if f["adopted"]]
+    scan_sum = None if sc is None else {
+        "refits": len(refits), "adopted": len(adopted), "cost_before": refits[0]["cost_before"] if refits else r["cost"],
+        "ape_before": None if not adopted else {n: 100 * abs(rows[n]["lower"] + z * (rows[n]["upper"] - rows[n]["lower"])
+                                                             - rows[n]["truth"]) / abs(rows[n]["truth"])
+                                               for n, z in zip(names, sc["scaled_before"])}}
     rep_ = vc["repair"]
     return {**task, "estimate": {n: rows[n]["estimate"] for n in names},
             "valve_t0": {"misfit_sd": {c["valve"]: c["misfit_sd"] for c in vc["at_t0"]},
@@ -152,6 +161,7 @@ def run_cell(task: dict) -> dict:
             "reached_best": r["multistart"]["reached_best_minimum"],
             "stopped_by": [ph["stopped_by"] for ph in r["phases"]],
             "history_mse": [c / n_res for c in r["cost_history"]] if seed in (0, None) else None,
+            "scan_summary": scan_sum,
             "commit": task["commit"]}
 
 
@@ -180,7 +190,7 @@ def refresh_truth_costs(done: dict, commit: str) -> None:
 def covered(r: dict, a) -> bool:
     """Whether stored fit ``r`` was run under the rules the tables of this invocation cover."""
     return (same_rules(r, a) and lbfgs_rule(r) == current_lbfgs_rule(r["method"])
-            and valve_rule(r) in (None, a.valve_check))
+            and valve_rule(r) in (None, a.valve_check) and scan_rule(r) == a.scan)
 
 
 #: Marks a cell whose fits were all stored under an older rule -- before ``--valve-check``
@@ -204,6 +214,12 @@ def valve_rule(t: dict) -> str | None:
     before it existed had none, which is ``report``'s outcome); None on D1, which has no flow
     channel to check (both rules give the same fit)."""
     return None if t["dataset"] == "D1" else t.get("valve_check", "report")
+
+
+def scan_rule(t: dict) -> int:
+    """Points per unknown of the coordinate scan fit ``t`` ran with (``cvfit estimate --scan``);
+    fits stored before it existed had none (0)."""
+    return t.get("scan", 0)
 
 
 def same_rules(r: dict, a) -> bool:
@@ -253,12 +269,13 @@ def fallback(recs: list, superseded: list, a) -> list:
     for r in superseded:
         if cell(r) in have or lbfgs_rule(r) == LBFGS_RULES[0] or (a.valve_check != "repair" and valve_rule(r) == "repair"):
             continue
-        rules = (lbfgs_rule(r), valve_rule(r))
+        rules = (lbfgs_rule(r), valve_rule(r), scan_rule(r))
         cands.setdefault(cell(r), {}).setdefault(rules, []).append(r)
     out = []
     for c, groups in cands.items():
         def close(rules):
-            return ((rules[0] == current_lbfgs_rule(c[2])) + (rules[1] in (None, a.valve_check)), len(groups[rules]))
+            return ((rules[0] == current_lbfgs_rule(c[2])) + (rules[1] in (None, a.valve_check)) + (rules[2] == a.scan),
+                    len(groups[rules]))
         out += [dict(r, no_repair=True) for r in groups[max(groups, key=close)]]
     return out
 
@@ -287,7 +304,7 @@ def _lbfgs_stop(r: dict) -> str:
 
 def key(t: dict) -> tuple:
     return (t["case"], t["dataset"], t["method"], t["subset"], t["start"], t["flows"], t.get("volumes", "measured"),
-            t.get("p_pat", "estimated"), t["seed"], lbfgs_rule(t), valve_rule(t))
+            t.get("p_pat", "estimated"), t["seed"], lbfgs_rule(t), valve_rule(t), scan_rule(t))
 
 
 # ---- tables ---------------------------------------------------------------------------------------
@@ -344,9 +361,9 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
          "each cell has is the denominator of `cost ≤ truth` below) of the absolute "
          f"percentage error (eq. 30), every fit from start `{a.start}`, arterial flows at t = 0 "
          f"`{a.initial_flows}`, chamber volumes at t = 0 `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`, "
-         f"t = 0 valve check `{a.valve_check}`, adam-lbfgs with its Levenberg–Marquardt polish (docs/model.md 22d, 26c; "
-         f"`{NO_REPAIR}` = a cell not yet rerun under these rules: its fits were stored before the check or the polish "
-         "existed and ran without them), "
+         f"t = 0 valve check `{a.valve_check}`, coordinate scan `{a.scan or 'none'}`, adam-lbfgs with its "
+         f"Levenberg–Marquardt polish (docs/model.md 22d, 22e, 26c; `{NO_REPAIR}` = a cell not yet rerun under these "
+         "rules: its fits were stored before the check, the scan or the polish existed and ran without them), "
          + ("unknowns: table 4's 15 rows (`paper`: eq. 28 with P_PAT(0) = P_PS(0)). "
             if a.initial_p_pat == "tied" else
             "unknowns: eq. 28 (`paper`, 16; MAPE over table 4's 15 rows, P_PAT left out as the study did). ")
@@ -540,7 +557,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     for r in superseded:
         if r["seed"] is None or valve_rule(r) in (None, a.valve_check):
             continue
-        new_r = partner(r, pool, lim=(lbfgs_rule, lbfgs_rule(r)), valve=(valve_rule, a.valve_check))
+        new_r = partner(r, pool, lim=(lbfgs_rule, lbfgs_rule(r)), valve=(valve_rule, a.valve_check),
+                        scan=(scan_rule, scan_rule(r)))
         if new_r is not None:
             vpairs.setdefault((r["case"], r["dataset"], r["method"], valve_rule(r), valve_rule(new_r)), []).append((r, new_r))
     if vpairs:
@@ -568,12 +586,41 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                          f"{np.mean([r['wall_s'] for r in rs]):.1f} ({'/'.join(map(str, sorted({workers(r) for r in rs})))}) |")
         L.append("")
 
+    # the coordinate scan: each fit before and after it (the fit stores both)
+    scanned = [(c, d, m, rs) for c, d, m, rs0 in paper_cells()
+               if (rs := [r for r in rs0 if r.get("scan_summary") and not r.get("no_repair")])]
+    if scanned:
+        L += ["## The coordinate scan (`cvfit estimate --scan`), before and after", "",
+              "Each fit of the current rules, before its coordinate scan and after it (docs/model.md 22e): each unknown "
+              f"in turn at {a.scan} values over its bounds, the others held; where one lowers the cost by more than "
+              "`cvfit.estimate.SCAN_GAIN`, the method's last stage refits from there and the lower cost is kept. "
+              "`refitted (adopted)` = fits where it refitted (and the refit's cost was lower); costs relative to the "
+              "truth's.", "",
+              "| case | dataset | method | fits | refitted (adopted) | cost / truth's, adopted fits (median): before → after | "
+              "fits at or below the truth's cost: before → after | MAPE: before → after |",
+              "|---|---|---|---|---|---|---|---|"]
+        for c, d, m, rs in scanned:
+            ss = [r["scan_summary"] for r in rs]
+            ad = [(r, x) for r, x in zip(rs, ss) if x["adopted"]]
+            before = [x["cost_before"] for x in ss]
+            mb = [np.mean([x["ape_before"][p] for p in TABLE4_ROWS if p in x["ape_before"]]) if x["adopted"]
+                  else r["mape_table4"] for r, x in zip(rs, ss)]
+            ratio = ("-" if not ad else f"{np.median([x['cost_before'] / r['cost_truth'] for r, x in ad]):.3f} → "
+                     f"{np.median([r['cost'] / r['cost_truth'] for r, _ in ad]):.3f}")
+            tol = 1 + 1e-6
+            L.append(f"| {c} | {d} | {m} | {len(rs)} | {sum(x['refits'] > 0 for x in ss)} ({len(ad)}) | {ratio} | "
+                     f"{sum(b <= r['cost_truth'] * tol for b, r in zip(before, rs))} → "
+                     f"{sum(r['cost'] <= r['cost_truth'] * tol for r in rs)} | {_ms(mb)} → "
+                     f"{_ms([r['mape_table4'] for r in rs])} |")
+        L.append("")
+
     # how often each unknown's interval holds the truth, per dataset, pooled over the cases
     old = [r for r in superseded if r["seed"] is not None and r["subset"] == "paper"]
 
     def label(r):
         parts = ([f"L-BFGS {lbfgs_rule(r)}"] if lbfgs_rule(r) != current_lbfgs_rule(r["method"]) else []) + (
-            [f"valve check {valve_rule(r)}"] if valve_rule(r) not in (None, a.valve_check) else [])
+            [f"valve check {valve_rule(r)}"] if valve_rule(r) not in (None, a.valve_check) else []) + (
+            [f"scan {scan_rule(r) or 'none'}"] if scan_rule(r) != a.scan else [])
         return f"{r['method']} ({', '.join(parts)})"
 
     L += ["## How often the 95 % intervals hold the truth", ""]
@@ -707,6 +754,8 @@ def main() -> None:
     ap.add_argument("--initial-p-pat", default="tied",
                     help="P_PAT(0) rule (cvfit estimate --initial-p-pat); `estimated` (eq. 28's 16 unknowns; fits "
                          "stored before that option existed count as such) writes ..._p-pat-estimated.md")
+    ap.add_argument("--scan", type=int, default=16, help="cvfit estimate --scan (points per unknown; 0: none; "
+                    "fits stored before the option existed count as 0)")
     ap.add_argument("--valve-check", default="repair", help="cvfit estimate --valve-check (repair or report; fits "
                     "stored before the option existed count as report)")
     ap.add_argument("--noise-free", action="store_true", help="also one noise-free fit per cell")
@@ -730,6 +779,7 @@ def main() -> None:
         tasks.append({"case": case, "dataset": ds, "method": m, "subset": subset, "start": a.start, "seed": seed,
                       "flows": a.initial_flows, "volumes": a.initial_volumes, "p_pat": a.initial_p_pat,
                       "commit": commit, "command": cmd, "workers": a.workers, "valve_check": a.valve_check,
+                      "scan": a.scan,
                       **({} if current_lbfgs_rule(m) is None else {"lbfgs_max": F.LBFGS_MAX, "lbfgs_polish": "lm"})})
 
     if a.quick:
@@ -788,7 +838,8 @@ def main() -> None:
     md, res = tables(recs, a, commits, wall, superseded)
     stem = ("paper_tables" + ("" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")
             + ("" if a.initial_p_pat == "tied" else f"_p-pat-{a.initial_p_pat}")
-            + ("" if a.valve_check == "repair" else f"_valve-{a.valve_check}"))
+            + ("" if a.valve_check == "repair" else f"_valve-{a.valve_check}")
+            + ("" if a.scan == 16 else f"_scan-{a.scan}"))
     pngs = history_plots(recs, stem)
     md += "\nMSE histories (seed 0): " + ", ".join(f"`{p}`" for p in pngs) + "\n" if pngs else ""
     (OUT / f"{stem}.md").write_text(md)

@@ -620,6 +620,58 @@ def valve_repair_start(pr: Problem, z, checks: list[dict]):
     return todo, z
 
 
+#: Coordinate scan after the fit (``--scan``, docs/model.md 22e). The cost has cliffs where a
+#: valve opens or closes across a sample time: one flow sample jumps between ~0 and the
+#: opening flow. A fit can stop on a plateau beside one: on healthy D2 seed 6, lm and adam-lbfgs
+#: ended at cost 0.1058 with the model's tricuspid opening after t = 0.38 s, sample 38 of Q_ti
+#: missing by 57 noise SDs, while R_PAT alone at a lower value gives 0.0692, and refitted from
+#: there 0.0685 (the truth's: 0.0981). Each unknown in turn is set to SCAN_POINTS values spread
+#: over its bounds, the others held (k x SCAN_POINTS plain solves); where the best such point
+#: is lower than the estimate by more than SCAN_GAIN relative, the method's last stage refits
+#: from it and the lower cost is kept, up to SCAN_ROUNDS times.
+SCAN_POINTS = 16
+#: Relative gain a scan point needs to start a refit: above the cost's solver noise (~1e-5) and
+#: the distance of an unpolished L-BFGS end from its minimum (~1e-3, choice 26c).
+SCAN_GAIN = 1e-3
+SCAN_ROUNDS = 3
+SCAN_Z = (0.01, 0.99)  # the grid's ends, in scaled units
+_COST = jax.jit(lambda z, pr: cost(z, pr))
+
+
+def check_scan(points: int) -> None:
+    """InputError unless ``points`` is 0 (no scan) or in 2..64."""
+    if points != 0 and not 2 <= points <= 64:
+        raise InputError(f"--scan: must be 0 (no scan) or in 2..64, got {points}")
+
+
+def coordinate_scan(pr: Problem, z, points: int, batch: str = "parallel"):
+    """Each unknown of ``z`` in turn at ``points`` scaled values evenly spaced over
+    :data:`SCAN_Z`, the others held: (cost at ``z``, lowest scan cost, its unknown's index, its
+    scaled value, plain solves). The solves run as many at once as the CPU has cores unless
+    ``batch`` is ``sequential``; a failed solve counts as an infinite cost."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    z = np.asarray(z, dtype=float)
+    k = z.size
+    grid = np.linspace(*SCAN_Z, points)
+    Z = np.repeat(z[None], k * points, axis=0)
+    Z[np.arange(k * points), np.repeat(np.arange(k), points)] = np.tile(grid, k)
+
+    def one(zz):
+        return float(_COST(jnp.asarray(zz), pr))
+
+    c0 = one(z)  # compiles once, before any threads
+    if batch == "sequential":
+        costs = np.array([one(zz) for zz in Z])
+    else:
+        with ThreadPoolExecutor(os.cpu_count() or 1) as ex:
+            costs = np.array(list(ex.map(one, Z)))
+    costs = np.where(np.isfinite(costs), costs, np.inf)
+    j = int(np.argmin(costs))
+    return c0, float(costs[j]), j // points, float(grid[j % points]), len(Z) + 1
+
+
 def starting_points(pr: Problem, params, start: str, seed: int | None, starts: int) -> np.ndarray:
     """(starts, k) scaled starting points: ``start`` first, then a seeded Latin hypercube over
     [0.05, 0.95]^k (scipy.stats.qmc)."""
@@ -693,11 +745,14 @@ def screen_starts(pr: Problem, Z0, keep: int, progress=None, batch: str = "paral
 def run_estimate(patient: Patient, params, method: str, start: str = "nominal", seed: int | None = None,
                  opts: solve.SolverOptions = solve.SolverOptions(), progress=None, starts: int = 1,
                  batch: str = "parallel", flows: str = "quasi-steady", volumes: str = "estimated",
-                 p_pat: str = "tied", keep: int | None = None, valve_check: str = "repair") -> dict:
+                 p_pat: str = "tied", keep: int | None = None, valve_check: str = "repair",
+                 scan: int = SCAN_POINTS) -> dict:
     """The whole estimate as a JSON-ready dict. ``starts`` > 1: ``start`` then a Latin
     hypercube (:func:`starting_points`); with ``keep`` < ``starts`` (default: 2) only the
     ``keep`` chosen by the screen (:func:`screen_starts`) are fitted, each from its starting
-    point, ``keep`` >= ``starts`` fits every start. ``valve_check``: :data:`VALVE_CHECKS`."""
+    point, ``keep`` >= ``starts`` fits every start. ``valve_check``: :data:`VALVE_CHECKS`.
+    ``scan``: points per unknown of the coordinate scan after the fit (:data:`SCAN_POINTS`; 0:
+    none)."""
     import time
 
     from . import fit as F
@@ -710,6 +765,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         raise InputError(f"--starts: must be >= 1, got {starts}")
     check_keep(starts, keep)
     check_valve_check(valve_check)
+    check_scan(scan)
     keep = min(DEFAULT_KEEP if keep is None else keep, starts)
     pr, ic = build_problem(patient, params, opts, flows, volumes, p_pat)
     Z0 = starting_points(pr, params, start, seed, starts)
@@ -747,11 +803,36 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             history = np.concatenate([history, rr.history[:, 0]])
             stopped_by = [ph.stopped_by[0] for ph in rr.phases if ph.stopped_by[0] != "not needed"][-1]
             checks = valve_checks(patient, pr, z)
+    names = unknown_names(params, pr)
+    scan_rec, scan_solves = None, 0
+    if scan:
+        scan_rec = {"points": scan, "gain": SCAN_GAIN, "scaled_before": [float(v) for v in z], "rounds": []}
+        for _ in range(SCAN_ROUNDS):
+            c0, c_best, i, v, n = coordinate_scan(pr, z, scan, batch)
+            scan_solves += n
+            rnd = {"cost_at_estimate": c0, "best_cost": _finite_or_none(c_best), "solves": n, "unknown": names[i],
+                   "scaled_from": float(z[i]), "scaled_to": v, "refit": None}
+            scan_rec["rounds"].append(rnd)
+            if not c_best < c0 * (1 - SCAN_GAIN):
+                break
+            zs = np.array(z, dtype=float)
+            zs[i] = v
+            rs = F.fit_starts(pr, zs[None], F.STAGES[method][1], progress, batch)
+            c_new = float(rs.history[-1, 0]) if len(rs.history) else float("inf")
+            scan_solves += sum(int(np.sum(ph.evaluations)) for ph in rs.phases)
+            phases += [(ph._replace(name=ph.name + " (scan refit)"), 0) for ph in rs.phases]
+            rnd["refit"] = {"cost_before": final_cost, "cost_after": _finite_or_none(c_new), "adopted": bool(c_new < final_cost)}
+            if not c_new < final_cost:
+                break
+            z, final_cost = rs.z[0], c_new
+            history = np.concatenate([history, rs.history[:, 0]])
+            stopped_by = [ph.stopped_by[0] for ph in rs.phases if ph.stopped_by[0] != "not needed"][-1]
+        checks = valve_checks(patient, pr, z)
     final_all = np.full(starts, np.nan)
     final_all[kept] = final
     solves_all = sum(int(np.sum(ph.evaluations)) for ph in res.phases) + (
         0 if scr is None else sum(int(np.sum(ph.evaluations)) for ph in scr.phases)) + (
-        0 if repair is None else sum(int(np.sum(ph.evaluations)) for ph in rr.phases))
+        0 if repair is None else sum(int(np.sum(ph.evaluations)) for ph in rr.phases)) + scan_solves
     screen_time = {"compile": 0.0, "run": 0.0} if scr is None else {
         "compile": sum(ph.compile_s for ph in scr.phases), "run": sum(ph.run_s for ph in scr.phases)}
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
@@ -760,7 +841,6 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     # at the estimate: fitted channels, inferred LV pressure, intervals (one sensitivity solve)
     p, x0 = point(jnp.asarray(z), pr)
     truth = patient.truth
-    names = unknown_names(params, pr)
     ys, unc = at_estimate(patient, pr, names, theta, z, ic)
     rows = []
     for i, n in enumerate(names):
@@ -815,6 +895,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         "function_evaluations": int(sum(ph.evaluations[j] for ph, j in phases)),
         "stopped_by": stopped_by,
         "valve_check": {"rule": valve_check, "limit_sd": VALVE_T0_LIMIT, "at_t0": checks, "repair": repair},
+        "scan": scan_rec,
         "multistart": {
             "starts": starts,
             "batch": batch,

@@ -1,5 +1,6 @@
 """Optimisers over the scaled unknowns: Adam (optax), L-BFGS and Levenberg-Marquardt
-(optimistix), and the study's finite-difference Adam baseline.
+(optimistix), and the study's finite-difference Adam baseline. ``adam-lbfgs`` is the study's
+Adam warm-up and L-BFGS, then a Levenberg-Marquardt polish from where L-BFGS stopped.
 
 Each driver steps a jitted, ahead-of-time compiled update from Python, so that it can record
 the cost history, report progress and stop on a convergence criterion; compile and run time

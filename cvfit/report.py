@@ -179,6 +179,15 @@ def print_estimate(res: dict) -> None:
                         f"measured ({ch['misfit_sd']:+.1f} noise SDs): the fit may be in a local minimum, its "
                         f"{'right' if ch['valve'] == 'ti' else 'left'}-heart estimates biased (docs/model.md §22d); "
                         "try --starts", highlight=False)
+    sc = res.get("scan")
+    for rnd in (sc or {}).get("rounds", []):
+        if rnd["refit"] is not None:
+            f = rnd["refit"]
+            after = "a failed solve" if f["cost_after"] is None else f"{f['cost_after']:.5g}"
+            c.print(f"coordinate scan: {rnd['unknown']} {rnd['scaled_from']:.3f} -> {rnd['scaled_to']:.3f} (scaled) lowers the "
+                    f"cost {rnd['cost_at_estimate']:.5g} -> {rnd['best_cost']:.5g}; refitted from there: "
+                    f"{f['cost_before']:.5g} -> {after}, {'adopted' if f['adopted'] else 'not adopted (higher cost)'}",
+                    highlight=False)
     tm = res["timing_s"]
     at_truth = (f"; at the truth {res['cost_at_truth']:.5g}" if res.get("cost_at_truth") is not None else "")
     c.print(f"cost {res['cost']:.5g} (MSE {res['mse']:.3g}{at_truth}), {res['iterations']} iterations, "

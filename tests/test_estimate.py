@@ -50,7 +50,7 @@ def _truth_z(pat, pr, params):
 def lm_mid_no_repair(noisy_d2):
     """One LM fit of healthy D2 seed 0 from `mid` without the t = 0 valve repair: it ends with
     the tricuspid valve closed at t = 0 (docs/model.md 22d)."""
-    return E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1, valve_check="report")
+    return E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1, valve_check="report", scan=0)
 
 
 def _with_volume(pr, z, name, factor):
@@ -103,7 +103,7 @@ def test_valve_repair_takes_a_fit_out_of_the_closed_tricuspid_minimum(noisy_d2, 
     ti0 = next(c for c in r0["valve_check"]["at_t0"] if c["valve"] == "ti")
     assert ti0["model_flow"] == 0.0 and ti0["misfit_sd"] < -E.VALVE_T0_LIMIT, ti0
     assert r0["cost"] > r0["cost_at_truth"] and r0["valve_check"]["repair"] is None
-    r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1)
+    r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1, scan=0)
     rep = r["valve_check"]["repair"]
     assert rep["valves"] == ["ti"] and rep["adopted"] and rep["cost_before"] == r0["cost"]
     assert r["cost"] == rep["cost_after"] < r["cost_at_truth"] < r0["cost"]
@@ -256,6 +256,71 @@ def test_estimated_initial_volume_undoes_a_wrong_first_sample(clean_d3):
         assert abs(est[n] / tr.parameters[n] - 1) < 0.005, (n, est[n])
 
 
+@pytest.fixture(scope="module")
+def cliff_d2():
+    """Healthy D2 seed 6 at the truth with R_PAT doubled (0.02; truth 0.01): the model's
+    tricuspid then opens after t = 0.38 s, so sample 38 of Q_ti misses by tens of noise SDs --
+    the plateau where lm and adam-lbfgs from `mid` stopped on this file (cost 0.1058; with R_PAT
+    lower, 0.0685: benchmarks/results/paper_tables.cells.jsonl, docs/model.md 22e)."""
+    from cvfit.schema import load_case
+    from cvfit.synth import synthesize
+
+    pat = synthesize(load_case("healthy"), "D2", 6)
+    params = list(reg.PAPER_SUBSET)
+    pr, _ = E.build_problem(pat, params)
+    z = E.truth_point(pat, pr, params)
+    names = E.unknown_names(params, pr)
+    i = names.index("R_PAT")
+    lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
+    z[i] = (0.02 - lo[i]) / (hi[i] - lo[i])
+    return pat, pr, z, names, lo, hi
+
+
+def _misfits(pat, pr, z):
+    """Each channel sample's misfit at ``z`` in noise SDs, (channels, samples)."""
+    r = np.asarray(E.residuals(jnp.asarray(z), pr))[:pr.data.size].reshape(pr.data.shape)
+    return np.abs(r) / E.stated_noise(pat, pr.scale)[:, None]
+
+
+def _q_ti_38(pat, pr, z):
+    return float(_misfits(pat, pr, z)[list(pat.channels).index("Q_ti"), 38])
+
+
+def test_coordinate_scan_finds_the_cliff_of_a_valve_opening(cliff_d2):
+    """The scan (every unknown at 16 values over its bounds, the others held) finds the lower
+    side of the tricuspid-opening cliff by lowering R_PAT, where Q_ti's sample 38 is back within
+    noise; its cost at z and at its best point agree with direct evaluations."""
+    pat, pr, z, names, lo, hi = cliff_d2
+    m = _misfits(pat, pr, z)
+    assert np.unravel_index(int(np.argmax(m)), m.shape) == (list(pat.channels).index("Q_ti"), 38) and m.max() > 30
+    c0, cb, i, v, n = E.coordinate_scan(pr, z, 16)
+    jc = jax.jit(E.cost)  # jitted as the scan's (un-jitted, the adaptive solve takes other steps)
+    assert n == 16 * z.size + 1 and c0 == pytest.approx(float(jc(jnp.asarray(z), pr)), rel=1e-9)
+    assert names[i] == "R_PAT" and lo[i] + v * (hi[i] - lo[i]) < 0.012, (names[i], v)
+    zb = z.copy()
+    zb[i] = v
+    assert cb == pytest.approx(float(jc(jnp.asarray(zb), pr)), rel=1e-9) and cb < 0.8 * c0, (cb, c0)
+    assert _q_ti_38(pat, pr, zb) < 5  # (the largest misfit left is the aortic valve's opening at
+    # sample 10, 19 SDs at the truth too: a first P_SAT sample 1.1 mmHg high sets P_AS(0))
+
+
+def test_scan_refit_leaves_the_plateau(cliff_d2):
+    """From the plateau point, the method's last stage alone (lm) stays on it; run_estimate's
+    scan takes the fit over the cliff and keeps the lower cost."""
+    pat, pr, z, names, lo, hi = cliff_d2
+    stay = F.fit_starts(pr, z[None], "lm")
+    assert _q_ti_38(pat, pr, stay.z[0]) > 30  # still on the plateau
+    theta = lo + stay.z[0] * (hi - lo)
+    c_stay = float(stay.history[-1, 0])
+    c0, cb, i, v, n = E.coordinate_scan(pr, stay.z[0], E.SCAN_POINTS)
+    assert cb < c0 * (1 - E.SCAN_GAIN) and names[i] == "R_PAT", (cb, c0, names[i])
+    zs = stay.z[0].copy()
+    zs[i] = v
+    out = F.fit_starts(pr, zs[None], "lm")
+    assert float(out.history[-1, 0]) < 0.8 * c_stay, (float(out.history[-1, 0]), c_stay, theta[i])
+    assert _q_ti_38(pat, pr, out.z[0]) < 5
+
+
 def test_adam_lbfgs_holds_the_volumes_for_adam_and_frees_them_for_lbfgs(noisy_d2):
     """With estimated initial volumes, adam-lbfgs is 50 Adam steps on the problem with the
     volumes held, then one L-BFGS run with them free, which lowers the cost, then the
@@ -285,7 +350,7 @@ def test_lm_does_not_stop_on_a_false_convergence():
     which reaches the noise floor. (Initial volumes held at the data: the stages of a fit that
     frees them are tested on their own.)"""
     pat = Patient.model_validate_json((ROOT / "cases" / "patients" / "healthy_D2_seed0.json").read_text())
-    r = E.run_estimate(pat, PARAMS, "lm", start="mid", volumes="measured")
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid", volumes="measured", scan=0)
     names = [ph["name"] for ph in r["phases"]]
     assert names == ["Levenberg-Marquardt", "Gauss-Newton (after a stall)"], r["phases"]
     assert r["phases"][0]["stopped_by"].startswith("stalled")
@@ -333,7 +398,9 @@ def test_pipe_synth_into_estimate(tmp_path):
     kinds = [row["kind"] for row in res["parameters"]]
     assert kinds == ["parameter"] * 12 + ["initial pressure"] * 3 + ["initial volume"] * 4, kinds
     assert res["estimated_initial_volumes"] == ["V_la", "V_lv", "V_ra", "V_rv"] and res["mape_percent"] is not None
-    assert res["phases"][-1]["name"].endswith(("(initial volumes free)", "(t = 0 valve repair)")), res["phases"]
+    assert res["phases"][-1]["name"].endswith(("(initial volumes free)", "(t = 0 valve repair)", "(scan refit)")), \
+        res["phases"]
+    assert res["scan"]["points"] == E.SCAN_POINTS and res["scan"]["rounds"], res["scan"]
     assert res["valve_check"]["rule"] == "repair" and [c["valve"] for c in res["valve_check"]["at_t0"]] == ["mi", "ti"]
     assert res["stopped_by"] and res["function_evaluations"] >= res["iterations"] >= 1
     assert res["timing_s"]["compile"] > 0 and res["timing_s"]["run"] > 0
@@ -406,6 +473,7 @@ def test_non_finite_and_negative_volume(tmp_path):
     (["--initial-volumes", "free"], "--initial-volumes: unknown rule 'free'"),
     (["--initial-p-pat", "free"], "--initial-p-pat: unknown rule 'free'"),
     (["--valve-check", "fix"], "--valve-check: unknown rule 'fix'"),
+    (["--scan", "1"], "--scan: must be 0 (no scan) or in 2..64, got 1"),
     (["--starts", "4", "--keep", "1"], "--keep: must be >= 2 with --starts > 1"),
     (["--plot", "x.jpg"], "--plot: x.jpg must end in .png"),
     (["--plot", "/nonexistent/dir/x.png"], "--plot: directory /nonexistent/dir does not exist"),
@@ -440,7 +508,8 @@ def test_multistart_vmap_finds_the_best_minimum(noisy_d2, lm_mid_no_repair):
     """Two LM starts in one vmapped run, both fitted to the end: the reported start has the
     lowest final cost, and start 0 reproduces the same start fitted alone. (Without the t = 0
     valve repair, which would refit the best start after the selection tested here.)"""
-    r2 = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=2, batch="vmap", valve_check="report")
+    r2 = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=2, batch="vmap", valve_check="report",
+                        scan=0)
     ms = r2["multistart"]
     costs = np.array(ms["final_costs"])
     assert ms["starts"] == 2 and ms["kept"] == [0, 1] and ms["screen_iterations"] is None
@@ -471,7 +540,7 @@ def test_multistart_screen_keeps_the_start_and_the_best_other(noisy_d2, lm_mid_n
     lowest screen cost; only they have a final cost, the best is the lower of the two, and the
     --start point's fit is exactly the one-start fit, so more starts never end above it.
     (Without the t = 0 valve repair, which would refit the best start after the selection.)"""
-    r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=4, valve_check="report")
+    r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=4, valve_check="report", scan=0)
     r1 = lm_mid_no_repair
     ms = r["multistart"]
     screen = np.array(ms["screen_costs"], dtype=float)
