@@ -230,6 +230,10 @@ def cost(z, pr: Problem):
     return jnp.sum(r * r)
 
 
+#: The cost jitted once, shared by :func:`truth_cost` and :func:`coordinate_scan`.
+_COST = jax.jit(cost)
+
+
 # --------------------------------------------------------------------------------------------
 # Building the problem from a patient file (the edge: plain numpy and clear errors)
 
@@ -418,7 +422,7 @@ def truth_cost(patient: Patient, pr: Problem, params) -> float:
     value paper_tables stored before ``--refresh-truth-costs`` was 0.067740, this one 0.067633
     (1.6e-3 relative), the adaptive solve turning round-off in the initial state into a
     different step sequence."""
-    return float(jax.jit(cost)(jnp.asarray(truth_point(patient, pr, params)), pr))
+    return float(_COST(jnp.asarray(truth_point(patient, pr, params)), pr))
 
 
 def start_point(pr: Problem, params, how: str, seed: int | None) -> np.ndarray:
@@ -635,7 +639,6 @@ SCAN_POINTS = 16
 SCAN_GAIN = 1e-3
 SCAN_ROUNDS = 3
 SCAN_Z = (0.01, 0.99)  # the grid's ends, in scaled units
-_COST = jax.jit(lambda z, pr: cost(z, pr))
 
 
 def check_scan(points: int) -> None:

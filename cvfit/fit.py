@@ -328,7 +328,7 @@ def _least_squares(pr, z0, solver, name, progress, max_steps=QN_MAX, first_order
 
 
 def _polish(pr, z0, progress):
-    """Levenberg-Marquardt from where L-BFGS stopped (docs/model.md choice 36): up to
+    """Levenberg-Marquardt from where L-BFGS stopped (docs/model.md choice 26c): up to
     :data:`LM_MAX` steps, its Cauchy test. A trust-region method takes only steps that lower
     the cost, so the polish never ends above its start. Compiled as ``lm``'s and the
     multi-start screen's LM step (one program). Returns (z, history, phase)."""
