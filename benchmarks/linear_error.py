@@ -89,7 +89,8 @@ def main() -> None:
                 == (a.case, a.dataset, "paper", "mid", "estimated", "tied", "repair") and "estimate" in r \
                 and r["method"] in ("adam-lbfgs", "lm"):
             polish = ", L-BFGS + LM polish" if r.get("lbfgs_polish") == "lm" else ""
-            g = f"{r['method']} from `mid`, valve check repair{polish} (paper_tables, {r['commit']})"
+            scan = f", scan {r['scan']}" if r.get("scan") else ""
+            g = f"{r['method']} from `mid`, valve check repair{polish}{scan} (paper_tables, {r['commit']})"
             groups.setdefault(g, {})[r["seed"]] = r["estimate"]
 
     seeds = []
