@@ -813,7 +813,8 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         for _ in range(SCAN_ROUNDS):
             c0, c_best, i, v, n = coordinate_scan(pr, z, scan, batch)
             scan_solves += n
-            rnd = {"cost_at_estimate": c0, "best_cost": _finite_or_none(c_best), "solves": n, "unknown": names[i],
+            rnd = {"cost_at_estimate": _finite_or_none(c0), "best_cost": _finite_or_none(c_best), "solves": n,
+                   "unknown": names[i],
                    "scaled_from": float(z[i]), "scaled_to": v, "refit": None}
             scan_rec["rounds"].append(rnd)
             if not c_best < c0 * (1 - SCAN_GAIN):

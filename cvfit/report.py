@@ -184,8 +184,9 @@ def print_estimate(res: dict) -> None:
         if rnd["refit"] is not None:
             f = rnd["refit"]
             after = "a failed solve" if f["cost_after"] is None else f"{f['cost_after']:.5g}"
+            at = "a failed solve" if rnd["cost_at_estimate"] is None else f"{rnd['cost_at_estimate']:.5g}"
             c.print(f"coordinate scan: {rnd['unknown']} {rnd['scaled_from']:.3f} -> {rnd['scaled_to']:.3f} (scaled) lowers the "
-                    f"cost {rnd['cost_at_estimate']:.5g} -> {rnd['best_cost']:.5g}; refitted from there: "
+                    f"cost {at} -> {rnd['best_cost']:.5g}; refitted from there: "
                     f"{f['cost_before']:.5g} -> {after}, {'adopted' if f['adopted'] else 'not adopted (higher cost)'}",
                     highlight=False)
     tm = res["timing_s"]
