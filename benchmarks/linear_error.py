@@ -102,11 +102,8 @@ def main() -> None:
         zt = E.truth_point(pat, pr, params)
         dirs = np.array([d for d, _ in ic.errors]).reshape(-1, len(reg.STATES))
         sd_ic = np.array([sd for _, sd in ic.errors])
-        stated = E.stated_noise(pat, pr.scale)
-        m = pr.prior_index.shape[0]
-        stated = np.concatenate([stated, np.full(m, E.scalar_residual_sd(stated))])
+        stated, channel_of = E.residual_channels(pat, pr)
         d, n_t = pr.data.shape
-        channel_of = np.concatenate([np.repeat(np.arange(d), n_t), d + np.arange(m)])
         _, r, J, J_ic, result = (np.asarray(v) for v in jac(jnp.asarray(zt), pr, jnp.asarray(dirs)))
         assert result == 0, f"seed {seed}: the solve at the truth failed"
         A = np.linalg.pinv(J, rcond=U.RCOND)

@@ -489,6 +489,18 @@ def jacobians_at(z, pr: Problem, ic_dirs):
             jnp.concatenate([J[:, k:], jnp.zeros((Jp.shape[0], m))]), sr.result)
 
 
+def residual_channels(patient: Patient, pr: Problem):
+    """(stated noise SD per channel in scaled units, the scalar residuals' appended -- None
+    unless every channel states one; the channel of each residual). Each scalar residual is a
+    channel of its own."""
+    d, n_t = pr.data.shape
+    m = pr.prior_index.shape[0]
+    stated = stated_noise(patient, pr.scale)
+    if stated is not None:
+        stated = np.concatenate([stated, np.full(m, scalar_residual_sd(stated))])
+    return stated, np.concatenate([np.repeat(np.arange(d), n_t), d + np.arange(m)])
+
+
 def at_estimate(patient: Patient, pr: Problem, names, theta, z, ic: InitialState):
     """Outputs at the estimate and its confidence intervals / identifiability
     (:mod:`cvfit.uncertainty`), including the error of the measured initial state where its SDs
@@ -499,13 +511,7 @@ def at_estimate(patient: Patient, pr: Problem, names, theta, z, ic: InitialState
     ys, r, J, J_ic, result = jax.jit(jacobians_at)(jnp.asarray(z), pr, jnp.asarray(dirs))
     solve.check(result, "model solve at the estimate")
     sd_ic = np.array([sd for _, sd in ic.errors])
-    d, n_t = pr.data.shape
-    m = pr.prior_index.shape[0]
-    stated = stated_noise(patient, pr.scale)
-    if stated is not None:
-        stated = np.concatenate([stated, np.full(m, scalar_residual_sd(stated))])
-    # each scalar residual is a channel of its own
-    channel_of = np.concatenate([np.repeat(np.arange(d), n_t), d + np.arange(m)])
+    stated, channel_of = residual_channels(patient, pr)
     unc = uncertainty.analyse(list(names), np.asarray(theta), np.asarray(pr.lower), np.asarray(pr.upper),
                               np.asarray(z), np.asarray(J), np.asarray(r), channel_of, stated,
                               J_nuisance=np.asarray(J_ic), sd_nuisance=sd_ic)
@@ -745,6 +751,18 @@ def screen_starts(pr: Problem, Z0, keep: int, progress=None, batch: str = "paral
     return kept, r
 
 
+def refit_last_stage(pr: Problem, z0, method: str, progress=None, batch: str = "parallel"):
+    """The method's last stage (:data:`cvfit.fit.STAGES`) from one point ``z0``: the refit of
+    the t = 0 valve repair and of the coordinate scan. Returns (FitResult, its final cost --
+    inf if it has none --, its model solves, its last stopping reason)."""
+    from . import fit as F
+
+    rr = F.fit_starts(pr, np.asarray(z0)[None], F.STAGES[method][1], progress, batch)
+    c = float(rr.history[-1, 0]) if len(rr.history) else float("inf")
+    stop = [ph.stopped_by[0] for ph in rr.phases if ph.stopped_by[0] != "not needed"][-1]
+    return rr, c, sum(int(np.sum(ph.evaluations)) for ph in rr.phases), stop
+
+
 def run_estimate(patient: Patient, params, method: str, start: str = "nominal", seed: int | None = None,
                  opts: solve.SolverOptions = solve.SolverOptions(), progress=None, starts: int = 1,
                  batch: str = "parallel", flows: str = "quasi-steady", volumes: str = "estimated",
@@ -794,8 +812,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     repair = None
     todo, zr = valve_repair_start(pr, z, checks)
     if valve_check == "repair" and todo:
-        rr = F.fit_starts(pr, zr[None], F.STAGES[method][1], progress, batch)
-        c_new = float(rr.history[-1, 0]) if len(rr.history) else float("inf")
+        rr, c_new, extra_solves, stop = refit_last_stage(pr, zr, method, progress, batch)
         adopted = bool(c_new < final_cost)
         repair = {"valves": [c["valve"] for c in todo], "cost_before": final_cost, "cost_after": _finite_or_none(c_new),
                   "adopted": adopted, "scaled_start": [float(v) for v in zr]}
@@ -804,7 +821,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         if adopted:
             z, final_cost = rr.z[0], c_new
             history = np.concatenate([history, rr.history[:, 0]])
-            stopped_by = [ph.stopped_by[0] for ph in rr.phases if ph.stopped_by[0] != "not needed"][-1]
+            stopped_by = stop
             checks = valve_checks(patient, pr, z)
     names = unknown_names(params, pr)
     scan_rec, scan_solves = None, 0
@@ -821,22 +838,21 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
                 break
             zs = np.array(z, dtype=float)
             zs[i] = v
-            rs = F.fit_starts(pr, zs[None], F.STAGES[method][1], progress, batch)
-            c_new = float(rs.history[-1, 0]) if len(rs.history) else float("inf")
-            scan_solves += sum(int(np.sum(ph.evaluations)) for ph in rs.phases)
+            rs, c_new, n, stop = refit_last_stage(pr, zs, method, progress, batch)
+            scan_solves += n
             phases += [(ph._replace(name=ph.name + " (scan refit)"), 0) for ph in rs.phases]
             rnd["refit"] = {"cost_before": final_cost, "cost_after": _finite_or_none(c_new), "adopted": bool(c_new < final_cost)}
             if not c_new < final_cost:
                 break
             z, final_cost = rs.z[0], c_new
             history = np.concatenate([history, rs.history[:, 0]])
-            stopped_by = [ph.stopped_by[0] for ph in rs.phases if ph.stopped_by[0] != "not needed"][-1]
-        checks = valve_checks(patient, pr, z)
+            stopped_by = stop
+            checks = valve_checks(patient, pr, z)  # at the estimate the scan moved to
     final_all = np.full(starts, np.nan)
     final_all[kept] = final
     solves_all = sum(int(np.sum(ph.evaluations)) for ph in res.phases) + (
         0 if scr is None else sum(int(np.sum(ph.evaluations)) for ph in scr.phases)) + (
-        0 if repair is None else sum(int(np.sum(ph.evaluations)) for ph in rr.phases)) + scan_solves
+        0 if repair is None else extra_solves) + scan_solves
     screen_time = {"compile": 0.0, "run": 0.0} if scr is None else {
         "compile": sum(ph.compile_s for ph in scr.phases), "run": sum(ph.run_s for ph in scr.phases)}
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
