@@ -130,7 +130,7 @@ def run_cell(task: dict) -> dict:
     pp = task.get("p_pat", "estimated")
     r = E.run_estimate(pat, params, method, start=task["start"], seed=0, starts=starts, flows=task["flows"],
                        volumes=vol, p_pat=pp, keep=keep, valve_check=task.get("valve_check", "report"),
-                       scan=task.get("scan", 0))
+                       scan=task.get("scan", 0), p_sat=psat_rule(task))
     wall = time.perf_counter() - t
     names = r["estimated"]
     n_res = r["n_residuals"]
@@ -182,7 +182,7 @@ def refresh_truth_costs(done: dict, commit: str) -> None:
             pats[f] = synthesize(load_case(r["case"]), r["dataset"], seed, noise=seed is not None)
         pat = pats[f]
         pr, _ = E.build_problem(pat, params, flows=r["flows"], volumes=r.get("volumes", "measured"),
-                                p_pat=r.get("p_pat", "estimated"))
+                                p_pat=r.get("p_pat", "estimated"), p_sat=psat_rule(r))
         old, r["cost_truth"], r["cost_truth_commit"] = r["cost_truth"], E.truth_cost(pat, pr, params), commit
         print(f"[{i + 1}/{len(done)}] {key(r)}: cost at truth {old:.6g} -> {r['cost_truth']:.6g}", flush=True)
 
@@ -190,12 +190,13 @@ def refresh_truth_costs(done: dict, commit: str) -> None:
 def covered(r: dict, a) -> bool:
     """Whether stored fit ``r`` was run under the rules the tables of this invocation cover."""
     return (same_rules(r, a) and lbfgs_rule(r) == current_lbfgs_rule(r["method"])
-            and valve_rule(r) in (None, a.valve_check) and scan_rule(r) == a.scan)
+            and valve_rule(r) in (None, a.valve_check) and scan_rule(r) == a.scan and psat_rule(r) == a.initial_p_sat)
 
 
 #: Marks a cell whose fits were all stored under an older rule -- before ``--valve-check``
-#: existed (no repair; D2/D3) or before adam-lbfgs's Levenberg-Marquardt polish -- shown in the
-#: tables while the cell has none under the current rules.
+#: existed (no repair; D2/D3), before the coordinate scan, before adam-lbfgs's
+#: Levenberg-Marquardt polish or before ``--initial-p-sat`` -- shown in the tables while the cell
+#: has none under the current rules.
 NO_REPAIR = "†"
 
 
@@ -214,6 +215,12 @@ def valve_rule(t: dict) -> str | None:
     before it existed had none, which is ``report``'s outcome); None on D1, which has no flow
     channel to check (both rules give the same fit)."""
     return None if t["dataset"] == "D1" else t.get("valve_check", "report")
+
+
+def psat_rule(t: dict) -> str:
+    """The P_SAT(0) rule fit ``t`` ran under (``cvfit estimate --initial-p-sat``); fits stored
+    before it existed held it at the first sample (``measured``)."""
+    return t.get("p_sat", "measured")
 
 
 def scan_rule(t: dict) -> int:
@@ -269,13 +276,13 @@ def fallback(recs: list, superseded: list, a) -> list:
     for r in superseded:
         if cell(r) in have or lbfgs_rule(r) == LBFGS_RULES[0] or (a.valve_check != "repair" and valve_rule(r) == "repair"):
             continue
-        rules = (lbfgs_rule(r), valve_rule(r), scan_rule(r))
+        rules = (lbfgs_rule(r), valve_rule(r), scan_rule(r), psat_rule(r))
         cands.setdefault(cell(r), {}).setdefault(rules, []).append(r)
     out = []
     for c, groups in cands.items():
         def close(rules):
-            return ((rules[0] == current_lbfgs_rule(c[2])) + (rules[1] in (None, a.valve_check)) + (rules[2] == a.scan),
-                    len(groups[rules]))
+            return ((rules[0] == current_lbfgs_rule(c[2])) + (rules[1] in (None, a.valve_check)) + (rules[2] == a.scan)
+                    + (rules[3] == a.initial_p_sat), len(groups[rules]))
         out += [dict(r, no_repair=True) for r in groups[max(groups, key=close)]]
     return out
 
@@ -304,7 +311,7 @@ def _lbfgs_stop(r: dict) -> str:
 
 def key(t: dict) -> tuple:
     return (t["case"], t["dataset"], t["method"], t["subset"], t["start"], t["flows"], t.get("volumes", "measured"),
-            t.get("p_pat", "estimated"), t["seed"], lbfgs_rule(t), valve_rule(t), scan_rule(t))
+            t.get("p_pat", "estimated"), t["seed"], lbfgs_rule(t), valve_rule(t), scan_rule(t), psat_rule(t))
 
 
 # ---- tables ---------------------------------------------------------------------------------------
@@ -361,9 +368,11 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
          "each cell has is the denominator of `cost ≤ truth` below) of the absolute "
          f"percentage error (eq. 30), every fit from start `{a.start}`, arterial flows at t = 0 "
          f"`{a.initial_flows}`, chamber volumes at t = 0 `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`, "
+         f"P_SAT(0) = P_AS(0) `{a.initial_p_sat}`, "
          f"t = 0 valve check `{a.valve_check}`, coordinate scan `{a.scan or 'none'}`, adam-lbfgs with its "
-         f"Levenberg–Marquardt polish (docs/model.md 22d, 22e, 26c; `{NO_REPAIR}` = a cell not yet rerun under these "
-         "rules: its fits were stored before the check, the scan or the polish existed and ran without them), "
+         f"Levenberg–Marquardt polish (docs/model.md 22d, 22e, 22f, 26c; `{NO_REPAIR}` = a cell not yet rerun under "
+         "these rules: its fits were stored before the check, the scan, the polish or the P_SAT(0) rule existed and "
+         "ran without them), "
          + ("unknowns: table 4's 15 rows (`paper`: eq. 28 with P_PAT(0) = P_PS(0)). "
             if a.initial_p_pat == "tied" else
             "unknowns: eq. 28 (`paper`, 16; MAPE over table 4's 15 rows, P_PAT left out as the study did). ")
@@ -371,7 +380,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
          "(one draw). Method `m/N` = N starts, each fitted to the end, the best kept; `m/NkK` = N starts "
          "screened (cvfit estimate --starts N --keep K), the K best fitted to the end.", ""]
     res = {"commits": commits, "commands": cmds, "seeds": seeds, "start": a.start, "initial_flows": a.initial_flows,
-           "initial_volumes": a.initial_volumes, "initial_p_pat": a.initial_p_pat, "valve_check": a.valve_check,
+           "initial_volumes": a.initial_volumes, "initial_p_pat": a.initial_p_pat, "initial_p_sat": a.initial_p_sat,
+           "valve_check": a.valve_check,
            "cells": []}
 
     # table 4 layout
@@ -525,7 +535,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     for r in superseded:
         if r["seed"] is None or next_lbfgs_rule(lbfgs_rule(r)) is None:
             continue
-        new_r = partner(r, pool, lim=(lbfgs_rule, next_lbfgs_rule(lbfgs_rule(r))), valve=(valve_rule, valve_rule(r)))
+        new_r = partner(r, pool, lim=(lbfgs_rule, next_lbfgs_rule(lbfgs_rule(r))), valve=(valve_rule, valve_rule(r)),
+                        psat=(psat_rule, psat_rule(r)))
         if new_r is not None:
             pairs.setdefault((r["case"], r["dataset"], r["method"], lbfgs_rule(r), lbfgs_rule(new_r)), []).append((r, new_r))
     if pairs:
@@ -558,7 +569,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         if r["seed"] is None or valve_rule(r) in (None, a.valve_check):
             continue
         new_r = partner(r, pool, lim=(lbfgs_rule, lbfgs_rule(r)), valve=(valve_rule, a.valve_check),
-                        scan=(scan_rule, scan_rule(r)))
+                        scan=(scan_rule, scan_rule(r)), psat=(psat_rule, psat_rule(r)))
         if new_r is not None:
             vpairs.setdefault((r["case"], r["dataset"], r["method"], valve_rule(r), valve_rule(new_r)), []).append((r, new_r))
     if vpairs:
@@ -583,6 +594,38 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                          f"{below}/{len(rs)} | {_ms([r['mape_table4'] for r in rs])} | {el} | "
                          + " / ".join(f"{100 * np.mean([_covers(r, p) for r in rs]):.0f}" for p in rh) + " | "
                          f"{np.mean([r['iterations'] for r in rs]):.0f} | "
+                         f"{np.mean([r['wall_s'] for r in rs]):.1f} ({'/'.join(map(str, sorted({workers(r) for r in rs})))}) |")
+        L.append("")
+
+    # P_SAT(0) held at the first sample (fits stored before --initial-p-sat) against this run's
+    # rule, seed for seed, every other rule current on both sides
+    spairs = {}
+    for r in superseded:
+        if (r["seed"] is None or psat_rule(r) == a.initial_p_sat or lbfgs_rule(r) != current_lbfgs_rule(r["method"])
+                or valve_rule(r) not in (None, a.valve_check) or scan_rule(r) != a.scan):
+            continue
+        new_r = partner(r, current, lim=(lbfgs_rule, lbfgs_rule(r)), valve=(valve_rule, valve_rule(r)),
+                        scan=(scan_rule, a.scan), psat=(psat_rule, a.initial_p_sat))
+        if new_r is not None:
+            spairs.setdefault((r["case"], r["dataset"], r["method"], psat_rule(r), psat_rule(new_r)), []).append((r, new_r))
+    if spairs:
+        L += ["## P_SAT(0) = P_AS(0): held at the first sample or estimated (`cvfit estimate --initial-p-sat`), seed for seed", "",
+              "The same files and every other rule: fits with P_SAT(0) = P_AS(0) held at the first P_SAT sample (`measured`, "
+              "the study's rule; stored before the option existed) and with it an unknown (`estimated`, docs/model.md 22f). "
+              "The cost at the truth is each rule's own (held: the truth's parameters with the measured P_SAT(0)); "
+              "`worst truth` = the largest of them.", "",
+              "| case | dataset | method | P_SAT(0) | seeds | cost at the truth (median; worst) | cost / truth's (median) | "
+              "fits at or below the truth's cost | MAPE | E_lv_s / E_lv_d median APE | seeds with lower MAPE | wall s (fits at once) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for (c, d, m, r_old, r_new), ps in spairs.items():
+            for side, (rule, rs) in enumerate(((r_old, [p[0] for p in ps]), (r_new, [p[1] for p in ps]))):
+                ct = [r["cost_truth"] for r in rs]
+                below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
+                el = " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d"))
+                lower = sum((p[side]["mape_table4"] < p[1 - side]["mape_table4"]) for p in ps)
+                L.append(f"| {c} | {d} | {m} | {rule} | {len(rs)} | {np.median(ct):.4g}; {max(ct):.4g} | "
+                         f"{np.median([r['cost'] / r['cost_truth'] for r in rs]):.4f} | {below}/{len(rs)} | "
+                         f"{_ms([r['mape_table4'] for r in rs])} | {el} | {lower}/{len(rs)} | "
                          f"{np.mean([r['wall_s'] for r in rs]):.1f} ({'/'.join(map(str, sorted({workers(r) for r in rs})))}) |")
         L.append("")
 
@@ -620,7 +663,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     def label(r):
         parts = ([f"L-BFGS {lbfgs_rule(r)}"] if lbfgs_rule(r) != current_lbfgs_rule(r["method"]) else []) + (
             [f"valve check {valve_rule(r)}"] if valve_rule(r) not in (None, a.valve_check) else []) + (
-            [f"scan {scan_rule(r) or 'none'}"] if scan_rule(r) != a.scan else [])
+            [f"scan {scan_rule(r) or 'none'}"] if scan_rule(r) != a.scan else []) + (
+            [f"P_SAT(0) {psat_rule(r)}"] if psat_rule(r) != a.initial_p_sat else [])
         return f"{r['method']} ({', '.join(parts)})"
 
     L += ["## How often the 95 % intervals hold the truth", ""]
@@ -754,6 +798,9 @@ def main() -> None:
     ap.add_argument("--initial-p-pat", default="tied",
                     help="P_PAT(0) rule (cvfit estimate --initial-p-pat); `estimated` (eq. 28's 16 unknowns; fits "
                          "stored before that option existed count as such) writes ..._p-pat-estimated.md")
+    ap.add_argument("--initial-p-sat", default="estimated",
+                    help="P_SAT(0) = P_AS(0) rule (cvfit estimate --initial-p-sat; fits stored before the option "
+                         "existed count as `measured`); `measured` writes ..._p-sat-measured.md")
     ap.add_argument("--scan", type=int, default=16, help="cvfit estimate --scan (points per unknown; 0: none; "
                     "fits stored before the option existed count as 0)")
     ap.add_argument("--valve-check", default="repair", help="cvfit estimate --valve-check (repair or report; fits "
@@ -778,7 +825,7 @@ def main() -> None:
     def add(case, ds, m, subset, seed):
         tasks.append({"case": case, "dataset": ds, "method": m, "subset": subset, "start": a.start, "seed": seed,
                       "flows": a.initial_flows, "volumes": a.initial_volumes, "p_pat": a.initial_p_pat,
-                      "commit": commit, "command": cmd, "workers": a.workers, "valve_check": a.valve_check,
+                      "p_sat": a.initial_p_sat, "commit": commit, "command": cmd, "workers": a.workers, "valve_check": a.valve_check,
                       "scan": a.scan,
                       **({} if current_lbfgs_rule(m) is None else {"lbfgs_max": F.LBFGS_MAX, "lbfgs_polish": "lm"})})
 
@@ -839,7 +886,8 @@ def main() -> None:
     stem = ("paper_tables" + ("" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")
             + ("" if a.initial_p_pat == "tied" else f"_p-pat-{a.initial_p_pat}")
             + ("" if a.valve_check == "repair" else f"_valve-{a.valve_check}")
-            + ("" if a.scan == 16 else f"_scan-{a.scan}"))
+            + ("" if a.scan == 16 else f"_scan-{a.scan}")
+            + ("" if a.initial_p_sat == "estimated" else f"_p-sat-{a.initial_p_sat}"))
     pngs = history_plots(recs, stem)
     md += "\nMSE histories (seed 0): " + ", ".join(f"`{p}`" for p in pngs) + "\n" if pngs else ""
     (OUT / f"{stem}.md").write_text(md)

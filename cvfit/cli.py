@@ -202,6 +202,7 @@ def estimate(
     initial_flows: Annotated[str, typer.Option("--initial-flows", help="Arterial flows Q_SAT, Q_PAT at t = 0: quasi-steady (pressure drop / series resistance at the current estimate) or paper (stroke volume / T, the study's rule).")] = "quasi-steady",
     initial_volumes: Annotated[str, typer.Option("--initial-volumes", help="Chamber volumes at t = 0: estimated (unknowns started at the measured values and bounded to within 25 % of them, held for a first stage of the fit; a volume known only from a scalar counts as one weighted residual when its SD and every channel's noise_sd are stated, else stays at the scalar) or measured (held at the data's values, the study's rule).")] = "estimated",
     initial_p_pat: Annotated[str, typer.Option("--initial-p-pat", help="Pulmonary artery pressure at t = 0: tied (= the estimated pulmonary sinus pressure P_PS(0): the valve is closed at end-diastole, as the study sets P_AS(0) = P_SAT(0); 15 unknowns with --params paper, table 4's rows) or estimated (a separate unknown, eq. 28 as written: 16).")] = "tied",
+    initial_p_sat: Annotated[str, typer.Option("--initial-p-sat", help="Arterial pressure at t = 0 (P_SAT(0) = P_AS(0)): estimated (an unknown started at the first P_SAT sample and bounded to within 25 % of it: that sample's noise moves the aortic valve's opening) or measured (held at the first sample, the study's rule).")] = "estimated",
     valve_check: Annotated[str, typer.Option("--valve-check", help="The mitral and tricuspid valves at t = 0 (end-diastole, when they close): each fit's model flow there is checked against the flow channel's first sample. repair: where it misses by more than 4 noise SDs, set the atrium's initial volume so the valve law gives the measured flow, refit from there and keep the lower cost; report: check only.")] = "repair",
     scan: Annotated[int, typer.Option("--scan", help="After the fit, each unknown in turn is set to SCAN values spread over its bounds, the others held; where one lowers the cost by more than 0.1 %, the method's last stage refits from there and the lower cost is kept (up to 3 rounds). 0: no scan.")] = 16,
     rtol: Annotated[float, typer.Option("--rtol", help="ODE relative tolerance.")] = 1e-6,
@@ -231,7 +232,8 @@ def estimate(
             raise InputError(f"--seed: must be >= 0, got {seed}")
         if starts < 1 or starts > 256:
             raise InputError(f"--starts: must be in 1..256, got {starts}")
-        from .estimate import check_flows, check_keep, check_p_pat, check_scan, check_valve_check, check_volumes
+        from .estimate import (check_flows, check_keep, check_p_pat, check_p_sat, check_scan, check_valve_check,
+                               check_volumes)
 
         check_keep(starts, keep)
         check_valve_check(valve_check)
@@ -239,6 +241,7 @@ def estimate(
         check_flows(initial_flows)
         check_volumes(initial_volumes)
         check_p_pat(initial_p_pat)
+        check_p_sat(initial_p_sat)
         from .fit import BATCHES
 
         if batch not in BATCHES:
@@ -265,7 +268,7 @@ def estimate(
             results = run_estimates(pats, names, method, batch, prog, start=start, seed=seed,
                                     opts=SolverOptions(rtol=rtol, atol=atol), starts=starts, flows=initial_flows,
                                     volumes=initial_volumes, p_pat=initial_p_pat, keep=keep,
-                                    valve_check=valve_check, scan=scan)
+                                    valve_check=valve_check, scan=scan, p_sat=initial_p_sat)
         if not several:
             emit(results[0], out, plot, quiet, plot_estimate, print_estimate)
             return

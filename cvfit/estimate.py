@@ -43,6 +43,25 @@ INITIAL_PRESSURE_START = {"P_PVN": 10.0, "P_SVN": 10.0, "P_PS": 25.0, "P_PAT": 2
 INITIAL_P_PAT = ("tied", "estimated")
 _I_PS, _I_PAT = reg.STATE_INDEX["P_PS"], reg.STATE_INDEX["P_PAT"]
 
+#: Rules for the arterial pressure at t = 0 (``--initial-p-sat``); P_AS(0) = P_SAT(0) under
+#: both (the study's sec. 2.2.2). ``estimated`` (default): P_SAT(0) is an unknown, started at
+#: the first P_SAT sample and bounded by it x (1 -+ INITIAL_P_SAT_RANGE) -- the channel's
+#: samples, its first one included, are what fix it. ``measured``: held at the first sample (the
+#: study's rule). The first sample carries the channel's noise, and the aortic valve opens when
+#: P_lv reaches P_AS, so a P_AS(0) off by that noise moves the opening: at the truth of healthy
+#: D2 seed 3 (first sample 0.96 mmHg off) Q_ao's samples 10-11 miss by 35 and 23 noise SDs and
+#: the channel's RMS misfit is 4.46 SDs, 0.96 with P_SAT(0) = P_AS(0) at its true value
+#: (docs/model.md choice 22f).
+INITIAL_P_SAT = ("estimated", "measured")
+INITIAL_P_SAT_RANGE = 0.25
+_I_SAT, _I_AS = reg.STATE_INDEX["P_SAT"], reg.STATE_INDEX["P_AS"]
+
+
+def check_p_sat(rule: str) -> None:
+    """InputError unless ``rule`` is one of :data:`INITIAL_P_SAT`."""
+    if rule not in INITIAL_P_SAT:
+        raise InputError(f"--initial-p-sat: unknown rule {rule!r}; choose one of {', '.join(INITIAL_P_SAT)}")
+
 
 def check_p_pat(rule: str) -> None:
     """InputError unless ``rule`` is one of :data:`INITIAL_P_PAT`."""
@@ -75,6 +94,9 @@ class Problem(eqx.Module):
     flows: str = eqx.field(static=True, default="quasi-steady")
     #: P_PAT(0) rule (:data:`INITIAL_P_PAT`): ``tied`` sets P_PAT(0) = P_PS(0) in :func:`point`
     p_pat: str = eqx.field(static=True, default="tied")
+    #: P_SAT(0) rule (:data:`INITIAL_P_SAT`): ``estimated`` puts P_SAT(0) in ``x_index`` after
+    #: the initial pressures and before the volumes; :func:`point` sets P_AS(0) = P_SAT(0)
+    p_sat: str = eqx.field(static=True, default="measured")
     #: initial chamber volumes estimated after the initial pressures (see
     #: :func:`estimated_volumes`); their entries are the last ones of ``x_index``
     volumes: tuple = eqx.field(static=True, default=())
@@ -141,8 +163,15 @@ def estimated_volumes(patient: Patient, source: dict, volumes: str, stated) -> t
 
 def unknown_names(params, pr: Problem) -> tuple[str, ...]:
     """Names of the unknowns of problem ``pr`` (built for ``params``) in ``z`` order:
-    parameters, the estimated initial pressures, then the estimated initial volumes."""
-    return tuple(params) + initial_pressures(pr.p_pat) + tuple(pr.volumes)
+    parameters, the estimated initial pressures, P_SAT(0) where estimated, then the estimated
+    initial volumes."""
+    return tuple(params) + initial_pressures(pr.p_pat) + anchored(pr)
+
+
+def anchored(pr: Problem) -> tuple[str, ...]:
+    """The unknowns anchored to a measurement, the last ones of ``z``: P_SAT(0) where estimated,
+    then the estimated initial volumes. Every start puts them at their measured value."""
+    return (("P_SAT",) if pr.p_sat == "estimated" else ()) + tuple(pr.volumes)
 
 
 def volumes_fixed(pr: Problem) -> Problem:
@@ -171,6 +200,7 @@ def point(z, pr: Problem, x_base=None):
     x0 = (pr.x_base if x_base is None else x_base).at[pr.x_index].set(theta[kp:])
     if pr.p_pat == "tied":
         x0 = x0.at[_I_PAT].set(x0[_I_PS])
+    x0 = x0.at[_I_AS].set(x0[_I_SAT])  # P_AS(0) = P_SAT(0), sec. 2.2.2 (a no-op when held)
     if pr.flows == "quasi-steady":
         x0 = model.quasi_steady_arterial_flows(x0, p)
     return p, x0
@@ -338,10 +368,12 @@ def scalar_residual_sd(stated: np.ndarray) -> float:
 
 def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.SolverOptions(),
                   flows: str = "quasi-steady", volumes: str = "estimated",
-                  p_pat: str = "tied") -> tuple[Problem, InitialState]:
+                  p_pat: str = "tied", p_sat: str = "estimated") -> tuple[Problem, InitialState]:
     """The least-squares problem and the data-derived initial state. An estimated initial
-    volume's measurement error leaves ``InitialState.errors`` (it is no longer a fixed input)."""
+    volume's or P_SAT(0)'s measurement error leaves ``InitialState.errors`` (it is no longer a
+    fixed input)."""
     pressures = initial_pressures(p_pat)
+    check_p_sat(p_sat)
     names_ch = list(patient.channels)
     t0 = patient.channels[names_ch[0]].t
     for n in names_ch[1:]:
@@ -371,6 +403,12 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
                                                     f"{INITIAL_VOLUME_RANGE:g})"
                                                     + (f"; {ic.source[v]} is a residual, SD {priors[v][1]:g} mL)"
                                                        if v in priors else ")") for v in vols}})
+    sat = ("P_SAT",) if p_sat == "estimated" else ()
+    if sat:
+        ic = ic._replace(errors=[(d, sd) for d, sd in ic.errors if not d[_I_SAT]],
+                         source={**ic.source, "P_SAT": f"estimated (start and bounds: {ic.source['P_SAT']} x (1 -+ "
+                                                       f"{INITIAL_P_SAT_RANGE:g}); --initial-p-sat)",
+                                 "P_AS": "tied: = P_SAT(0)"})
     if p_pat == "tied":
         ic = ic._replace(source={**ic.source, "P_PAT": "tied: = P_PS(0) (estimated; --initial-p-pat)"})
     opts = opts._replace(max_steps=min(opts.max_steps, ESTIMATE_MAX_STEPS))
@@ -378,9 +416,13 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
     lo_p, hi_p = reg.bounds(params)
     lo_x, hi_x = reg.initial_pressure_bounds(pressures)
     v_meas = np.array([ic.x0[reg.STATE_INDEX[v]] for v in vols])  # > 0: the schema checks volumes
-    lo_x = np.concatenate([lo_x, v_meas * (1 - INITIAL_VOLUME_RANGE)])
-    hi_x = np.concatenate([hi_x, v_meas * (1 + INITIAL_VOLUME_RANGE)])
-    names = tuple(params) + pressures + vols
+    s_meas = np.array([ic.x0[_I_SAT] for _ in sat])
+    if sat and not s_meas[0] > 0:
+        raise InputError(f"channels.P_SAT.values: the first sample ({s_meas[0]:g} mmHg) must be > 0 to bound "
+                         "P_SAT(0) by it (--initial-p-sat estimated); use --initial-p-sat measured")
+    lo_x = np.concatenate([lo_x, s_meas * (1 - INITIAL_P_SAT_RANGE), v_meas * (1 - INITIAL_VOLUME_RANGE)])
+    hi_x = np.concatenate([hi_x, s_meas * (1 + INITIAL_P_SAT_RANGE), v_meas * (1 + INITIAL_VOLUME_RANGE)])
+    names = tuple(params) + pressures + sat + vols
     prior_index = np.array([names.index(v) for v in priors], dtype=np.int32)
     prior_mean = np.array([m for m, _ in priors.values()])
     prior_weight = np.array([scalar_residual_sd(stated) / sd for _, sd in priors.values()])
@@ -388,7 +430,7 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
         p_base=jnp.asarray(p),
         x_base=jnp.asarray(ic.x0),
         p_index=jnp.asarray([reg.index(n) for n in params], dtype=jnp.int32),
-        x_index=jnp.asarray([reg.STATE_INDEX[n] for n in pressures + vols], dtype=jnp.int32),
+        x_index=jnp.asarray([reg.STATE_INDEX[n] for n in pressures + sat + vols], dtype=jnp.int32),
         lower=jnp.asarray(np.concatenate([lo_p, lo_x])),
         upper=jnp.asarray(np.concatenate([hi_p, hi_x])),
         ts=jnp.asarray(t0, dtype=jnp.float64),
@@ -398,6 +440,7 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
         opts=opts,
         flows=flows,
         p_pat=p_pat,
+        p_sat=p_sat,
         volumes=vols,
         prior_index=jnp.asarray(prior_index),
         prior_mean=jnp.asarray(prior_mean),
@@ -428,10 +471,11 @@ def truth_cost(patient: Patient, pr: Problem, params) -> float:
 def start_point(pr: Problem, params, how: str, seed: int | None) -> np.ndarray:
     """Scaled starting point: ``nominal`` (registry values; eq. 29's initial pressures), ``mid``
     (the middle of every bound), or ``random`` (uniform in [0.2, 0.8] per entry, seeded).
-    Estimated initial volumes start at their measured value (z = 0.5) whatever the rule."""
+    The unknowns anchored to a measurement (:func:`anchored`: P_SAT(0), initial volumes) start
+    at their measured value (z = 0.5) whatever the rule."""
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
     k = lo.size
-    nv = len(pr.volumes)
+    nv = len(anchored(pr))
     if how == "nominal":
         theta = np.array([reg.BY_NAME[n].nominal for n in params]
                          + [INITIAL_PRESSURE_START[n] for n in initial_pressures(pr.p_pat)]
@@ -689,7 +733,7 @@ def starting_points(pr: Problem, params, start: str, seed: int | None, starts: i
         return z0[None]
     from scipy.stats import qmc
 
-    k = z0.size - len(pr.volumes)  # the initial volumes start at their measured values
+    k = z0.size - len(anchored(pr))  # P_SAT(0) and the initial volumes start at their measured values
     lhs = qmc.LatinHypercube(d=k, seed=0 if seed is None else seed).random(starts - 1)
     return np.vstack([z0, np.hstack([0.05 + 0.9 * lhs, np.tile(z0[k:], (starts - 1, 1))])])
 
@@ -767,7 +811,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
                  opts: solve.SolverOptions = solve.SolverOptions(), progress=None, starts: int = 1,
                  batch: str = "parallel", flows: str = "quasi-steady", volumes: str = "estimated",
                  p_pat: str = "tied", keep: int | None = None, valve_check: str = "repair",
-                 scan: int = SCAN_POINTS) -> dict:
+                 scan: int = SCAN_POINTS, p_sat: str = "estimated") -> dict:
     """The whole estimate as a JSON-ready dict. ``starts`` > 1: ``start`` then a Latin
     hypercube (:func:`starting_points`); with ``keep`` < ``starts`` (default: 2) only the
     ``keep`` chosen by the screen (:func:`screen_starts`) are fitted, each from its starting
@@ -788,7 +832,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     check_valve_check(valve_check)
     check_scan(scan)
     keep = min(DEFAULT_KEEP if keep is None else keep, starts)
-    pr, ic = build_problem(patient, params, opts, flows, volumes, p_pat)
+    pr, ic = build_problem(patient, params, opts, flows, volumes, p_pat, p_sat)
     Z0 = starting_points(pr, params, start, seed, starts)
     kept, scr = np.arange(starts), None
     if keep < starts:
@@ -885,9 +929,10 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             row["truth"] = float(tv)
             row["ape_percent"] = float(100 * abs(theta[i] - tv) / abs(tv)) if tv != 0 else None
         rows.append(row)
-    # MAPE over the parameters and initial pressures: the estimated initial volumes start at
-    # their measured values, so counting them would flatter it
-    apes = [r["ape_percent"] for r in rows if r.get("ape_percent") is not None and r["kind"] != "initial volume"]
+    # MAPE over the parameters and initial pressures: the unknowns anchored to a measurement
+    # (P_SAT(0), the initial volumes) start at their measured values, so counting them would
+    # flatter it
+    apes = [r["ape_percent"] for r in rows if r.get("ape_percent") is not None and r["name"] not in anchored(pr)]
     n_res = n_residuals(pr)
     channels = list(patient.channels)
     out = {
@@ -938,6 +983,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         "initial_flows": flows,
         "initial_volumes": volumes,
         "initial_p_pat": p_pat,
+        "initial_p_sat": p_sat,
         "estimated_initial_volumes": list(pr.volumes),
         "known_parameters": dict(patient.known_parameters),
         "solver": {"rtol": opts.rtol, "atol": opts.atol},
