@@ -7,8 +7,9 @@ For each seed: ``synthesize`` -> ``run_estimate`` -> is the true value inside th
 Reports the coverage of every estimated unknown (E_lv_s, E_lv_d first) with a binomial 95 %
 range, and writes ``benchmarks/results/coverage_<case>_<dataset>_<method>_<start>.md`` / ``.json``
 (``..._volumes-measured`` with ``--initial-volumes measured``, ``..._p-pat-estimated`` with
-``--initial-p-pat estimated``; every run before an option existed used the older rule and is
-named so). Each seed also records the cost at the truth (:func:`cvfit.estimate.truth_cost`): a
+``--initial-p-pat estimated``, ``..._p-sat-estimated`` with ``--initial-p-sat estimated``, the
+default: the runs before that option existed held P_SAT(0) at the first sample and keep their
+names; every run before an option existed used the older rule and is named so). Each seed also records the cost at the truth (:func:`cvfit.estimate.truth_cost`): a
 fit that ends above it stopped in a local minimum, and the coverage is reported for the seeds
 at or below it too.
 """
@@ -39,12 +40,15 @@ def main() -> None:
     ap.add_argument("--params", default="paper")
     ap.add_argument("--initial-volumes", default="estimated", help="cvfit estimate --initial-volumes")
     ap.add_argument("--initial-p-pat", default="tied", help="cvfit estimate --initial-p-pat")
+    ap.add_argument("--initial-p-sat", default="estimated", help="cvfit estimate --initial-p-sat (runs stored "
+                    "before the option existed: measured)")
     ap.add_argument("--tables-from", default=None,
                     help="a results JSON of this script: rewrite its tables from the stored fits, run nothing")
     a = ap.parse_args()
     if a.tables_from:
         stored = json.loads(Path(a.tables_from).read_text())
-        args = argparse.Namespace(**{"initial_volumes": "measured", "initial_p_pat": "estimated", **stored["args"],
+        args = argparse.Namespace(**{"initial_volumes": "measured", "initial_p_pat": "estimated",
+                                     "initial_p_sat": "measured", **stored["args"],
                                      "tables_from": a.tables_from})
         if any("cost_truth" not in r for r in stored["runs"]):  # runs from before it was recorded
             for r in stored["runs"]:
@@ -68,7 +72,8 @@ def main() -> None:
     t0 = time.perf_counter()
     for seed in range(a.seeds):
         pat = synthesize(case, a.dataset, seed)
-        r = run_estimate(pat, params, a.method, start=a.start, volumes=a.initial_volumes, p_pat=a.initial_p_pat)
+        r = run_estimate(pat, params, a.method, start=a.start, volumes=a.initial_volumes, p_pat=a.initial_p_pat,
+                         p_sat=a.initial_p_sat)
         cost_truth = r["cost_at_truth"]
         runs.append({"seed": seed, "cost": r["cost"], "cost_truth": cost_truth, "rows": [
             {k: row[k] for k in ("name", "estimate", "truth", "ci95", "identifiable", "ape_percent")}
@@ -92,7 +97,7 @@ def truth_cost(a, seed: int) -> float:
 
     params = list(reg.PAPER_SUBSET) if a.params == "paper" else list(default_parameters())
     pat = synthesize(load_case(a.case), a.dataset, seed)
-    pr, _ = build_problem(pat, params, volumes=a.initial_volumes, p_pat=a.initial_p_pat)
+    pr, _ = build_problem(pat, params, volumes=a.initial_volumes, p_pat=a.initial_p_pat, p_sat=a.initial_p_sat)
     return cost_at_truth(pat, pr, params)
 
 
@@ -104,15 +109,17 @@ def write(a, runs, wall, commit) -> None:
     out = ROOT / "benchmarks" / "results"
     stem = (f"coverage_{a.case}_{a.dataset}_{a.method}_{a.start}"
             + ("" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")
-            + ("" if a.initial_p_pat == "tied" else f"_p-pat-{a.initial_p_pat}"))
+            + ("" if a.initial_p_pat == "tied" else f"_p-pat-{a.initial_p_pat}")
+            # the files of the runs before --initial-p-sat existed (measured) keep their names
+            + ("" if a.initial_p_sat == "measured" else f"_p-sat-{a.initial_p_sat}"))
     if wall is None and (out / f"{stem}.md").exists():  # a rewrite keeps the run's wall time
         import re
 
         m = re.search(r"· ([0-9.]+) min\.", (out / f"{stem}.md").read_text())
         wall = None if m is None else 60 * float(m.group(1))
-    lines = [f"# Coverage of 95 % intervals: {a.case}, {a.dataset}, {a.method} from `{a.start}`, params `{a.params}`, initial volumes `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`", "",
+    lines = [f"# Coverage of 95 % intervals: {a.case}, {a.dataset}, {a.method} from `{a.start}`, params `{a.params}`, initial volumes `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`, P_SAT(0) `{a.initial_p_sat}`", "",
              f"Command: `python benchmarks/coverage.py --case {a.case} --dataset {a.dataset} --seeds {a.seeds} "
-             f"--method {a.method} --start {a.start} --params {a.params} --initial-volumes {a.initial_volumes} --initial-p-pat {a.initial_p_pat}` · commit {commit} · {platform.machine()} "
+             f"--method {a.method} --start {a.start} --params {a.params} --initial-volumes {a.initial_volumes} --initial-p-pat {a.initial_p_pat} --initial-p-sat {a.initial_p_sat}` · commit {commit} · {platform.machine()} "
              f"{os.cpu_count()} cores · cvfit {cvfit.__version__} · "
              + (f"{wall / 60:.1f} min." if wall is not None else "wall time not stored.")
              + (f" Tables rewritten from `{Path(a.tables_from).name}` by `benchmarks/coverage.py --tables-from`."

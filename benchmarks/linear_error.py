@@ -1,10 +1,11 @@
 """Are the 95 % intervals right where the fit is linear? The Gauss-Newton error from the truth, seed for seed.
 
-    python benchmarks/linear_error.py [--case healthy] [--dataset D2] [--seeds 50]
+    python benchmarks/linear_error.py [--case healthy] [--dataset D2] [--seeds 50] [--initial-p-sat estimated]
         [--fits benchmarks/results/coverage_healthy_D2_lm_mid.json]
 
 For each noise seed this script builds the synthetic file's least-squares problem (table 4's
-unknowns, estimated initial volumes, P_PAT(0) tied; the rules of ``cvfit estimate``'s default)
+unknowns, estimated initial volumes, P_PAT(0) tied, P_SAT(0) as ``--initial-p-sat`` says; the rules
+of ``cvfit estimate``'s default)
 and, at the truth ``z_t``, takes one sensitivity solve: the residuals ``r_t``, the Jacobian ``J``
 and the Jacobian ``J_ic`` of the measured initial-state inputs. Its linear prediction of the
 estimate is the Gauss-Newton step ``z_lin = z_t - A r_t``, ``A = J^+``: what a fit would return
@@ -13,7 +14,7 @@ if the model were linear in the unknowns over the noise's reach. Its error split
 - ``noise``: ``-A r_noise``, ``r_noise`` = the channel noise itself (noisy minus noise-free file)
   and the scalar residuals;
 - ``nuisance``: ``-A (r_t - r_A)``, ``r_A`` = the residuals with the measured initial-state inputs
-  (P_SAT(0) = P_AS(0), Q_AS(0), Q_PS(0)) at their true values -- the error of those inputs;
+  (P_SAT(0) = P_AS(0) where held, Q_AS(0), Q_PS(0)) at their true values -- the error of those inputs;
 - ``rule``: ``-A (r_A - r_noise)``, the same for every seed (the quasi-steady flows, the tie).
 
 ``-A r_noise`` is linear in Gaussian noise of the stated SDs, so its covariance is exactly the
@@ -25,7 +26,7 @@ under the default rules -- how far each fit is from the truth and from ``z_lin``
 (those at the truth, so that every fit is measured with one yardstick). A fit that matches
 ``z_lin`` is as calibrated as the linear theory; one far from it is where the nonlinearity or a
 local minimum is. Needs SciPy (the ``test`` extra) for the chi-square band. Writes
-``benchmarks/results/linear_error_<case>_<dataset>.md`` and ``.json``.
+``benchmarks/results/linear_error_<case>_<dataset>[_p-sat-measured].md`` and ``.json``.
 """
 
 from __future__ import annotations
@@ -49,9 +50,14 @@ def main() -> None:
     ap.add_argument("--case", default="healthy")
     ap.add_argument("--dataset", default="D2")
     ap.add_argument("--seeds", type=int, default=50)
-    ap.add_argument("--fits", default=str(ROOT / "benchmarks/results/coverage_healthy_D2_lm_mid.json"),
-                    help="a benchmarks/coverage.py results file of the same case and dataset ('' for none)")
+    ap.add_argument("--initial-p-sat", default="estimated",
+                    help="cvfit estimate --initial-p-sat; `measured` (the rule before it existed) writes ..._p-sat-measured")
+    ap.add_argument("--fits", default=None,
+                    help="a benchmarks/coverage.py results file of the same case, dataset and rules ('' for none; "
+                         "default: coverage_healthy_D2_lm_mid.json with --initial-p-sat measured, else none)")
     a = ap.parse_args()
+    if a.fits is None:
+        a.fits = str(ROOT / "benchmarks/results/coverage_healthy_D2_lm_mid.json") if a.initial_p_sat == "measured" else ""
 
     import equinox as eqx
     import jax
@@ -64,7 +70,7 @@ def main() -> None:
     from cvfit.synth import synthesize
 
     params = list(reg.PAPER_SUBSET)
-    rules = {"volumes": "estimated", "p_pat": "tied"}
+    rules = {"volumes": "estimated", "p_pat": "tied", "p_sat": a.initial_p_sat}
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
     t_start = time.perf_counter()
@@ -80,13 +86,15 @@ def main() -> None:
         src = json.loads(Path(a.fits).read_text())
         sa = src["args"]
         assert (sa["case"], sa["dataset"], sa["params"]) == (a.case, a.dataset, "paper"), "--fits: another problem"
-        assert (sa.get("initial_volumes"), sa.get("initial_p_pat")) == ("estimated", "tied"), "--fits: other rules"
+        assert (sa.get("initial_volumes"), sa.get("initial_p_pat"), sa.get("initial_p_sat", "measured")) \
+            == ("estimated", "tied", a.initial_p_sat), "--fits: other rules"
         g = f"{sa['method']} from `{sa['start']}`, no valve check ({Path(a.fits).name}, {src['commit']})"
         groups[g] = {run["seed"]: {row["name"]: row["estimate"] for row in run["rows"]} for run in src["runs"]}
     for line in STORE.read_text().splitlines():
         r = json.loads(line)
         if (r["case"], r["dataset"], r["subset"], r["start"], r.get("volumes"), r.get("p_pat"), r.get("valve_check")) \
                 == (a.case, a.dataset, "paper", "mid", "estimated", "tied", "repair") and "estimate" in r \
+                and r.get("p_sat", "measured") == a.initial_p_sat \
                 and r["method"] in ("adam-lbfgs", "lm"):
             polish = ", L-BFGS + LM polish" if r.get("lbfgs_polish") == "lm" else ""
             scan = f", scan {r['scan']}" if r.get("scan") else ""
@@ -150,10 +158,10 @@ def write(a, seeds, groups, commit, wall) -> None:
     b_all, b_10, b_rest = band(n), band(split), band(n - split) if n > split else (np.nan, np.nan)
     L = [f"# The linear error from the truth: {a.case}, {a.dataset}", "",
          f"Command: `python benchmarks/linear_error.py --case {a.case} --dataset {a.dataset} --seeds {a.seeds}"
-         f"{' --fits ' + os.path.relpath(a.fits, ROOT) if a.fits else ''}` · commit {commit} · {platform.machine()} "
+         f" --initial-p-sat {a.initial_p_sat}{' --fits ' + os.path.relpath(a.fits, ROOT) if a.fits else ''}` · commit {commit} · {platform.machine()} "
          f"{os.cpu_count()} cores · {wall / 60:.1f} min. Unknowns: table 4's 15 rows (`--params paper`) and the four "
-         "initial chamber volumes; rules: `cvfit estimate`'s defaults (volumes estimated, P_PAT(0) tied, arterial "
-         "flows quasi-steady). Method: this script's docstring.", "",
+         f"initial chamber volumes{', P_SAT(0)' if a.initial_p_sat == 'estimated' else ''}; rules: volumes estimated, "
+         f"P_PAT(0) tied, P_SAT(0) = P_AS(0) {a.initial_p_sat}, arterial flows quasi-steady. Method: this script's docstring.", "",
          "## Does the linear error scatter as the intervals say?", "",
          "`SD` = the intervals' SD at the truth (the sandwich of `cvfit.uncertainty`, channel noise and measured "
          "initial-state inputs), % of the true value; `noise share` = the channel-noise part of its variance. "
@@ -207,7 +215,7 @@ def write(a, seeds, groups, commit, wall) -> None:
                 res["fits"][f"{g}: tricuspid {side}"] = {"seeds": [s["seed"] for s in fs], "unknowns": rec}
                 L.append("")
     out = ROOT / "benchmarks/results"
-    stem = f"linear_error_{a.case}_{a.dataset}"
+    stem = f"linear_error_{a.case}_{a.dataset}" + ("" if a.initial_p_sat == "estimated" else f"_p-sat-{a.initial_p_sat}")
     (out / f"{stem}.md").write_text("\n".join(L) + "\n")
     (out / f"{stem}.json").write_text(json.dumps(res, indent=1))
     print("\n".join(L))

@@ -58,7 +58,8 @@ def main() -> None:
     assert args["params"] == "paper", "only the paper subset is supported"
     params = list(reg.PAPER_SUBSET)
     case = load_case(args["case"])
-    rules = {"volumes": args.get("initial_volumes", "measured"), "p_pat": args.get("initial_p_pat", "estimated")}
+    rules = {"volumes": args.get("initial_volumes", "measured"), "p_pat": args.get("initial_p_pat", "estimated"),
+             "p_sat": args.get("initial_p_sat", "measured")}
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
     t_start = time.perf_counter()

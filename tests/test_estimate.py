@@ -183,8 +183,8 @@ def test_p_pat_tied_to_the_pulmonary_sinus(clean_d3):
     columns (the two share their bounds), at a point where the two pressures are equal."""
     tr = clean_d3.truth.initial_state
     assert abs(tr["P_PAT"] - tr["P_PS"]) < 0.01
-    tied, ic = E.build_problem(clean_d3, PARAMS, volumes="measured")
-    free, _ = E.build_problem(clean_d3, PARAMS, volumes="measured", p_pat="estimated")
+    tied, ic = E.build_problem(clean_d3, PARAMS, volumes="measured", p_sat="measured")
+    free, _ = E.build_problem(clean_d3, PARAMS, volumes="measured", p_pat="estimated", p_sat="measured")
     assert E.unknown_names(PARAMS, tied) == tuple(PARAMS) + ("P_PVN", "P_SVN", "P_PS")
     assert E.unknown_names(PARAMS, free) == tuple(PARAMS) + ("P_PVN", "P_SVN", "P_PS", "P_PAT")
     assert ic.source["P_PAT"].startswith("tied")
@@ -216,11 +216,11 @@ def test_which_initial_volumes_are_estimated(noisy_d2, clean_d3):
     assert pr.volumes == E.CHAMBERS and E.n_residuals(pr) == pr.data.size + 4
     sigma = np.sqrt(np.mean([(c.noise_sd / s) ** 2 for c, s in zip(noisy_d2.channels.values(), np.asarray(pr.scale))]))
     scal = {"V_la": "V_la_ed", "V_lv": "EDV_lv", "V_ra": "V_ra_ed", "V_rv": "EDV_rv"}
-    for j, v in enumerate(E.CHAMBERS):
-        assert int(pr.prior_index[j]) == len(PARAMS) + 3 + j
+    for j, v in enumerate(E.CHAMBERS):  # after 3 initial pressures and P_SAT(0)
+        assert int(pr.prior_index[j]) == len(PARAMS) + 4 + j
         assert float(pr.prior_mean[j]) == noisy_d2.scalars[scal[v]]
         np.testing.assert_allclose(float(pr.prior_weight[j]) * noisy_d2.scalar_noise_sd[scal[v]], sigma)
-        np.testing.assert_allclose([float(pr.lower[len(PARAMS) + 3 + j]), float(pr.upper[len(PARAMS) + 3 + j])],
+        np.testing.assert_allclose([float(pr.lower[len(PARAMS) + 4 + j]), float(pr.upper[len(PARAMS) + 4 + j])],
                                    noisy_d2.scalars[scal[v]] * np.array([0.75, 1.25]))
     fixed_dirs = np.array([d for d, _ in ic.errors])
     assert not fixed_dirs[:, [reg.STATE_INDEX[v] for v in E.CHAMBERS]].any()
@@ -252,6 +252,71 @@ def test_estimated_initial_volume_undoes_a_wrong_first_sample(clean_d3):
     names = E.unknown_names(PARAMS, pr)
     est = dict(zip(names, theta))
     assert abs(est["V_rv"] / tr.initial_state["V_rv"] - 1) < 0.01, est["V_rv"]
+    for n in ("E_lv_s", "E_lv_d"):
+        assert abs(est[n] / tr.parameters[n] - 1) < 0.005, (n, est[n])
+
+
+def test_p_sat_estimated_is_an_unknown_tied_to_the_aortic_sinus(noisy_d2):
+    """``--initial-p-sat estimated`` (default): P_SAT(0) is one more unknown after the initial
+    pressures, bounded by the first P_SAT sample x (1 -+ 0.25), started there by every start,
+    with P_AS(0) = P_SAT(0) set by :func:`point`; its measurement error leaves the propagated
+    inputs; ``measured`` holds both at the first sample. Its Jacobian column (P_SAT and P_AS
+    moved together) matches central differences of a tight solve."""
+    held, ic_h = E.build_problem(noisy_d2, PARAMS, p_sat="measured")
+    pr, ic = E.build_problem(noisy_d2, PARAMS)
+    names = E.unknown_names(PARAMS, pr)
+    assert names == E.unknown_names(PARAMS, held)[:15] + ("P_SAT",) + E.CHAMBERS and E.anchored(pr) == ("P_SAT",) + E.CHAMBERS
+    j = names.index("P_SAT")
+    first = noisy_d2.channels["P_SAT"].values[0]
+    np.testing.assert_allclose([float(pr.lower[j]), float(pr.upper[j])], first * np.array([0.75, 1.25]))
+    assert len(ic_h.errors) == len(ic.errors) + 1 and not any(d[reg.STATE_INDEX["P_SAT"]] for d, _ in ic.errors)
+    Z = E.starting_points(pr, PARAMS, "mid", 0, 4)
+    assert np.all(Z[:, j:] == 0.5) and np.ptp(Z[:, :j], axis=0).min() > 0  # anchored at the data, the rest spread
+    z = E.start_point(pr, PARAMS, "random", 3)
+    z[j] = 0.3
+    x0 = np.asarray(E.point(jnp.asarray(z), pr)[1])
+    assert x0[reg.STATE_INDEX["P_AS"]] == x0[reg.STATE_INDEX["P_SAT"]] == pytest.approx(first * (0.75 + 0.5 * 0.3))
+    assert np.asarray(E.point(jnp.asarray(z[:j].tolist() + z[j + 1:].tolist()), held)[1])[reg.STATE_INDEX["P_AS"]] == first
+    tight, _ = E.build_problem(noisy_d2, PARAMS, solve.SolverOptions(rtol=1e-11, atol=1e-11))
+    _, J = jax.jit(E.residuals_and_jacobian)(jnp.asarray(z), pr)
+    h = 1e-4
+    fd = (np.asarray(E.residuals(jnp.asarray(z + h * np.eye(z.size)[j]), tight))
+          - np.asarray(E.residuals(jnp.asarray(z - h * np.eye(z.size)[j]), tight))) / (2 * h)
+    col = np.asarray(J)[:, j]
+    assert np.abs(fd).max() > 1e-2
+    np.testing.assert_allclose(col, fd, rtol=0, atol=1e-2 * np.abs(fd).max())
+
+
+def test_estimated_p_sat_undoes_a_noisy_first_sample(clean_d3):
+    """Healthy D2 seed 3 draws a first P_SAT sample 0.96 mmHg off: held at it, the truth's
+    P_AS(0) opens the aortic valve off the data, Q_ao's sample 10 misses by > 20 noise SDs and
+    the truth's cost is > 0.2; with P_SAT(0) estimated the truth misses by < 5 SDs and costs
+    < 0.1. Noise-free D3 with the first P_SAT sample 3 mmHg high: a fit from the truth with
+    P_SAT(0) at the data's value puts it back within 0.3 mmHg and the LV elastances within
+    0.5 %."""
+    pat = _synth("healthy", "--dataset", "D2", "--seed", "3")
+    q = list(pat.channels).index("Q_ao")
+    for rule, worst, cost in (("measured", (20, None), (0.2, None)), ("estimated", (None, 5), (None, 0.1))):
+        pr, _ = E.build_problem(pat, PARAMS, p_sat=rule)
+        z = E.truth_point(pat, pr, PARAMS)
+        m, c = _misfits(pat, pr, z)[q, 10], E.truth_cost(pat, pr, PARAMS)
+        assert (worst[0] is None or m > worst[0]) and (worst[1] is None or m < worst[1]), (rule, m)
+        assert (cost[0] is None or c > cost[0]) and (cost[1] is None or c < cost[1]), (rule, c)
+    bad = clean_d3.model_copy(deep=True)
+    v = list(bad.channels["P_SAT"].values)
+    v[0] += 3.0
+    bad.channels["P_SAT"] = bad.channels["P_SAT"].model_copy(update={"values": v})
+    tr = clean_d3.truth
+    pr, _ = E.build_problem(bad, PARAMS)
+    z0 = E.truth_point(bad, pr, PARAMS)
+    names = E.unknown_names(PARAMS, pr)
+    j = names.index("P_SAT")
+    z0[j] = 0.5  # at the data's (wrong) value
+    res = F.fit(pr, z0, "lm")
+    est = dict(zip(names, np.asarray(pr.lower) + res.z[0] * np.asarray(pr.upper - pr.lower)))
+    # (the first sample is one residual of P_SAT(0) itself; the few samples before the pressure
+    # forgets its start outweigh it, not by much: 0.23 mmHg left of the 3)
+    assert abs(est["P_SAT"] - tr.initial_state["P_SAT"]) < 0.3, (est["P_SAT"], tr.initial_state["P_SAT"])
     for n in ("E_lv_s", "E_lv_d"):
         assert abs(est[n] / tr.parameters[n] - 1) < 0.005, (n, est[n])
 
@@ -300,8 +365,7 @@ def test_coordinate_scan_finds_the_cliff_of_a_valve_opening(cliff_d2):
     zb = z.copy()
     zb[i] = v
     assert cb == pytest.approx(float(jc(jnp.asarray(zb), pr)), rel=1e-9) and cb < 0.8 * c0, (cb, c0)
-    assert _q_ti_38(pat, pr, zb) < 5  # (the largest misfit left is the aortic valve's opening at
-    # sample 10, 19 SDs at the truth too: a first P_SAT sample 1.1 mmHg high sets P_AS(0))
+    assert _q_ti_38(pat, pr, zb) < 5
 
 
 def test_scan_refit_leaves_the_plateau(cliff_d2):
@@ -331,14 +395,14 @@ def test_adam_lbfgs_holds_the_volumes_for_adam_and_frees_them_for_lbfgs(noisy_d2
     res = E.fit_problem(pr, Z0, "adam-lbfgs")
     assert [ph.name for ph in res.phases] == ["Adam", "L-BFGS (initial volumes free)",
                                              "Levenberg-Marquardt (polish) (initial volumes free)"], res.phases
-    assert res.phases[0].iterations == [F.ADAM_WARMUP] and res.z.shape == (1, 9)
+    assert res.phases[0].iterations == [F.ADAM_WARMUP] and res.z.shape == (1, 10)
     adam_end = res.history[F.ADAM_WARMUP - 1, 0]
     lbfgs_end = res.history[F.ADAM_WARMUP + res.phases[1].iterations[0] - 1, 0]
     assert lbfgs_end < adam_end
     # the polish only takes steps that lower the cost; the two optimisers evaluate it through
     # different solves (plain and sensitivity), which differ by the solver's noise (~1e-5 relative)
     assert res.history[-1, 0] <= lbfgs_end * (1 + 1e-5), (res.history[-1, 0], lbfgs_end, res.phases[2])
-    moved = np.abs(res.z[0, 5:] - 0.5)  # after 2 parameters and 3 initial pressures
+    moved = np.abs(res.z[0, 6:] - 0.5)  # after 2 parameters, 3 initial pressures and P_SAT(0)
     assert np.all(moved > 1e-4), moved  # every volume left its measured value in the L-BFGS run
     f, g = jax.value_and_grad(lambda u: E.cost(jax.nn.sigmoid(u), pr))(F._logit(jnp.asarray(res.z[0])))
     assert float(jnp.max(jnp.abs(g))) <= F.GN_FIRST_ORDER * float(f), (float(jnp.max(jnp.abs(g))), float(f))
@@ -347,10 +411,11 @@ def test_adam_lbfgs_holds_the_volumes_for_adam_and_frees_them_for_lbfgs(noisy_d2
 def test_lm_does_not_stop_on_a_false_convergence():
     """The bundled healthy D2 file from `mid`: Levenberg-Marquardt's Cauchy test fires at cost
     0.354, far from a minimum (E_lv_d 45 % off); the first-order test hands over to Gauss-Newton,
-    which reaches the noise floor. (Initial volumes held at the data: the stages of a fit that
-    frees them are tested on their own.)"""
+    which reaches the noise floor. (Initial volumes and P_SAT(0) held at the data, where the
+    false convergence was found: with P_SAT(0) estimated LM converges by its test at 66
+    iterations. The stages of a fit that frees the volumes are tested on their own.)"""
     pat = Patient.model_validate_json((ROOT / "cases" / "patients" / "healthy_D2_seed0.json").read_text())
-    r = E.run_estimate(pat, PARAMS, "lm", start="mid", volumes="measured", scan=0)
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid", volumes="measured", scan=0, p_sat="measured")
     names = [ph["name"] for ph in r["phases"]]
     assert names == ["Levenberg-Marquardt", "Gauss-Newton (after a stall)"], r["phases"]
     assert r["phases"][0]["stopped_by"].startswith("stalled")
@@ -396,7 +461,8 @@ def test_pipe_synth_into_estimate(tmp_path):
     assert res["patient"] == "healthy-D2-seed0" and res["method"] == "lm"
     assert set(res["elastances"]) == {"E_lv_s", "E_lv_d"}
     kinds = [row["kind"] for row in res["parameters"]]
-    assert kinds == ["parameter"] * 12 + ["initial pressure"] * 3 + ["initial volume"] * 4, kinds
+    assert kinds == ["parameter"] * 12 + ["initial pressure"] * 4 + ["initial volume"] * 4, kinds
+    assert res["estimated"][15] == "P_SAT" and res["initial_p_sat"] == "estimated"
     assert res["estimated_initial_volumes"] == ["V_la", "V_lv", "V_ra", "V_rv"] and res["mape_percent"] is not None
     assert res["phases"][-1]["name"].endswith(("(initial volumes free)", "(t = 0 valve repair)", "(scan refit)")), \
         res["phases"]
@@ -474,6 +540,7 @@ def test_non_finite_and_negative_volume(tmp_path):
     (["--initial-p-pat", "free"], "--initial-p-pat: unknown rule 'free'"),
     (["--valve-check", "fix"], "--valve-check: unknown rule 'fix'"),
     (["--scan", "1"], "--scan: must be 0 (no scan) or in 2..64, got 1"),
+    (["--initial-p-sat", "free"], "--initial-p-sat: unknown rule 'free'"),
     (["--starts", "4", "--keep", "1"], "--keep: must be >= 2 with --starts > 1"),
     (["--plot", "x.jpg"], "--plot: x.jpg must end in .png"),
     (["--plot", "/nonexistent/dir/x.png"], "--plot: directory /nonexistent/dir does not exist"),
@@ -519,8 +586,8 @@ def test_multistart_vmap_finds_the_best_minimum(noisy_d2, lm_mid_no_repair):
     assert r1["multistart"]["final_costs"][0] == pytest.approx(costs[0], rel=1e-3)
     pr, _ = E.build_problem(noisy_d2, PARAMS)
     Z = E.starting_points(pr, PARAMS, "mid", 1, 4)
-    assert Z.shape == (4, 19) and np.all(Z[0] == 0.5) and np.all((Z[1:] >= 0.05) & (Z[1:] <= 0.95))
-    assert np.all(Z[:, 15:] == 0.5)  # the estimated initial volumes start at the data's values
+    assert Z.shape == (4, 20) and np.all(Z[0] == 0.5) and np.all((Z[1:] >= 0.05) & (Z[1:] <= 0.95))
+    assert np.all(Z[:, 15:] == 0.5)  # P_SAT(0) and the initial volumes start at the data's values
 
 
 def test_parallel_starts_match_sequential_ones(noisy_d2):
