@@ -492,6 +492,7 @@ BAD_PATIENTS = [
     (lambda d: d["channels"]["Q_ao"]["t"].__setitem__(-1, 1.5), "not inside one heart period"),
     (lambda d: d["channels"].pop("P_SAT"), "channels: P_SAT (arterial pressure) is required"),
     (lambda d: d["scalars"].pop("EDV_lv"), "scalars: EDV_lv is required"),
+    (lambda d: _set_val(d, "P_SAT", 0, -5.0), "channels.P_SAT.values: the first sample (-5 mmHg) must be > 0"),
     (lambda d: d["scalars"].update(EF=0.6), "scalars: unknown scalar 'EF'"),
     (lambda d: d["scalars"].update(SV_lv=-3.0), "SV_lv must be a finite positive number"),
     (lambda d: d["known_parameters"].update(C_XX=1.0), "known_parameters: unknown parameter 'C_XX'"),
