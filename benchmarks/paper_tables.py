@@ -32,7 +32,8 @@ estimated`` (eq. 28's 16 unknowns, P_PAT(0) free; fits stored before that option
 such) to ``paper_tables*_p-pat-estimated.*``. adam-lbfgs fits are also keyed by the L-BFGS step
 limit they ran under (``cvfit.fit.LBFGS_MAX``; fits stored without it ran under 500): the tables
 cover the current limit's, and a section compares them seed for seed with the older limit's,
-which stay in the store. The only typed numbers are the study's.
+which stay in the store. Every fit is keyed by its P_SAT(0) rule too (``--initial-p-sat``; fits
+stored before it held P_SAT(0), ``measured``), and a section compares the two seed for seed. The only typed numbers are the study's.
 """
 
 from __future__ import annotations
