@@ -530,16 +530,24 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                      and (x["case"], x["dataset"], x["seed"]) == (r["case"], r["dataset"], r["seed"])
                      and all(f(x) == v for f, v in want.values())), None)
 
+    def pair_up(pool, skip, want, rule):
+        """{(case, dataset, method, rule of the older fit, rule of its partner): [(older, partner)]}
+        over the noisy superseded fits not skipped, each with its partner in ``pool`` (``want(r)``:
+        what the partner must have, as :func:`partner`'s keywords)."""
+        out = {}
+        for r in superseded:
+            if r["seed"] is None or skip(r):
+                continue
+            new_r = partner(r, pool, **want(r))
+            if new_r is not None:
+                out.setdefault((r["case"], r["dataset"], r["method"], rule(r), rule(new_r)), []).append((r, new_r))
+        return out
+
     current = [x for x in recs if not x.get("no_repair")]
     pool = current + list(superseded)
-    pairs = {}
-    for r in superseded:
-        if r["seed"] is None or next_lbfgs_rule(lbfgs_rule(r)) is None:
-            continue
-        new_r = partner(r, pool, lim=(lbfgs_rule, next_lbfgs_rule(lbfgs_rule(r))), valve=(valve_rule, valve_rule(r)),
-                        psat=(psat_rule, psat_rule(r)))
-        if new_r is not None:
-            pairs.setdefault((r["case"], r["dataset"], r["method"], lbfgs_rule(r), lbfgs_rule(new_r)), []).append((r, new_r))
+    pairs = pair_up(pool, lambda r: next_lbfgs_rule(lbfgs_rule(r)) is None,
+                    lambda r: {"lim": (lbfgs_rule, next_lbfgs_rule(lbfgs_rule(r))), "valve": (valve_rule, valve_rule(r)),
+                               "psat": (psat_rule, psat_rule(r))}, lbfgs_rule)
     if pairs:
         L += ["## adam-lbfgs's L-BFGS rules, one against the next", "",
               "The same files, start and valve rule, seed for seed: adam-lbfgs under one L-BFGS rule and the next — "
@@ -565,14 +573,9 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         L.append("")
 
     # the t = 0 valve check: the fits stored without repair against this run's rule, seed for seed
-    vpairs = {}
-    for r in superseded:
-        if r["seed"] is None or valve_rule(r) in (None, a.valve_check):
-            continue
-        new_r = partner(r, pool, lim=(lbfgs_rule, lbfgs_rule(r)), valve=(valve_rule, a.valve_check),
-                        scan=(scan_rule, scan_rule(r)), psat=(psat_rule, psat_rule(r)))
-        if new_r is not None:
-            vpairs.setdefault((r["case"], r["dataset"], r["method"], valve_rule(r), valve_rule(new_r)), []).append((r, new_r))
+    vpairs = pair_up(pool, lambda r: valve_rule(r) in (None, a.valve_check),
+                     lambda r: {"lim": (lbfgs_rule, lbfgs_rule(r)), "valve": (valve_rule, a.valve_check),
+                                "scan": (scan_rule, scan_rule(r)), "psat": (psat_rule, psat_rule(r))}, valve_rule)
     if vpairs:
         rh = ("P_SVN", "E_rv_d", "P_PS", "R_PAT")
         L += ["## The t = 0 valve check (`cvfit estimate --valve-check`), seed for seed", "",
@@ -600,15 +603,10 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
 
     # P_SAT(0) held at the first sample (fits stored before --initial-p-sat) against this run's
     # rule, seed for seed, every other rule current on both sides
-    spairs = {}
-    for r in superseded:
-        if (r["seed"] is None or psat_rule(r) == a.initial_p_sat or lbfgs_rule(r) != current_lbfgs_rule(r["method"])
-                or valve_rule(r) not in (None, a.valve_check) or scan_rule(r) != a.scan):
-            continue
-        new_r = partner(r, current, lim=(lbfgs_rule, lbfgs_rule(r)), valve=(valve_rule, valve_rule(r)),
-                        scan=(scan_rule, a.scan), psat=(psat_rule, a.initial_p_sat))
-        if new_r is not None:
-            spairs.setdefault((r["case"], r["dataset"], r["method"], psat_rule(r), psat_rule(new_r)), []).append((r, new_r))
+    spairs = pair_up(current, lambda r: (psat_rule(r) == a.initial_p_sat or lbfgs_rule(r) != current_lbfgs_rule(r["method"])
+                                          or valve_rule(r) not in (None, a.valve_check) or scan_rule(r) != a.scan),
+                     lambda r: {"lim": (lbfgs_rule, lbfgs_rule(r)), "valve": (valve_rule, valve_rule(r)),
+                                "scan": (scan_rule, a.scan), "psat": (psat_rule, a.initial_p_sat)}, psat_rule)
     if spairs:
         L += ["## P_SAT(0) = P_AS(0): held at the first sample or estimated (`cvfit estimate --initial-p-sat`), seed for seed", "",
               "The same files and every other rule: fits with P_SAT(0) = P_AS(0) held at the first P_SAT sample (`measured`, "
