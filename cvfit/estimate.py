@@ -49,7 +49,7 @@ _I_PS, _I_PAT = reg.STATE_INDEX["P_PS"], reg.STATE_INDEX["P_PAT"]
 #: samples, its first one included, are what fix it. ``measured``: held at the first sample (the
 #: study's rule). The first sample carries the channel's noise, and the aortic valve opens when
 #: P_lv reaches P_AS, so a P_AS(0) off by that noise moves the opening: at the truth of healthy
-#: D2 seed 3 (first sample 0.96 mmHg off, about one noise SD) Q_ao's sample 10 misses by more
+#: D2 seed 3 (first sample 2.11 mmHg high, 2.0 noise SDs) Q_ao's sample 10 misses by more
 #: than 20 noise SDs and the cost is above 0.2; with P_SAT(0) estimated, at its true value, by
 #: less than 5 and below 0.1 (tests/test_estimate.py; docs/model.md choice 22f).
 INITIAL_P_SAT = ("estimated", "measured")

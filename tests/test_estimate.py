@@ -288,13 +288,15 @@ def test_p_sat_estimated_is_an_unknown_tied_to_the_aortic_sinus(noisy_d2):
 
 
 def test_estimated_p_sat_undoes_a_noisy_first_sample(clean_d3):
-    """Healthy D2 seed 3 draws a first P_SAT sample 0.96 mmHg off: held at it, the truth's
+    """Healthy D2 seed 3 draws a first P_SAT sample 2.11 mmHg high (2.0 noise SDs): held at it, the truth's
     P_AS(0) opens the aortic valve off the data, Q_ao's sample 10 misses by > 20 noise SDs and
     the truth's cost is > 0.2; with P_SAT(0) estimated the truth misses by < 5 SDs and costs
     < 0.1. Noise-free D3 with the first P_SAT sample 3 mmHg high: a fit from the truth with
     P_SAT(0) at the data's value puts it back within 0.3 mmHg and the LV elastances within
     0.5 %."""
     pat = _synth("healthy", "--dataset", "D2", "--seed", "3")
+    off = pat.channels["P_SAT"].values[0] - pat.truth.initial_state["P_SAT"]
+    assert off == pytest.approx(2.11, abs=0.005) and off / pat.channels["P_SAT"].noise_sd == pytest.approx(2.04, abs=0.01)
     q = list(pat.channels).index("Q_ao")
     for rule, worst, cost in (("measured", (20, None), (0.2, None)), ("estimated", (None, 5), (None, 0.1))):
         pr, _ = E.build_problem(pat, PARAMS, p_sat=rule)
