@@ -7,9 +7,10 @@ For each seed: ``synthesize`` -> ``run_estimate`` -> is the true value inside th
 Reports the coverage of every estimated unknown (E_lv_s, E_lv_d first) with a binomial 95 %
 range, and writes ``benchmarks/results/coverage_<case>_<dataset>_<method>_<start>.md`` / ``.json``
 (``..._volumes-measured`` with ``--initial-volumes measured``, ``..._p-pat-estimated`` with
-``--initial-p-pat estimated``, ``..._p-sat-estimated`` with ``--initial-p-sat estimated``, the
-default: the runs before that option existed held P_SAT(0) at the first sample and keep their
-names; every run before an option existed used the older rule and is named so). Each seed also records the cost at the truth (:func:`cvfit.estimate.truth_cost`): a
+``--initial-p-pat estimated``, ``..._p-sat-estimated`` with ``--initial-p-sat estimated`` (the
+default; the runs before that option existed held P_SAT(0) and keep their names); every run
+before an option existed used the older rule and is named so). Each seed also records the cost
+at the truth (:func:`cvfit.estimate.truth_cost`): a
 fit that ends above it stopped in a local minimum, and the coverage is reported for the seeds
 at or below it too.
 """

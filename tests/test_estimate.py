@@ -414,8 +414,8 @@ def test_lm_does_not_stop_on_a_false_convergence():
     """The bundled healthy D2 file from `mid`: Levenberg-Marquardt's Cauchy test fires at cost
     0.354, far from a minimum (E_lv_d 45 % off); the first-order test hands over to Gauss-Newton,
     which reaches the noise floor. (Initial volumes and P_SAT(0) held at the data, where the
-    false convergence was found: with P_SAT(0) estimated LM converges by its test at 66
-    iterations. The stages of a fit that frees the volumes are tested on their own.)"""
+    false convergence was found: with P_SAT(0) estimated LM stops by its own convergence test
+    on this file. The stages of a fit that frees the volumes are tested on their own.)"""
     pat = Patient.model_validate_json((ROOT / "cases" / "patients" / "healthy_D2_seed0.json").read_text())
     r = E.run_estimate(pat, PARAMS, "lm", start="mid", volumes="measured", scan=0, p_sat="measured")
     names = [ph["name"] for ph in r["phases"]]
