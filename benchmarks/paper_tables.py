@@ -33,7 +33,10 @@ such) to ``paper_tables*_p-pat-estimated.*``. adam-lbfgs fits are also keyed by 
 limit they ran under (``cvfit.fit.LBFGS_MAX``; fits stored without it ran under 500): the tables
 cover the current limit's, and a section compares them seed for seed with the older limit's,
 which stay in the store. Every fit is keyed by its P_SAT(0) rule too (``--initial-p-sat``; fits
-stored before it held P_SAT(0), ``measured``), and a section compares the two seed for seed. The only typed numbers are the study's.
+stored before it held P_SAT(0), ``measured``), and a section compares the two seed for seed; and by
+its residual weights (``--weights``: ``noise``, the default, or ``range``, the study's eq. 20; fits
+stored before the option existed count as ``range``), with a seed-for-seed section too; ``--weights
+range`` writes ``paper_tables_weights-range.*``. The only typed numbers are the study's.
 """
 
 from __future__ import annotations
@@ -131,7 +134,7 @@ def run_cell(task: dict) -> dict:
     pp = task.get("p_pat", "estimated")
     r = E.run_estimate(pat, params, method, start=task["start"], seed=0, starts=starts, flows=task["flows"],
                        volumes=vol, p_pat=pp, keep=keep, valve_check=task.get("valve_check", "report"),
-                       scan=task.get("scan", 0), p_sat=psat_rule(task))
+                       scan=task.get("scan", 0), p_sat=psat_rule(task), weights=weights_rule(task))
     wall = time.perf_counter() - t
     names = r["estimated"]
     n_res = r["n_residuals"]
@@ -183,7 +186,7 @@ def refresh_truth_costs(done: dict, commit: str) -> None:
             pats[f] = synthesize(load_case(r["case"]), r["dataset"], seed, noise=seed is not None)
         pat = pats[f]
         pr, _ = E.build_problem(pat, params, flows=r["flows"], volumes=r.get("volumes", "measured"),
-                                p_pat=r.get("p_pat", "estimated"), p_sat=psat_rule(r))
+                                p_pat=r.get("p_pat", "estimated"), p_sat=psat_rule(r), weights=weights_rule(r))
         old, r["cost_truth"], r["cost_truth_commit"] = r["cost_truth"], E.truth_cost(pat, pr, params), commit
         print(f"[{i + 1}/{len(done)}] {key(r)}: cost at truth {old:.6g} -> {r['cost_truth']:.6g}", flush=True)
 
@@ -191,7 +194,8 @@ def refresh_truth_costs(done: dict, commit: str) -> None:
 def covered(r: dict, a) -> bool:
     """Whether stored fit ``r`` was run under the rules the tables of this invocation cover."""
     return (same_rules(r, a) and lbfgs_rule(r) == current_lbfgs_rule(r["method"])
-            and valve_rule(r) in (None, a.valve_check) and scan_rule(r) == a.scan and psat_rule(r) == a.initial_p_sat)
+            and valve_rule(r) in (None, a.valve_check) and scan_rule(r) == a.scan and psat_rule(r) == a.initial_p_sat
+            and weights_rule(r) == a.weights)
 
 
 #: Marks a cell whose fits were all stored under an older rule -- before ``--valve-check``
@@ -222,6 +226,12 @@ def psat_rule(t: dict) -> str:
     """The P_SAT(0) rule fit ``t`` ran under (``cvfit estimate --initial-p-sat``); fits stored
     before it existed held it at the first sample (``measured``)."""
     return t.get("p_sat", "measured")
+
+
+def weights_rule(t: dict) -> str:
+    """The residual weights fit ``t`` ran under (``cvfit estimate --weights``, resolved); fits
+    stored before the option existed divided each channel by its range (``range``)."""
+    return t.get("weights", "range")
 
 
 def scan_rule(t: dict) -> int:
@@ -277,13 +287,13 @@ def fallback(recs: list, superseded: list, a) -> list:
     for r in superseded:
         if cell(r) in have or lbfgs_rule(r) == LBFGS_RULES[0] or (a.valve_check != "repair" and valve_rule(r) == "repair"):
             continue
-        rules = (lbfgs_rule(r), valve_rule(r), scan_rule(r), psat_rule(r))
+        rules = (lbfgs_rule(r), valve_rule(r), scan_rule(r), psat_rule(r), weights_rule(r))
         cands.setdefault(cell(r), {}).setdefault(rules, []).append(r)
     out = []
     for c, groups in cands.items():
         def close(rules):
             return ((rules[0] == current_lbfgs_rule(c[2])) + (rules[1] in (None, a.valve_check)) + (rules[2] == a.scan)
-                    + (rules[3] == a.initial_p_sat), len(groups[rules]))
+                    + (rules[3] == a.initial_p_sat) + (rules[4] == a.weights), len(groups[rules]))
         out += [dict(r, no_repair=True) for r in groups[max(groups, key=close)]]
     return out
 
@@ -312,7 +322,8 @@ def _lbfgs_stop(r: dict) -> str:
 
 def key(t: dict) -> tuple:
     return (t["case"], t["dataset"], t["method"], t["subset"], t["start"], t["flows"], t.get("volumes", "measured"),
-            t.get("p_pat", "estimated"), t["seed"], lbfgs_rule(t), valve_rule(t), scan_rule(t), psat_rule(t))
+            t.get("p_pat", "estimated"), t["seed"], lbfgs_rule(t), valve_rule(t), scan_rule(t), psat_rule(t),
+            weights_rule(t))
 
 
 # ---- tables ---------------------------------------------------------------------------------------
@@ -369,11 +380,11 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
          "each cell has is the denominator of `cost ≤ truth` below) of the absolute "
          f"percentage error (eq. 30), every fit from start `{a.start}`, arterial flows at t = 0 "
          f"`{a.initial_flows}`, chamber volumes at t = 0 `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`, "
-         f"P_SAT(0) = P_AS(0) `{a.initial_p_sat}`, "
+         f"P_SAT(0) = P_AS(0) `{a.initial_p_sat}`, residual weights `{a.weights}` (docs/model.md 23a), "
          f"t = 0 valve check `{a.valve_check}`, coordinate scan `{a.scan or 'none'}`, adam-lbfgs with its "
          f"Levenberg–Marquardt polish (docs/model.md 22d, 22e, 22f, 26c; `{NO_REPAIR}` = a cell not yet rerun under "
          "these rules: its fits were stored before the check, the scan, the polish or the P_SAT(0) rule existed and "
-         "ran without them), "
+         "ran without them; fits stored before `--weights` count as `range`), "
          + ("unknowns: table 4's 15 rows (`paper`: eq. 28 with P_PAT(0) = P_PS(0)). "
             if a.initial_p_pat == "tied" else
             "unknowns: eq. 28 (`paper`, 16; MAPE over table 4's 15 rows, P_PAT left out as the study did). ")
@@ -382,7 +393,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
          "screened (cvfit estimate --starts N --keep K), the K best fitted to the end.", ""]
     res = {"commits": commits, "commands": cmds, "seeds": seeds, "start": a.start, "initial_flows": a.initial_flows,
            "initial_volumes": a.initial_volumes, "initial_p_pat": a.initial_p_pat, "initial_p_sat": a.initial_p_sat,
-           "valve_check": a.valve_check,
+           "weights": a.weights, "valve_check": a.valve_check,
            "cells": []}
 
     # table 4 layout
@@ -547,7 +558,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     pool = current + list(superseded)
     pairs = pair_up(pool, lambda r: next_lbfgs_rule(lbfgs_rule(r)) is None,
                     lambda r: {"lim": (lbfgs_rule, next_lbfgs_rule(lbfgs_rule(r))), "valve": (valve_rule, valve_rule(r)),
-                               "psat": (psat_rule, psat_rule(r))}, lbfgs_rule)
+                               "psat": (psat_rule, psat_rule(r)), "w": (weights_rule, weights_rule(r))}, lbfgs_rule)
     if pairs:
         L += ["## adam-lbfgs's L-BFGS rules, one against the next", "",
               "The same files, start and valve rule, seed for seed: adam-lbfgs under one L-BFGS rule and the next — "
@@ -575,7 +586,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     # the t = 0 valve check: the fits stored without repair against this run's rule, seed for seed
     vpairs = pair_up(pool, lambda r: valve_rule(r) in (None, a.valve_check),
                      lambda r: {"lim": (lbfgs_rule, lbfgs_rule(r)), "valve": (valve_rule, a.valve_check),
-                                "scan": (scan_rule, scan_rule(r)), "psat": (psat_rule, psat_rule(r))}, valve_rule)
+                                "scan": (scan_rule, scan_rule(r)), "psat": (psat_rule, psat_rule(r)),
+                                "w": (weights_rule, weights_rule(r))}, valve_rule)
     if vpairs:
         rh = ("P_SVN", "E_rv_d", "P_PS", "R_PAT")
         L += ["## The t = 0 valve check (`cvfit estimate --valve-check`), seed for seed", "",
@@ -606,7 +618,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     spairs = pair_up(current, lambda r: (psat_rule(r) == a.initial_p_sat or lbfgs_rule(r) != current_lbfgs_rule(r["method"])
                                           or valve_rule(r) not in (None, a.valve_check) or scan_rule(r) != a.scan),
                      lambda r: {"lim": (lbfgs_rule, lbfgs_rule(r)), "valve": (valve_rule, valve_rule(r)),
-                                "scan": (scan_rule, a.scan), "psat": (psat_rule, a.initial_p_sat)}, psat_rule)
+                                "scan": (scan_rule, a.scan), "psat": (psat_rule, a.initial_p_sat),
+                                "w": (weights_rule, weights_rule(r))}, psat_rule)
     if spairs:
         L += ["## P_SAT(0) = P_AS(0): held at the first sample or estimated (`cvfit estimate --initial-p-sat`), seed for seed", "",
               "The same files and every other rule: fits with P_SAT(0) = P_AS(0) held at the first P_SAT sample (`measured`, "
@@ -625,6 +638,39 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                 L.append(f"| {c} | {d} | {m} | {rule} | {len(rs)} | {np.median(ct):.4g}; {max(ct):.4g} | "
                          f"{np.median([r['cost'] / r['cost_truth'] for r in rs]):.4f} | {below}/{len(rs)} | "
                          f"{_ms([r['mape_table4'] for r in rs])} | {el} | {lower}/{len(rs)} | "
+                         f"{np.mean([r['wall_s'] for r in rs]):.1f} ({'/'.join(map(str, sorted({workers(r) for r in rs})))}) |")
+        L.append("")
+
+    # residuals divided by the channel's range (fits stored before --weights) against this run's
+    # weights, seed for seed, every other rule current on both sides
+    wpairs = pair_up(current, lambda r: (weights_rule(r) == a.weights or lbfgs_rule(r) != current_lbfgs_rule(r["method"])
+                                          or valve_rule(r) not in (None, a.valve_check) or scan_rule(r) != a.scan
+                                          or psat_rule(r) != a.initial_p_sat),
+                     lambda r: {"lim": (lbfgs_rule, lbfgs_rule(r)), "valve": (valve_rule, valve_rule(r)),
+                                "scan": (scan_rule, a.scan), "psat": (psat_rule, a.initial_p_sat),
+                                "w": (weights_rule, a.weights)}, weights_rule)
+    if wpairs:
+        L += ["## Residual weights: each channel's range or its noise SD (`cvfit estimate --weights`), seed for seed", "",
+              "The same files and every other rule: fits whose residuals are divided by each channel's measured range "
+              "(`range`, the study's eq. 20; stored before the option existed) and by its stated noise SD (`noise`: the "
+              "cost is the chi-square, its minimum the maximum-likelihood estimate; docs/model.md 23a). Costs are not "
+              "comparable across the two; each is relative to the cost at the truth under its own weights.", "",
+              "| case | dataset | method | weights | seeds | cost / truth's (median) | fits at or below the truth's cost | "
+              "MAPE | E_lv_s / E_lv_d median APE | seeds with lower MAPE | 95 % intervals holding the truth (table-4 rows "
+              "pooled; lowest row) | iterations (mean) | wall s (fits at once) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for (c, d, m, r_old, r_new), ps in wpairs.items():
+            for side, (rule, rs) in enumerate(((r_old, [p[0] for p in ps]), (r_new, [p[1] for p in ps]))):
+                below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
+                el = " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d"))
+                lower = sum((p[side]["mape_table4"] < p[1 - side]["mape_table4"]) for p in ps)
+                cov = {p: np.mean([_covers(r, p) for r in rs]) for p in TABLE4_ROWS}
+                low = min(cov, key=cov.get)
+                L.append(f"| {c} | {d} | {m} | {rule} | {len(rs)} | "
+                         f"{np.median([r['cost'] / r['cost_truth'] for r in rs]):.4f} | {below}/{len(rs)} | "
+                         f"{_ms([r['mape_table4'] for r in rs])} | {el} | {lower}/{len(rs)} | "
+                         f"{100 * np.mean(list(cov.values())):.0f} %; {low} {100 * cov[low]:.0f} % | "
+                         f"{np.mean([r['iterations'] for r in rs]):.0f} | "
                          f"{np.mean([r['wall_s'] for r in rs]):.1f} ({'/'.join(map(str, sorted({workers(r) for r in rs})))}) |")
         L.append("")
 
@@ -663,7 +709,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         parts = ([f"L-BFGS {lbfgs_rule(r)}"] if lbfgs_rule(r) != current_lbfgs_rule(r["method"]) else []) + (
             [f"valve check {valve_rule(r)}"] if valve_rule(r) not in (None, a.valve_check) else []) + (
             [f"scan {scan_rule(r) or 'none'}"] if scan_rule(r) != a.scan else []) + (
-            [f"P_SAT(0) {psat_rule(r)}"] if psat_rule(r) != a.initial_p_sat else [])
+            [f"P_SAT(0) {psat_rule(r)}"] if psat_rule(r) != a.initial_p_sat else []) + (
+            [f"weights {weights_rule(r)}"] if weights_rule(r) != a.weights else [])
         return f"{r['method']} ({', '.join(parts)})"
 
     L += ["## How often the 95 % intervals hold the truth", ""]
@@ -748,7 +795,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     return "\n".join(L) + "\n", res
 
 
-def history_plots(recs: list[dict], stem: str) -> list[str]:
+def history_plots(recs: list[dict], stem: str, weights: str) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -768,7 +815,7 @@ def history_plots(recs: list[dict], stem: str) -> list[str]:
             ax.set_title(f"{c} {d} (seed 0)")
             ax.set_xlabel("iteration")
             ax.grid(True, which="both", alpha=0.3)
-        axes[0][0].set_ylabel("MSE (min-max scaled)")
+        axes[0][0].set_ylabel("MSE (residuals in noise SDs)" if weights == "noise" else "MSE (min-max scaled)")
         axes[0][-1].legend(fontsize=8)
         fig.tight_layout()
         f = OUT / f"{stem}_history_{c}.png"
@@ -800,6 +847,9 @@ def main() -> None:
     ap.add_argument("--initial-p-sat", default="estimated",
                     help="P_SAT(0) = P_AS(0) rule (cvfit estimate --initial-p-sat; fits stored before the option "
                          "existed count as `measured`); `measured` writes ..._p-sat-measured.md")
+    ap.add_argument("--weights", default="noise", choices=("noise", "range"),
+                    help="residual weights (cvfit estimate --weights; fits stored before the option existed count as "
+                         "`range`); `range` writes ..._weights-range.md")
     ap.add_argument("--scan", type=int, default=16, help="cvfit estimate --scan (points per unknown; 0: none; "
                     "fits stored before the option existed count as 0)")
     ap.add_argument("--valve-check", default="repair", help="cvfit estimate --valve-check (repair or report; fits "
@@ -824,7 +874,7 @@ def main() -> None:
     def add(case, ds, m, subset, seed):
         tasks.append({"case": case, "dataset": ds, "method": m, "subset": subset, "start": a.start, "seed": seed,
                       "flows": a.initial_flows, "volumes": a.initial_volumes, "p_pat": a.initial_p_pat,
-                      "p_sat": a.initial_p_sat, "commit": commit, "command": cmd, "workers": a.workers, "valve_check": a.valve_check,
+                      "p_sat": a.initial_p_sat, "weights": a.weights, "commit": commit, "command": cmd, "workers": a.workers, "valve_check": a.valve_check,
                       "scan": a.scan,
                       **({} if current_lbfgs_rule(m) is None else {"lbfgs_max": F.LBFGS_MAX, "lbfgs_polish": "lm"})})
 
@@ -886,8 +936,9 @@ def main() -> None:
             + ("" if a.initial_p_pat == "tied" else f"_p-pat-{a.initial_p_pat}")
             + ("" if a.valve_check == "repair" else f"_valve-{a.valve_check}")
             + ("" if a.scan == 16 else f"_scan-{a.scan}")
-            + ("" if a.initial_p_sat == "estimated" else f"_p-sat-{a.initial_p_sat}"))
-    pngs = history_plots(recs, stem)
+            + ("" if a.initial_p_sat == "estimated" else f"_p-sat-{a.initial_p_sat}")
+            + ("" if a.weights == "noise" else f"_weights-{a.weights}"))
+    pngs = history_plots(recs, stem, a.weights)
     md += "\nMSE histories (seed 0): " + ", ".join(f"`{p}`" for p in pngs) + "\n" if pngs else ""
     (OUT / f"{stem}.md").write_text(md)
     (OUT / f"{stem}.json").write_text(json.dumps(res, indent=1) + "\n")

@@ -203,6 +203,7 @@ def estimate(
     initial_volumes: Annotated[str, typer.Option("--initial-volumes", help="Chamber volumes at t = 0: estimated (unknowns started at the measured values and bounded to within 25 % of them, held for a first stage of the fit; a volume known only from a scalar counts as one weighted residual when its SD and every channel's noise_sd are stated, else stays at the scalar) or measured (held at the data's values, the study's rule).")] = "estimated",
     initial_p_pat: Annotated[str, typer.Option("--initial-p-pat", help="Pulmonary artery pressure at t = 0: tied (= the estimated pulmonary sinus pressure P_PS(0): the valve is closed at end-diastole, as the study sets P_AS(0) = P_SAT(0); 15 unknowns with --params paper, table 4's rows) or estimated (a separate unknown, eq. 28 as written: 16).")] = "tied",
     initial_p_sat: Annotated[str, typer.Option("--initial-p-sat", help="Arterial pressure at t = 0 (P_SAT(0) = P_AS(0)): estimated (an unknown started at the first P_SAT sample and bounded to within 25 % of it: that sample's noise moves the aortic valve's opening) or measured (held at the first sample, the study's rule).")] = "estimated",
+    weights: Annotated[str, typer.Option("--weights", help="How each channel's residuals are scaled: noise (divided by the channel's noise_sd: the cost is the chi-square and the fit the maximum-likelihood estimate), range (divided by the channel's measured max - min, the study's eq. 20) or auto (noise when every channel states noise_sd, else range).")] = "auto",
     valve_check: Annotated[str, typer.Option("--valve-check", help="The mitral and tricuspid valves at t = 0 (end-diastole, when they close): each fit's model flow there is checked against the flow channel's first sample. repair: where it misses by more than 4 noise SDs, set the atrium's initial volume so the valve law gives the measured flow, refit from there and keep the lower cost; report: check only.")] = "repair",
     scan: Annotated[int, typer.Option("--scan", help="After the fit, each unknown in turn is set to SCAN values spread over its bounds, the others held; where one lowers the cost by more than 0.1 %, the method's last stage refits from there and the lower cost is kept (up to 3 rounds). 0: no scan.")] = 16,
     rtol: Annotated[float, typer.Option("--rtol", help="ODE relative tolerance.")] = 1e-6,
@@ -233,7 +234,7 @@ def estimate(
         if starts < 1 or starts > 256:
             raise InputError(f"--starts: must be in 1..256, got {starts}")
         from .estimate import (check_flows, check_keep, check_p_pat, check_p_sat, check_scan, check_valve_check,
-                               check_volumes)
+                               check_volumes, check_weights)
 
         check_keep(starts, keep)
         check_valve_check(valve_check)
@@ -242,6 +243,7 @@ def estimate(
         check_volumes(initial_volumes)
         check_p_pat(initial_p_pat)
         check_p_sat(initial_p_sat)
+        check_weights(weights)
         from .fit import BATCHES
 
         if batch not in BATCHES:
@@ -268,7 +270,8 @@ def estimate(
             results = run_estimates(pats, names, method, batch, prog, start=start, seed=seed,
                                     opts=SolverOptions(rtol=rtol, atol=atol), starts=starts, flows=initial_flows,
                                     volumes=initial_volumes, p_pat=initial_p_pat, keep=keep,
-                                    valve_check=valve_check, scan=scan, p_sat=initial_p_sat)
+                                    valve_check=valve_check, scan=scan, p_sat=initial_p_sat,
+                                    weights=weights)
         if not several:
             emit(results[0], out, plot, quiet, plot_estimate, print_estimate)
             return

@@ -6,9 +6,12 @@ the box; L-BFGS and Levenberg-Marquardt (unconstrained solvers) work on ``u = lo
 their iterates stay strictly inside the bounds.
 
 **Residuals** (eq. 19-22): for each measured channel c, ``(y_c(t_i; theta) - yhat_c(t_i)) /
-(max yhat_c - min yhat_c)``, the simulated beat started from the initial state built from the
-data (:func:`initial_state`). Cost = sum of squares (= the study's sum of per-channel SSE of the
-min-max scaled channels); MSE = cost / number of residuals.
+s_c``, the simulated beat started from the initial state built from the data
+(:func:`initial_state`), with ``s_c`` the channel's stated noise SD (``--weights noise``: the
+cost is the chi-square, its minimum the maximum-likelihood estimate) or its measured range
+``max yhat_c - min yhat_c`` (``--weights range``: the study's sum of per-channel SSE of the
+min-max scaled channels; :data:`RESIDUAL_WEIGHTS`). Cost = sum of squares; MSE = cost / number
+of residuals.
 
 **Derivatives.** :func:`residuals` is a ``jax.custom_jvp`` whose rule runs one forward-
 sensitivity solve (:func:`cvfit.solve.beat_sensitivities`) along all k directions and returns
@@ -63,6 +66,36 @@ def check_p_sat(rule: str) -> None:
         raise InputError(f"--initial-p-sat: unknown rule {rule!r}; choose one of {', '.join(INITIAL_P_SAT)}")
 
 
+#: How each channel's residuals are scaled (``--weights``). ``noise``: divided by the channel's
+#: stated ``noise_sd``, so the cost is the chi-square of the data and its minimum the maximum-
+#: likelihood estimate under Gaussian noise. ``range``: divided by the channel's measured range
+#: (max - min), the study's eq. 20 -- an unweighted sum over channels of different noise: on
+#: healthy D2 P_SAT's noise SD is 0.026 of its range and the flows' 0.0024-0.0036 of theirs,
+#: so against the flows the range cost gives the pressure channel 53-119x the weight the
+#: likelihood gives it. ``auto`` (default): ``noise`` when every channel states ``noise_sd``,
+#: else ``range`` (docs/model.md choice 23a).
+RESIDUAL_WEIGHTS = ("auto", "noise", "range")
+
+
+def check_weights(rule: str) -> None:
+    """InputError unless ``rule`` is one of :data:`RESIDUAL_WEIGHTS`."""
+    if rule not in RESIDUAL_WEIGHTS:
+        raise InputError(f"--weights: unknown rule {rule!r}; choose one of {', '.join(RESIDUAL_WEIGHTS)}")
+
+
+def resolve_weights(patient: Patient, rule: str) -> str:
+    """``noise`` or ``range`` for this patient under ``rule`` (:data:`RESIDUAL_WEIGHTS`);
+    ``noise`` needs every channel's ``noise_sd``."""
+    check_weights(rule)
+    missing = [n for n, c in patient.channels.items() if c.noise_sd is None]
+    if rule == "auto":
+        return "range" if missing else "noise"
+    if rule == "noise" and missing:
+        raise InputError(f"channels.{missing[0]}.noise_sd: required by --weights noise (the residuals are divided "
+                         "by it); state it or use --weights range")
+    return rule
+
+
 def check_p_pat(rule: str) -> None:
     """InputError unless ``rule`` is one of :data:`INITIAL_P_PAT`."""
     if rule not in INITIAL_P_PAT:
@@ -88,7 +121,7 @@ class Problem(eqx.Module):
     ts: jax.Array  # (n_t,) sample times
     out_index: jax.Array  # (d,) output index of each channel
     data: jax.Array  # (d, n_t)
-    scale: jax.Array  # (d,) max - min of each measured channel
+    scale: jax.Array  # (d,) divisor of each channel's residuals: its noise_sd or its max - min (``weights``)
     opts: solve.SolverOptions = eqx.field(static=True, default=solve.SolverOptions())
     #: how Q_SAT(0), Q_PAT(0) are set: see :data:`INITIAL_FLOWS`
     flows: str = eqx.field(static=True, default="quasi-steady")
@@ -97,6 +130,8 @@ class Problem(eqx.Module):
     #: P_SAT(0) rule (:data:`INITIAL_P_SAT`): ``estimated`` puts P_SAT(0) in ``x_index`` after
     #: the initial pressures and before the volumes; :func:`point` sets P_AS(0) = P_SAT(0)
     p_sat: str = eqx.field(static=True, default="measured")
+    #: what ``scale`` is (:data:`RESIDUAL_WEIGHTS`, resolved): ``noise`` or ``range``
+    weights: str = eqx.field(static=True, default="range")
     #: initial chamber volumes estimated after the initial pressures (see
     #: :func:`estimated_volumes`); their entries are the last ones of ``x_index``
     volumes: tuple = eqx.field(static=True, default=())
@@ -368,12 +403,13 @@ def scalar_residual_sd(stated: np.ndarray) -> float:
 
 def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.SolverOptions(),
                   flows: str = "quasi-steady", volumes: str = "estimated",
-                  p_pat: str = "tied", p_sat: str = "estimated") -> tuple[Problem, InitialState]:
+                  p_pat: str = "tied", p_sat: str = "estimated", weights: str = "auto") -> tuple[Problem, InitialState]:
     """The least-squares problem and the data-derived initial state. An estimated initial
     volume's or P_SAT(0)'s measurement error leaves ``InitialState.errors`` (it is no longer a
-    fixed input)."""
+    fixed input). ``weights``: :data:`RESIDUAL_WEIGHTS`."""
     pressures = initial_pressures(p_pat)
     check_p_sat(p_sat)
+    weights = resolve_weights(patient, weights)
     names_ch = list(patient.channels)
     t0 = patient.channels[names_ch[0]].t
     for n in names_ch[1:]:
@@ -389,10 +425,14 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
     if len(set(params)) != len(params):
         raise InputError("--params: a parameter is listed twice")
     data = np.array([patient.channels[n].values for n in names_ch], dtype=float)
-    scale = data.max(axis=1) - data.min(axis=1)
-    for n, s in zip(names_ch, scale):
-        if not s > 0:
-            raise InputError(f"channels.{n}.values: constant channel (max = min) cannot be min-max scaled")
+    if weights == "noise":
+        scale = np.array([patient.channels[n].noise_sd for n in names_ch], dtype=float)
+    else:
+        scale = data.max(axis=1) - data.min(axis=1)
+        for n, s in zip(names_ch, scale):
+            if not s > 0:
+                raise InputError(f"channels.{n}.values: constant channel (max = min) cannot be min-max scaled "
+                                 "(--weights range)")
     ic = initial_state(patient, flows)
     stated = stated_noise(patient, scale)
     vols, priors = estimated_volumes(patient, ic.source, volumes, stated)
@@ -441,6 +481,7 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
         flows=flows,
         p_pat=p_pat,
         p_sat=p_sat,
+        weights=weights,
         volumes=vols,
         prior_index=jnp.asarray(prior_index),
         prior_mean=jnp.asarray(prior_mean),
@@ -811,13 +852,13 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
                  opts: solve.SolverOptions = solve.SolverOptions(), progress=None, starts: int = 1,
                  batch: str = "parallel", flows: str = "quasi-steady", volumes: str = "estimated",
                  p_pat: str = "tied", keep: int | None = None, valve_check: str = "repair",
-                 scan: int = SCAN_POINTS, p_sat: str = "estimated") -> dict:
+                 scan: int = SCAN_POINTS, p_sat: str = "estimated", weights: str = "auto") -> dict:
     """The whole estimate as a JSON-ready dict. ``starts`` > 1: ``start`` then a Latin
     hypercube (:func:`starting_points`); with ``keep`` < ``starts`` (default: 2) only the
     ``keep`` chosen by the screen (:func:`screen_starts`) are fitted, each from its starting
     point, ``keep`` >= ``starts`` fits every start. ``valve_check``: :data:`VALVE_CHECKS`.
     ``scan``: points per unknown of the coordinate scan after the fit (:data:`SCAN_POINTS`; 0:
-    none)."""
+    none). ``weights``: :data:`RESIDUAL_WEIGHTS`."""
     import time
 
     from . import fit as F
@@ -832,7 +873,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     check_valve_check(valve_check)
     check_scan(scan)
     keep = min(DEFAULT_KEEP if keep is None else keep, starts)
-    pr, ic = build_problem(patient, params, opts, flows, volumes, p_pat, p_sat)
+    pr, ic = build_problem(patient, params, opts, flows, volumes, p_pat, p_sat, weights)
     Z0 = starting_points(pr, params, start, seed, starts)
     kept, scr = np.arange(starts), None
     if keep < starts:
@@ -984,6 +1025,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         "initial_volumes": volumes,
         "initial_p_pat": p_pat,
         "initial_p_sat": p_sat,
+        "weights": pr.weights,
         "estimated_initial_volumes": list(pr.volumes),
         "known_parameters": dict(patient.known_parameters),
         "solver": {"rtol": opts.rtol, "atol": opts.atol},

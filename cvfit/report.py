@@ -191,7 +191,9 @@ def print_estimate(res: dict) -> None:
                     highlight=False)
     tm = res["timing_s"]
     at_truth = (f"; at the truth {res['cost_at_truth']:.5g}" if res.get("cost_at_truth") is not None else "")
-    c.print(f"cost {res['cost']:.5g} (MSE {res['mse']:.3g}{at_truth}), {res['iterations']} iterations, "
+    unit = {"noise": "chi-square: residuals in noise SDs", "range": "residuals in channel ranges"}.get(res.get("weights"), "")
+    c.print(f"cost {res['cost']:.5g} ({unit + '; ' if unit else ''}MSE {res['mse']:.3g}{at_truth}), "
+            f"{res['iterations']} iterations, "
             f"{res['function_evaluations']} model solves; stopped: {res['stopped_by']}; "
             f"time {tm['total']:.1f} s (compile {tm['compile']:.1f} s, run {tm['run']:.1f} s)", highlight=False)
 
