@@ -230,7 +230,9 @@ def psat_rule(t: dict) -> str:
 
 def weights_rule(t: dict) -> str:
     """The residual weights fit ``t`` ran under (``cvfit estimate --weights``, resolved); fits
-    stored before the option existed divided each channel by its range (``range``)."""
+    stored before the option existed divided each channel by its range (``range``); ``noise, one
+    pass`` = fits of 4047247, noise-weighted from the start (before the range-weighted first pass
+    of :func:`cvfit.estimate.fit_problem`)."""
     return t.get("weights", "range")
 
 

@@ -221,6 +221,20 @@ def volumes_fixed(pr: Problem) -> Problem:
                                prior_weight=pr.prior_weight[:0])
 
 
+def range_weighted(pr: Problem) -> Problem:
+    """The same problem with each channel's residuals divided by its measured range instead of
+    its noise SD (``--weights range``, the study's eq. 20), a volume scalar's residual weighted
+    as one sample of that noise (:data:`INITIAL_VOLUMES`): what :func:`build_problem` returns
+    with ``weights="range"``. The problem itself if it is range-weighted already."""
+    import dataclasses
+
+    if pr.weights == "range":
+        return pr
+    rng = jnp.max(pr.data, axis=1) - jnp.min(pr.data, axis=1)
+    sigma = jnp.sqrt(jnp.mean((pr.scale / rng) ** 2))  # the channels' noise SDs in range units, RMS
+    return dataclasses.replace(pr, scale=rng, weights="range", prior_weight=pr.prior_weight * sigma)
+
+
 def n_residuals(pr: Problem) -> int:
     """Length of the residual vector: every channel sample, then the scalar residuals."""
     return int(pr.data.size + pr.prior_index.shape[0])
@@ -797,9 +811,21 @@ def fit_problem(pr: Problem, Z0, method: str, progress=None, batch: str = "paral
     (:data:`cvfit.fit.STAGES`): with every volume held at its measured value, then, from there,
     with them free -- for ``lm`` the whole method twice, for ``adam-lbfgs`` the Adam warm-up
     held and L-BFGS free. (Freeing them from the first step sent LM from ``mid`` to worse local
-    minima on healthy D2: docs/model.md choice 22b.)"""
+    minima on healthy D2: docs/model.md choice 22b.)
+
+    Under noise weights, in two passes: the whole fit on the range-weighted cost
+    (:func:`range_weighted`, the study's), then the method's last stage on the noise-weighted
+    cost from where it ended -- the maximum-likelihood refinement. From ``mid`` the
+    noise-weighted cost alone sent adam-lbfgs into a local minimum on all 10 aortic stenosis D2
+    files (docs/model.md choice 23a). The history is the second pass's (noise-weighted costs);
+    ``first_pass`` holds the first."""
     from . import fit as F
 
+    if pr.weights == "noise":
+        r0 = fit_problem(range_weighted(pr), Z0, method, progress, batch)
+        r = F.fit_starts(pr, r0.z, F.STAGES[method][1], progress, batch)
+        return F.FitResult(r.z, r.history, [ph._replace(name=ph.name + " (range weights)") for ph in r0.phases]
+                           + [ph._replace(name=ph.name + " (noise weights)") for ph in r.phases], r0)
     if not pr.volumes:
         return F.fit_starts(pr, Z0, method, progress, batch)
     pr1 = volumes_fixed(pr)
@@ -820,14 +846,16 @@ def check_keep(starts: int, keep: int | None) -> None:
 
 def screen_starts(pr: Problem, Z0, keep: int, progress=None, batch: str = "parallel"):
     """The multi-start screen: :data:`cvfit.fit.SCREEN_ITERATIONS` Levenberg-Marquardt
-    iterations from every start in ``Z0`` with the initial volumes held, then the ``keep``
+    iterations from every start in ``Z0`` with the initial volumes held, on the range-weighted
+    cost that the fit's first pass minimises (:func:`fit_problem`), then the ``keep``
     starts to fit: start 0 (the ``--start`` point) and the ``keep`` - 1 others with the lowest
     cost (a non-finite cost ranks last). Returns (kept start indices, ascending; the screen's
     FitResult). The screen only chooses: :func:`run_estimate` fits the kept starts from their
     starting points, so start 0's fit is the one-start fit and more starts never end above it."""
     from . import fit as F
 
-    pr1 = volumes_fixed(pr) if pr.volumes else pr
+    pr1 = range_weighted(pr)  # the cost the fit's first pass minimises (fit_problem)
+    pr1 = volumes_fixed(pr1) if pr1.volumes else pr1
     k1 = pr1.lower.shape[0]
     r = F.fit_starts(pr1, Z0[:, :k1], "screen", progress, batch)
     c = r.history[-1] if len(r.history) else np.full(Z0.shape[0], np.inf)
@@ -889,6 +917,10 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     same = [int(kept[j]) for j in range(len(kept)) if abs(final[j] - final[b]) <= SAME_COST * final[b]
             and np.max(np.abs(res.z[j] - z)) <= SAME_Z]
     history = res.history[:, b]
+    first_pass = None if res.first_pass is None else {
+        "weights": "range", "cost": _finite_or_none(res.first_pass.history[-1, b]),
+        "z": [float(v) for v in res.first_pass.z[b]],
+        "cost_history": [float(c) for c in res.first_pass.history[:, b]]}
     phases = [(ph, b) for ph in res.phases]
     final_cost = float(final[b])
     stopped_by = [ph.stopped_by[b] for ph in res.phases if ph.stopped_by[b] != "not needed"][-1]
@@ -1026,6 +1058,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         "initial_p_pat": p_pat,
         "initial_p_sat": p_sat,
         "weights": pr.weights,
+        "first_pass": first_pass,
         "estimated_initial_volumes": list(pr.volumes),
         "known_parameters": dict(patient.known_parameters),
         "solver": {"rtol": opts.rtol, "atol": opts.atol},

@@ -108,6 +108,8 @@ class FitResult(NamedTuple):
     z: np.ndarray  # (N, k) scaled unknowns at the end, one row per start
     history: np.ndarray  # (iterations, N) cost after each iteration, all phases in order
     phases: list  # Phase per optimiser used
+    #: under noise weights, the range-weighted pass the fit started from (:func:`cvfit.estimate.fit_problem`)
+    first_pass: "FitResult | None" = None
 
 
 Progress = Callable[[str, int, float], None]

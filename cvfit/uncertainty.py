@@ -8,10 +8,11 @@ scaled residual units), the covariance of ``z`` is the sandwich
 
 which is ``sigma^2 (J^T J)^-1`` when every channel has the same noise, plus the part due to the
 initial state, which is taken from single noisy samples and held fixed in the fit:
-``G diag(sd_ic^2) G^T`` with ``G = -(J^T J)^+ J^T J_ic`` (how the estimate moves with it). The cost is an
-unweighted sum of squares over channels of different noise, hence the sandwich rather than the
-inverse Fisher matrix of a weighted fit. ``sigma_c`` is the channel's stated ``noise_sd`` divided
-by its scale when every channel states one, else estimated from the residuals,
+``G diag(sd_ic^2) G^T`` with ``G = -(J^T J)^+ J^T J_ic`` (how the estimate moves with it). Under
+``--weights range`` the cost is an unweighted sum of squares over channels of different noise,
+hence the sandwich rather than the inverse Fisher matrix; under ``--weights noise`` every
+``sigma_c`` is 1 and the sandwich is the inverse Fisher matrix. ``sigma_c`` is the channel's
+stated ``noise_sd`` divided by its scale when every channel states one, else estimated from the residuals,
 ``sigma_c^2 = SSE_c / (n_c - k n_c / n)``. The pseudo-inverse is taken by SVD with relative
 cut-off ``RCOND``: directions the data do not constrain get an infinite variance.
 
