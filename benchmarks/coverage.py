@@ -43,13 +43,16 @@ def main() -> None:
     ap.add_argument("--initial-p-pat", default="tied", help="cvfit estimate --initial-p-pat")
     ap.add_argument("--initial-p-sat", default="estimated", help="cvfit estimate --initial-p-sat (runs stored "
                     "before the option existed: measured)")
+    ap.add_argument("--weights", default="range", choices=("range", "noise"),
+                    help="cvfit estimate --weights (default range: the rule every stored result ran under, so their "
+                         "commands reproduce them; noise writes ..._weights-noise)")
     ap.add_argument("--tables-from", default=None,
                     help="a results JSON of this script: rewrite its tables from the stored fits, run nothing")
     a = ap.parse_args()
     if a.tables_from:
         stored = json.loads(Path(a.tables_from).read_text())
         args = argparse.Namespace(**{"initial_volumes": "measured", "initial_p_pat": "estimated",
-                                     "initial_p_sat": "measured", **stored["args"],
+                                     "initial_p_sat": "measured", "weights": "range", **stored["args"],
                                      "tables_from": a.tables_from})
         if any("cost_truth" not in r for r in stored["runs"]):  # runs from before it was recorded
             for r in stored["runs"]:
@@ -74,7 +77,7 @@ def main() -> None:
     for seed in range(a.seeds):
         pat = synthesize(case, a.dataset, seed)
         r = run_estimate(pat, params, a.method, start=a.start, volumes=a.initial_volumes, p_pat=a.initial_p_pat,
-                         p_sat=a.initial_p_sat)
+                         p_sat=a.initial_p_sat, weights=a.weights)
         cost_truth = r["cost_at_truth"]
         runs.append({"seed": seed, "cost": r["cost"], "cost_truth": cost_truth, "rows": [
             {k: row[k] for k in ("name", "estimate", "truth", "ci95", "identifiable", "ape_percent")}
@@ -98,7 +101,8 @@ def truth_cost(a, seed: int) -> float:
 
     params = list(reg.PAPER_SUBSET) if a.params == "paper" else list(default_parameters())
     pat = synthesize(load_case(a.case), a.dataset, seed)
-    pr, _ = build_problem(pat, params, volumes=a.initial_volumes, p_pat=a.initial_p_pat, p_sat=a.initial_p_sat)
+    pr, _ = build_problem(pat, params, volumes=a.initial_volumes, p_pat=a.initial_p_pat, p_sat=a.initial_p_sat,
+                          weights=a.weights)
     return cost_at_truth(pat, pr, params)
 
 
@@ -112,15 +116,16 @@ def write(a, runs, wall, commit) -> None:
             + ("" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")
             + ("" if a.initial_p_pat == "tied" else f"_p-pat-{a.initial_p_pat}")
             # the files of the runs before --initial-p-sat existed (measured) keep their names
-            + ("" if a.initial_p_sat == "measured" else f"_p-sat-{a.initial_p_sat}"))
+            + ("" if a.initial_p_sat == "measured" else f"_p-sat-{a.initial_p_sat}")
+            + ("" if a.weights == "range" else f"_weights-{a.weights}"))
     if wall is None and (out / f"{stem}.md").exists():  # a rewrite keeps the run's wall time
         import re
 
         m = re.search(r"· ([0-9.]+) min\.", (out / f"{stem}.md").read_text())
         wall = None if m is None else 60 * float(m.group(1))
-    lines = [f"# Coverage of 95 % intervals: {a.case}, {a.dataset}, {a.method} from `{a.start}`, params `{a.params}`, initial volumes `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`, P_SAT(0) `{a.initial_p_sat}`", "",
+    lines = [f"# Coverage of 95 % intervals: {a.case}, {a.dataset}, {a.method} from `{a.start}`, params `{a.params}`, initial volumes `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`, P_SAT(0) `{a.initial_p_sat}`, weights `{a.weights}`", "",
              f"Command: `python benchmarks/coverage.py --case {a.case} --dataset {a.dataset} --seeds {a.seeds} "
-             f"--method {a.method} --start {a.start} --params {a.params} --initial-volumes {a.initial_volumes} --initial-p-pat {a.initial_p_pat} --initial-p-sat {a.initial_p_sat}` · commit {commit} · {platform.machine()} "
+             f"--method {a.method} --start {a.start} --params {a.params} --initial-volumes {a.initial_volumes} --initial-p-pat {a.initial_p_pat} --initial-p-sat {a.initial_p_sat} --weights {a.weights}` · commit {commit} · {platform.machine()} "
              f"{os.cpu_count()} cores · cvfit {cvfit.__version__} · "
              + (f"{wall / 60:.1f} min." if wall is not None else "wall time not stored.")
              + (f" Tables rewritten from `{Path(a.tables_from).name}` by `benchmarks/coverage.py --tables-from`."

@@ -52,6 +52,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=50)
     ap.add_argument("--initial-p-sat", default="estimated",
                     help="cvfit estimate --initial-p-sat; `measured` (the rule before it existed) writes ..._p-sat-measured")
+    ap.add_argument("--weights", default="range", choices=("range", "noise"),
+                    help="cvfit estimate --weights (default range: the rule the stored results ran under, so their "
+                         "commands reproduce them; noise writes ..._weights-noise)")
     ap.add_argument("--fits", default=None,
                     help="a benchmarks/coverage.py results file of the same case, dataset and rules ('' for none; "
                          "default: coverage_healthy_D2_lm_mid.json with --initial-p-sat measured, else none)")
@@ -70,7 +73,7 @@ def main() -> None:
     from cvfit.synth import synthesize
 
     params = list(reg.PAPER_SUBSET)
-    rules = {"volumes": "estimated", "p_pat": "tied", "p_sat": a.initial_p_sat}
+    rules = {"volumes": "estimated", "p_pat": "tied", "p_sat": a.initial_p_sat, "weights": a.weights}
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
     t_start = time.perf_counter()
@@ -86,15 +89,15 @@ def main() -> None:
         src = json.loads(Path(a.fits).read_text())
         sa = src["args"]
         assert (sa["case"], sa["dataset"], sa["params"]) == (a.case, a.dataset, "paper"), "--fits: another problem"
-        assert (sa.get("initial_volumes"), sa.get("initial_p_pat"), sa.get("initial_p_sat", "measured")) \
-            == ("estimated", "tied", a.initial_p_sat), "--fits: other rules"
+        assert (sa.get("initial_volumes"), sa.get("initial_p_pat"), sa.get("initial_p_sat", "measured"),
+                sa.get("weights", "range")) == ("estimated", "tied", a.initial_p_sat, a.weights), "--fits: other rules"
         g = f"{sa['method']} from `{sa['start']}`, no valve check ({Path(a.fits).name}, {src['commit']})"
         groups[g] = {run["seed"]: {row["name"]: row["estimate"] for row in run["rows"]} for run in src["runs"]}
     for line in STORE.read_text().splitlines():
         r = json.loads(line)
         if (r["case"], r["dataset"], r["subset"], r["start"], r.get("volumes"), r.get("p_pat"), r.get("valve_check")) \
                 == (a.case, a.dataset, "paper", "mid", "estimated", "tied", "repair") and "estimate" in r \
-                and r.get("p_sat", "measured") == a.initial_p_sat \
+                and r.get("p_sat", "measured") == a.initial_p_sat and r.get("weights", "range") == a.weights \
                 and r["method"] in ("adam-lbfgs", "lm"):
             polish = ", L-BFGS + LM polish" if r.get("lbfgs_polish") == "lm" else ""
             scan = f", scan {r['scan']}" if r.get("scan") else ""
@@ -158,7 +161,7 @@ def write(a, seeds, groups, commit, wall) -> None:
     b_all, b_10, b_rest = band(n), band(split), band(n - split) if n > split else (np.nan, np.nan)
     L = [f"# The linear error from the truth: {a.case}, {a.dataset}", "",
          f"Command: `python benchmarks/linear_error.py --case {a.case} --dataset {a.dataset} --seeds {a.seeds}"
-         f" --initial-p-sat {a.initial_p_sat}{' --fits ' + os.path.relpath(a.fits, ROOT) if a.fits else ''}` · commit {commit} · {platform.machine()} "
+         f" --initial-p-sat {a.initial_p_sat} --weights {a.weights}{' --fits ' + os.path.relpath(a.fits, ROOT) if a.fits else ''}` · commit {commit} · {platform.machine()} "
          f"{os.cpu_count()} cores · {wall / 60:.1f} min. Unknowns: table 4's 15 rows (`--params paper`) and the four "
          f"initial chamber volumes{', P_SAT(0)' if a.initial_p_sat == 'estimated' else ''}; rules: volumes estimated, "
          f"P_PAT(0) tied, P_SAT(0) = P_AS(0) {a.initial_p_sat}, arterial flows quasi-steady. Method: this script's docstring.", "",
@@ -215,7 +218,8 @@ def write(a, seeds, groups, commit, wall) -> None:
                 res["fits"][f"{g}: tricuspid {side}"] = {"seeds": [s["seed"] for s in fs], "unknowns": rec}
                 L.append("")
     out = ROOT / "benchmarks/results"
-    stem = f"linear_error_{a.case}_{a.dataset}" + ("" if a.initial_p_sat == "estimated" else f"_p-sat-{a.initial_p_sat}")
+    stem = (f"linear_error_{a.case}_{a.dataset}" + ("" if a.initial_p_sat == "estimated" else f"_p-sat-{a.initial_p_sat}")
+            + ("" if a.weights == "range" else f"_weights-{a.weights}"))
     (out / f"{stem}.md").write_text("\n".join(L) + "\n")
     (out / f"{stem}.json").write_text(json.dumps(res, indent=1))
     print("\n".join(L))

@@ -61,7 +61,8 @@ def main() -> None:
         pat = synthesize(load_case(args["case"]), args["dataset"], seed)
         tight = solve.SolverOptions(rtol=a.rtol, atol=a.rtol)
         pr, _ = E.build_problem(pat, params, tight, volumes=args.get("initial_volumes", "measured"),
-                                p_pat=args.get("initial_p_pat", "estimated"), p_sat=args.get("initial_p_sat", "measured"))
+                                p_pat=args.get("initial_p_pat", "estimated"), p_sat=args.get("initial_p_sat", "measured"),
+                                weights=args.get("weights", "range"))
         names = E.unknown_names(params, pr)
         rows = {r["name"]: r for r in run["rows"]}
         theta0 = np.array([rows[n]["estimate"] for n in names])

@@ -59,7 +59,7 @@ def main() -> None:
     params = list(reg.PAPER_SUBSET)
     case = load_case(args["case"])
     rules = {"volumes": args.get("initial_volumes", "measured"), "p_pat": args.get("initial_p_pat", "estimated"),
-             "p_sat": args.get("initial_p_sat", "measured")}
+             "p_sat": args.get("initial_p_sat", "measured"), "weights": args.get("weights", "range")}
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
     t_start = time.perf_counter()

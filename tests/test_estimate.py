@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,6 +19,7 @@ from cvfit import fit as F
 from cvfit import model
 from cvfit import registry as reg
 from cvfit import solve
+from cvfit import uncertainty as U
 from cvfit.cli import app
 from cvfit.schema import Patient
 
@@ -49,8 +51,10 @@ def _truth_z(pat, pr, params):
 @pytest.fixture(scope="module")
 def lm_mid_no_repair(noisy_d2):
     """One LM fit of healthy D2 seed 0 from `mid` without the t = 0 valve repair: it ends with
-    the tricuspid valve closed at t = 0 (docs/model.md 22d)."""
-    return E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1, valve_check="report", scan=0)
+    the tricuspid valve closed at t = 0 (docs/model.md 22d). Range weights (the study's cost),
+    under which that was measured."""
+    return E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1, valve_check="report", scan=0,
+                          weights="range")
 
 
 def _with_volume(pr, z, name, factor):
@@ -103,7 +107,7 @@ def test_valve_repair_takes_a_fit_out_of_the_closed_tricuspid_minimum(noisy_d2, 
     ti0 = next(c for c in r0["valve_check"]["at_t0"] if c["valve"] == "ti")
     assert ti0["model_flow"] == 0.0 and ti0["misfit_sd"] < -E.VALVE_T0_LIMIT, ti0
     assert r0["cost"] > r0["cost_at_truth"] and r0["valve_check"]["repair"] is None
-    r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1, scan=0)
+    r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=1, scan=0, weights="range")
     rep = r["valve_check"]["repair"]
     assert rep["valves"] == ["ti"] and rep["adopted"] and rep["cost_before"] == r0["cost"]
     assert r["cost"] == rep["cost_after"] < r["cost_at_truth"] < r0["cost"]
@@ -299,7 +303,7 @@ def test_estimated_p_sat_undoes_a_noisy_first_sample(clean_d3):
     assert off == pytest.approx(2.11, abs=0.005) and off / pat.channels["P_SAT"].noise_sd == pytest.approx(2.04, abs=0.01)
     q = list(pat.channels).index("Q_ao")
     for rule, worst, cost in (("measured", (20, None), (0.2, None)), ("estimated", (None, 5), (None, 0.1))):
-        pr, _ = E.build_problem(pat, PARAMS, p_sat=rule)
+        pr, _ = E.build_problem(pat, PARAMS, p_sat=rule, weights="range")  # the costs are the study's
         z = E.truth_point(pat, pr, PARAMS)
         m, c = _misfits(pat, pr, z)[q, 10], E.truth_cost(pat, pr, PARAMS)
         assert (worst[0] is None or m > worst[0]) and (worst[1] is None or m < worst[1]), (rule, m)
@@ -323,6 +327,63 @@ def test_estimated_p_sat_undoes_a_noisy_first_sample(clean_d3):
         assert abs(est[n] / tr.parameters[n] - 1) < 0.005, (n, est[n])
 
 
+def test_noise_weights_divide_each_channel_by_its_noise_sd(noisy_d2):
+    """``--weights noise`` (the default for a file that states every ``noise_sd``): each
+    channel's residual is (model - data) / noise_sd, so at the truth with the true initial
+    state the residuals are the file's own noise in SDs, and exactly the range-weighted ones
+    times range / noise_sd; a volume scalar's residual is (V(0) - scalar) / sd. ``auto``
+    falls back to ``range`` when a channel states none; ``noise`` then is an input error."""
+    clean = _synth("healthy", "--dataset", "D2", "--noise-free")
+    x_true = jnp.asarray([clean.truth.initial_state[s] for s in reg.STATES])
+    prs = {w: E.build_problem(noisy_d2, PARAMS, weights=w)[0] for w in ("noise", "range")}
+    assert E.build_problem(noisy_d2, PARAMS)[0].weights == "noise" and prs["range"].weights == "range"
+    names = list(noisy_d2.channels)
+    sd = np.array([noisy_d2.channels[n].noise_sd for n in names])
+    data = np.array([noisy_d2.channels[n].values for n in names])
+    rng = data.max(axis=1) - data.min(axis=1)
+    np.testing.assert_array_equal(np.asarray(prs["noise"].scale), sd)
+    np.testing.assert_array_equal(np.asarray(prs["range"].scale), rng)
+    z = E.truth_point(noisy_d2, prs["noise"], PARAMS)
+    d, n_t = data.shape
+    r = {w: np.asarray(E.residuals(jnp.asarray(z), eqx.tree_at(lambda q: q.x_base, pr, x_true))) for w, pr in prs.items()}
+    np.testing.assert_allclose(r["noise"][:d * n_t].reshape(d, n_t) * sd[:, None],
+                               r["range"][:d * n_t].reshape(d, n_t) * rng[:, None], rtol=1e-12, atol=1e-12)
+    noise = (np.array([clean.channels[n].values for n in names]) - data) / sd[:, None]
+    assert np.sqrt(np.mean(noise ** 2)) == pytest.approx(1.0, abs=0.1)  # the noise is in SDs
+    assert np.sqrt(np.mean((r["noise"][:d * n_t].reshape(d, n_t) - noise) ** 2)) < 0.1  # the model's own error
+    pn = prs["noise"]
+    for j, i in enumerate(np.asarray(pn.prior_index)):
+        v = E.unknown_names(PARAMS, pn)[i]
+        scalar = {"V_lv": "EDV_lv", "V_la": "V_la_ed", "V_rv": "EDV_rv", "V_ra": "V_ra_ed"}[v]
+        assert float(pn.prior_weight[j]) == pytest.approx(1 / noisy_d2.scalar_noise_sd[scalar])
+    bare = noisy_d2.model_copy(deep=True)
+    bare.channels["Q_ao"] = bare.channels["Q_ao"].model_copy(update={"noise_sd": None})
+    assert E.build_problem(bare, PARAMS)[0].weights == "range"
+    with pytest.raises(E.InputError, match=r"channels\.Q_ao\.noise_sd: required by --weights noise"):
+        E.build_problem(bare, PARAMS, weights="noise")
+
+
+def test_noise_weights_give_the_least_variance(noisy_d2):
+    """Gauss-Markov at the truth: the channel-noise covariance of the noise-weighted fit (the
+    inverse Fisher matrix) is at most the range-weighted fit's sandwich, as a matrix inequality
+    -- every unknown's SD and every linear combination's. On this file the range weights
+    leave E_lv_s's SD above 1.5x and C_AS's above 2x the noise-weighted one's."""
+    out = {}
+    for w in ("noise", "range"):
+        pr, ic = E.build_problem(noisy_d2, PARAMS, weights=w)
+        z = E.truth_point(noisy_d2, pr, PARAMS)
+        stated, ch = E.residual_channels(noisy_d2, pr)
+        _, J = jax.jit(E.residuals_and_jacobian)(jnp.asarray(z), pr)
+        out[w] = U.covariance(np.asarray(J), stated[ch] ** 2)[0]
+        names = E.unknown_names(PARAMS, pr)
+        if w == "noise":
+            np.testing.assert_allclose(stated, 1.0, rtol=1e-12)  # residuals in noise SDs, the scalars' too
+    gap = np.linalg.eigvalsh(out["range"] - out["noise"])
+    assert gap.min() > -1e-9 * np.abs(gap).max(), gap.min()
+    ratio = np.sqrt(np.diag(out["range"]) / np.diag(out["noise"]))
+    assert ratio[names.index("E_lv_s")] > 1.5 and ratio[names.index("C_AS")] > 2, dict(zip(names, ratio.round(2)))
+
+
 @pytest.fixture(scope="module")
 def cliff_d2():
     """Healthy D2 seed 6 at the truth with R_PAT doubled (0.02; truth 0.01): the model's
@@ -334,7 +395,7 @@ def cliff_d2():
 
     pat = synthesize(load_case("healthy"), "D2", 6)
     params = list(reg.PAPER_SUBSET)
-    pr, _ = E.build_problem(pat, params)
+    pr, _ = E.build_problem(pat, params, weights="range")  # the study's cost, as measured
     z = E.truth_point(pat, pr, params)
     names = E.unknown_names(params, pr)
     i = names.index("R_PAT")
@@ -392,7 +453,7 @@ def test_adam_lbfgs_holds_the_volumes_for_adam_and_frees_them_for_lbfgs(noisy_d2
     volumes held, then one L-BFGS run with them free, which lowers the cost, then the
     Levenberg-Marquardt polish, which ends at or below L-BFGS's end and at a first-order point."""
     params = ["E_lv_s", "E_lv_d"]
-    pr, _ = E.build_problem(noisy_d2, params)
+    pr, _ = E.build_problem(noisy_d2, params, weights="range")  # one pass (noise weights: the next test)
     Z0 = E.starting_points(pr, params, "nominal", None, 1)
     res = E.fit_problem(pr, Z0, "adam-lbfgs")
     assert [ph.name for ph in res.phases] == ["Adam", "L-BFGS (initial volumes free)",
@@ -410,6 +471,27 @@ def test_adam_lbfgs_holds_the_volumes_for_adam_and_frees_them_for_lbfgs(noisy_d2
     assert float(jnp.max(jnp.abs(g))) <= F.GN_FIRST_ORDER * float(f), (float(jnp.max(jnp.abs(g))), float(f))
 
 
+def test_noise_weighted_fit_refines_the_range_weighted_one(noisy_d2):
+    """Under noise weights a fit is two passes: the whole method on the range-weighted cost
+    (``range_weighted``: the problem ``build_problem(weights="range")`` returns), then the
+    method's last stage on the noise-weighted cost from its end, which only lowers that cost."""
+    params = ["E_lv_s", "E_lv_d"]
+    pr, _ = E.build_problem(noisy_d2, params)
+    pr_r, _ = E.build_problem(noisy_d2, params, weights="range")
+    rw = E.range_weighted(pr)
+    assert pr.weights == "noise" and rw.weights == "range" and E.range_weighted(pr_r) is pr_r
+    for f in ("scale", "prior_weight", "lower", "upper", "data"):
+        np.testing.assert_allclose(np.asarray(getattr(rw, f)), np.asarray(getattr(pr_r, f)), rtol=1e-14, err_msg=f)
+    Z0 = E.starting_points(pr, params, "nominal", None, 1)
+    res = E.fit_problem(pr, Z0, "adam-lbfgs")
+    one = E.fit_problem(pr_r, Z0, "adam-lbfgs")
+    assert [ph.name for ph in res.phases] == [ph.name + " (range weights)" for ph in one.phases] + [
+        "L-BFGS (noise weights)", "Levenberg-Marquardt (polish) (noise weights)"], res.phases
+    np.testing.assert_array_equal(res.first_pass.z, one.z)
+    c_first = float(jax.jit(E.cost)(jnp.asarray(one.z[0]), pr))
+    assert res.history[-1, 0] <= c_first * (1 + 1e-5) and len(res.history) == sum(ph.iterations[0] for ph in res.phases[3:])
+
+
 def test_lm_does_not_stop_on_a_false_convergence():
     """The bundled healthy D2 file from `mid`: Levenberg-Marquardt's Cauchy test fires at cost
     0.354, far from a minimum (E_lv_d 45 % off); the first-order test hands over to Gauss-Newton,
@@ -417,7 +499,7 @@ def test_lm_does_not_stop_on_a_false_convergence():
     false convergence was found: with P_SAT(0) estimated LM stops by its own convergence test
     on this file. The stages of a fit that frees the volumes are tested on their own.)"""
     pat = Patient.model_validate_json((ROOT / "cases" / "patients" / "healthy_D2_seed0.json").read_text())
-    r = E.run_estimate(pat, PARAMS, "lm", start="mid", volumes="measured", scan=0, p_sat="measured")
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid", volumes="measured", scan=0, p_sat="measured", weights="range")
     names = [ph["name"] for ph in r["phases"]]
     assert names == ["Levenberg-Marquardt", "Gauss-Newton (after a stall)"], r["phases"]
     assert r["phases"][0]["stopped_by"].startswith("stalled")
@@ -544,6 +626,7 @@ def test_non_finite_and_negative_volume(tmp_path):
     (["--valve-check", "fix"], "--valve-check: unknown rule 'fix'"),
     (["--scan", "1"], "--scan: must be 0 (no scan) or in 2..64, got 1"),
     (["--initial-p-sat", "free"], "--initial-p-sat: unknown rule 'free'"),
+    (["--weights", "flat"], "--weights: unknown rule 'flat'"),
     (["--starts", "4", "--keep", "1"], "--keep: must be >= 2 with --starts > 1"),
     (["--plot", "x.jpg"], "--plot: x.jpg must end in .png"),
     (["--plot", "/nonexistent/dir/x.png"], "--plot: directory /nonexistent/dir does not exist"),
@@ -578,7 +661,7 @@ def test_multistart_vmap_finds_the_best_minimum(noisy_d2, lm_mid_no_repair):
     """Two LM starts in one vmapped run, both fitted to the end: the reported start has the
     lowest final cost, and start 0 reproduces the same start fitted alone. (Without the t = 0
     valve repair, which would refit the best start after the selection tested here.)"""
-    r2 = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=2, batch="vmap", valve_check="report",
+    r2 = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=2, batch="vmap", valve_check="report", weights="range",
                         scan=0)
     ms = r2["multistart"]
     costs = np.array(ms["final_costs"])

@@ -74,7 +74,8 @@ def test_series_resistances_are_not_identifiable():
     pat = Patient.model_validate_json(
         CliRunner().invoke(app, ["synth", "healthy", "--dataset", "D2", "--seed", "0", "-q"]).stdout)
     params = ["E_lv_s", "R_SAT", "R_SAR"]
-    pr, ic = E.build_problem(pat, params, volumes="measured")  # with only E_lv_s, V_lv(0) would correlate with it
+    # with only E_lv_s, V_lv(0) would correlate with it; under noise weights E_lv_s with P_SAT(0)
+    pr, ic = E.build_problem(pat, params, volumes="measured", weights="range")
     z = E.truth_point(pat, pr, params)
     t = np.asarray(pr.lower) + z * np.asarray(pr.upper - pr.lower)
     _, u = E.at_estimate(pat, pr, E.unknown_names(params, pr), t, z, ic)
