@@ -693,7 +693,8 @@ def test_multistart_screen_keeps_the_start_and_the_best_other(noisy_d2, lm_mid_n
     lowest screen cost; only they have a final cost, the best is the lower of the two, and the
     --start point's fit is exactly the one-start fit, so more starts never end above it.
     (Without the t = 0 valve repair, which would refit the best start after the selection.)"""
-    r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=4, valve_check="report", scan=0)
+    r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", seed=1, starts=4, valve_check="report", scan=0,
+                       weights="range")  # the fixture's weights
     r1 = lm_mid_no_repair
     ms = r["multistart"]
     screen = np.array(ms["screen_costs"], dtype=float)
