@@ -738,7 +738,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     # adam-lbfgs against lm on the same files: one minimum or two
     both = [(x, y) for x in sel(method="adam-lbfgs", subset="paper") if "estimate" in x
             for y in sel(method="lm", subset="paper") if "estimate" in y
-            and (y["case"], y["dataset"], y["seed"]) == (x["case"], x["dataset"], x["seed"])]
+            and (y["case"], y["dataset"], y["seed"]) == (x["case"], x["dataset"], x["seed"])
+            and weights_rule(y) == weights_rule(x)]  # costs under other weights are in other units
     if both:
         from cvfit.schema import load_case
         from cvfit.synth import synthesize
