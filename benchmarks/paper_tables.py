@@ -806,7 +806,9 @@ def history_plots(recs: list[dict], stem: str, weights: str) -> list[str]:
 
     made = []
     for c in CASES:
-        rs = [r for r in recs if r["case"] == c and r["seed"] == 0 and r["subset"] == "paper" and r["history_mse"]]
+        # only fits under this run's weights: an MSE under other weights is in other units
+        rs = [r for r in recs if r["case"] == c and r["seed"] == 0 and r["subset"] == "paper" and r["history_mse"]
+              and weights_rule(r) == weights]
         if not rs:
             continue
         dsets = [d for d in DATASETS if any(r["dataset"] == d for r in rs)]
