@@ -709,6 +709,9 @@ def test_multistart_screen_keeps_the_start_and_the_best_other(noisy_d2, lm_mid_n
 
 
 def test_several_patients_write_one_result_each_and_a_summary(tmp_path):
+    """Two patient files, one after the other (``--batch sequential``), so the second reuses
+    every program the first compiled. (In parallel, the two race through the two passes of the
+    noise weights and either may compile a program first.)"""
     files = []
     for case in ("healthy", "aortic_stenosis"):
         f = tmp_path / f"{case}.json"
@@ -717,7 +720,7 @@ def test_several_patients_write_one_result_each_and_a_summary(tmp_path):
     outdir = tmp_path / "results"
     outdir.mkdir()
     r = runner.invoke(app, ["estimate", *files, "--method", "lm", "--params", "paper", "--start", "nominal",
-                            "--out", str(outdir)])
+                            "--batch", "sequential", "--out", str(outdir)])
     assert r.exit_code == 0, r.output
     assert sorted(p.name for p in outdir.iterdir()) == ["aortic_stenosis.json", "healthy.json", "summary.json"]
     summary = json.loads((outdir / "summary.json").read_text())["summary"]
