@@ -38,6 +38,7 @@ import platform
 import subprocess
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -107,16 +108,10 @@ def main() -> None:
     seeds = []
     for seed in range(a.seeds):
         pat = synthesize(case, a.dataset, seed)
-        pr, ic = E.build_problem(pat, params, **rules)
-        names = E.unknown_names(params, pr)
-        lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
-        zt = E.truth_point(pat, pr, params)
-        dirs = np.array([d for d, _ in ic.errors]).reshape(-1, len(reg.STATES))
-        sd_ic = np.array([sd for _, sd in ic.errors])
-        stated, channel_of = E.residual_channels(pat, pr)
+        t = at_truth(pat, params, rules, jac)
+        pr, names, lo, hi, zt, sd_ic, stated, channel_of, r, J, J_ic = (
+            t.pr, t.names, t.lo, t.hi, t.zt, t.sd_ic, t.stated, t.channel_of, t.r, t.J, t.J_ic)
         d, n_t = pr.data.shape
-        _, r, J, J_ic, result = (np.asarray(v) for v in jac(jnp.asarray(zt), pr, jnp.asarray(dirs)))
-        assert result == 0, f"seed {seed}: the solve at the truth failed"
         A = np.linalg.pinv(J, rcond=U.RCOND)
         sig2 = stated[channel_of] ** 2
         cov_noise, _ = U.covariance(J, sig2)
@@ -142,6 +137,41 @@ def main() -> None:
         print(f"seed {seed}: cost at the truth {rec['cost_truth']:.4f} ({rec['cost_true_inputs']:.4f} with the true "
               f"initial-state inputs)", flush=True)
     write(a, seeds, list(groups), commit, time.perf_counter() - t_start)
+
+
+class AtTruth(NamedTuple):
+    """A synthetic file's problem linearised at its truth (one sensitivity solve)."""
+
+    pr: object
+    ic: object
+    names: tuple
+    lo: np.ndarray
+    hi: np.ndarray
+    zt: np.ndarray  # scaled truth
+    sd_ic: np.ndarray  # SDs of the measured initial-state inputs
+    stated: np.ndarray  # noise SD of each residual channel, scaled units
+    channel_of: np.ndarray  # channel of each residual
+    r: np.ndarray  # residuals at the truth
+    J: np.ndarray
+    J_ic: np.ndarray
+
+
+def at_truth(pat, params, rules: dict, jac) -> AtTruth:
+    """:class:`AtTruth` of file ``pat`` under ``rules`` (:func:`cvfit.estimate.build_problem`'s
+    keywords); ``jac`` = ``jax.jit(cvfit.estimate.jacobians_at)``."""
+    import jax.numpy as jnp
+
+    from cvfit import estimate as E
+    from cvfit import registry as reg
+
+    pr, ic = E.build_problem(pat, params, **rules)
+    zt = E.truth_point(pat, pr, params)
+    dirs = np.array([d for d, _ in ic.errors]).reshape(-1, len(reg.STATES))
+    stated, channel_of = E.residual_channels(pat, pr)
+    _, r, J, J_ic, result = (np.asarray(v) for v in jac(jnp.asarray(zt), pr, jnp.asarray(dirs)))
+    assert result == 0, f"{pat.id}: the solve at the truth failed"
+    return AtTruth(pr, ic, E.unknown_names(params, pr), np.asarray(pr.lower), np.asarray(pr.upper), zt,
+                   np.array([sd for _, sd in ic.errors]), stated, channel_of, r, J, J_ic)
 
 
 def band(n: int) -> tuple[float, float]:

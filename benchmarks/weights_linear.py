@@ -37,7 +37,7 @@ def main() -> None:
     a = ap.parse_args()
 
     import jax
-    import jax.numpy as jnp
+    from linear_error import at_truth  # this folder's script (python benchmarks/weights_linear.py)
 
     from cvfit import estimate as E
     from cvfit import registry as reg
@@ -57,18 +57,10 @@ def main() -> None:
                 pat = synthesize(load_case(case), ds, seed)
                 rec = {"case": case, "dataset": ds, "seed": seed}
                 for w in ("range", "noise"):
-                    pr, ic = E.build_problem(pat, params, weights=w)
-                    names = E.unknown_names(params, pr)
-                    lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
-                    zt = E.truth_point(pat, pr, params)
-                    dirs = np.array([d for d, _ in ic.errors]).reshape(-1, len(reg.STATES))
-                    sd_ic = np.array([sd for _, sd in ic.errors])
-                    stated, channel_of = E.residual_channels(pat, pr)
-                    _, _, J, J_ic, res = (np.asarray(v) for v in jac(jnp.asarray(zt), pr, jnp.asarray(dirs)))
-                    assert res == 0, f"{case} {ds} seed {seed}: the solve at the truth failed"
-                    cov, _ = U.covariance(J, stated[channel_of] ** 2, J_ic, sd_ic)
-                    rel = 100 * np.sqrt(np.diag(cov)) * (hi - lo) / np.abs(lo + zt * (hi - lo))
-                    rec[w] = {"names": list(names), "sd_rel_percent": rel.tolist(),
+                    t = at_truth(pat, params, {"weights": w}, jac)
+                    cov, _ = U.covariance(t.J, t.stated[t.channel_of] ** 2, t.J_ic, t.sd_ic)
+                    rel = 100 * np.sqrt(np.diag(cov)) * (t.hi - t.lo) / np.abs(t.lo + t.zt * (t.hi - t.lo))
+                    rec[w] = {"names": list(t.names), "sd_rel_percent": rel.tolist(),
                               "predicted_mape": float(HALF * np.mean(rel[:len(params)]))}
                 out.append(rec)
                 print(f"{case} {ds} seed {seed}: predicted MAPE range {rec['range']['predicted_mape']:.2f}, "
