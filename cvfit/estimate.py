@@ -439,14 +439,11 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
     if len(set(params)) != len(params):
         raise InputError("--params: a parameter is listed twice")
     data = np.array([patient.channels[n].values for n in names_ch], dtype=float)
-    if weights == "noise":
-        scale = np.array([patient.channels[n].noise_sd for n in names_ch], dtype=float)
-    else:
-        scale = data.max(axis=1) - data.min(axis=1)
-        for n, s in zip(names_ch, scale):
-            if not s > 0:
-                raise InputError(f"channels.{n}.values: constant channel (max = min) cannot be min-max scaled "
-                                 "(--weights range)")
+    rng = data.max(axis=1) - data.min(axis=1)
+    for n, s in zip(names_ch, rng):  # noise weights too: their first pass is range-weighted (fit_problem)
+        if not s > 0:
+            raise InputError(f"channels.{n}.values: constant channel (max = min) cannot be min-max scaled")
+    scale = np.array([patient.channels[n].noise_sd for n in names_ch], dtype=float) if weights == "noise" else rng
     ic = initial_state(patient, flows)
     stated = stated_noise(patient, scale)
     vols, priors = estimated_volumes(patient, ic.source, volumes, stated)

@@ -584,6 +584,9 @@ BAD_PATIENTS = [
     (lambda d: d.update(extra=1), "extra: Extra inputs are not permitted"),
     (lambda d: d["channels"]["Q_ao"].update(t=[x + 0.001 for x in d["channels"]["Q_ao"]["t"]]),
      "channels.Q_ao.t: all channels must share one set of sample times"),
+    # under the default noise weights too: their first pass divides by the range
+    (lambda d: d["channels"]["Q_mi"].update(values=[40.0] * len(d["channels"]["Q_mi"]["values"])),
+     "channels.Q_mi.values: constant channel (max = min) cannot be min-max scaled"),
 ]
 
 
