@@ -130,8 +130,6 @@ class Problem(eqx.Module):
     #: P_SAT(0) rule (:data:`INITIAL_P_SAT`): ``estimated`` puts P_SAT(0) in ``x_index`` after
     #: the initial pressures and before the volumes; :func:`point` sets P_AS(0) = P_SAT(0)
     p_sat: str = eqx.field(static=True, default="measured")
-    #: what ``scale`` is (:data:`RESIDUAL_WEIGHTS`, resolved): ``noise`` or ``range``
-    weights: str = eqx.field(static=True, default="range")
     #: initial chamber volumes estimated after the initial pressures (see
     #: :func:`estimated_volumes`); their entries are the last ones of ``x_index``
     volumes: tuple = eqx.field(static=True, default=())
@@ -140,6 +138,15 @@ class Problem(eqx.Module):
     prior_index: jax.Array = eqx.field(default_factory=lambda: jnp.zeros((0,), jnp.int32))
     prior_mean: jax.Array = eqx.field(default_factory=lambda: jnp.zeros((0,)))
     prior_weight: jax.Array = eqx.field(default_factory=lambda: jnp.zeros((0,)))
+    #: whether ``scale`` is the channels' noise SDs (``--weights noise``) or their ranges: an
+    #: array, not a static field, so that both passes of a noise-weighted fit
+    #: (:func:`fit_problem`) run the same compiled programs
+    noise_weighted: jax.Array = eqx.field(default_factory=lambda: jnp.asarray(False))
+
+    @property
+    def weights(self) -> str:
+        """``noise`` or ``range`` (:data:`RESIDUAL_WEIGHTS`, resolved)."""
+        return "noise" if bool(self.noise_weighted) else "range"
 
 
 #: Rules for the arterial flows at t = 0. ``quasi-steady`` (default): from the momentum equation
@@ -232,7 +239,7 @@ def range_weighted(pr: Problem) -> Problem:
         return pr
     rng = jnp.max(pr.data, axis=1) - jnp.min(pr.data, axis=1)
     sigma = jnp.sqrt(jnp.mean((pr.scale / rng) ** 2))  # the channels' noise SDs in range units, RMS
-    return dataclasses.replace(pr, scale=rng, weights="range", prior_weight=pr.prior_weight * sigma)
+    return dataclasses.replace(pr, scale=rng, noise_weighted=jnp.asarray(False), prior_weight=pr.prior_weight * sigma)
 
 
 def n_residuals(pr: Problem) -> int:
@@ -492,11 +499,11 @@ def build_problem(patient: Patient, params, opts: solve.SolverOptions = solve.So
         flows=flows,
         p_pat=p_pat,
         p_sat=p_sat,
-        weights=weights,
         volumes=vols,
         prior_index=jnp.asarray(prior_index),
         prior_mean=jnp.asarray(prior_mean),
         prior_weight=jnp.asarray(prior_weight),
+        noise_weighted=jnp.asarray(weights == "noise"),
     )
     return pr, ic
 
