@@ -55,7 +55,9 @@ def main() -> None:
         for ds in a.datasets.split(","):
             for seed in range(a.seeds):
                 pat = synthesize(load_case(case), ds, seed)
-                rec = {"case": case, "dataset": ds, "seed": seed}
+                rec = {"case": case, "dataset": ds, "seed": seed,
+                       "noise_over_range": {n: c.noise_sd / (max(c.values) - min(c.values))
+                                            for n, c in pat.channels.items()}}
                 for w in ("range", "noise"):
                     t = at_truth(pat, params, {"weights": w}, jac)
                     cov, _ = U.covariance(t.J, t.stated[t.channel_of] ** 2, t.J_ic, t.sd_ic)
@@ -78,6 +80,11 @@ def main() -> None:
     for (c, d), rs in cells.items():
         pr_, pn = (np.median([r[w]["predicted_mape"] for r in rs]) for w in ("range", "noise"))
         L.append(f"| {c} | {d} | {pr_:.2f} | {pn:.2f} | {pn / pr_:.2f} |")
+    L += ["", "## Each channel's noise SD over its range (what the range weights leave unequal), median over seeds", "",
+          "| case | dataset | channels |", "|---|---|---|"]
+    for (c, d), rs in cells.items():
+        L.append(f"| {c} | {d} | " + ", ".join(f"{n} {np.median([r['noise_over_range'][n] for r in rs]):.4f}"
+                                             for n in rs[0]["noise_over_range"]) + " |")
     L += ["", "## SD relative to the true value (%), median over seeds: range → noise", ""]
     names = out[0]["noise"]["names"]
     L += ["| case | dataset | " + " | ".join(names) + " |", "|---" * (len(names) + 2) + "|"]
