@@ -158,7 +158,10 @@ def run_cell(task: dict) -> dict:
                          "misfit_sd_before_repair": None if rep_ is None else {c["valve"]: c["misfit_sd"] for c in rep_["checks_before"]},
                          "repaired": None if rep_ is None else rep_["valves"],
                          "repair_adopted": None if rep_ is None else rep_["adopted"],
-                         "cost_before_repair": None if rep_ is None else rep_["cost_before"]}, "wall_s": wall, "iterations": r["iterations"], "evaluations": r["function_evaluations"],
+                         "cost_before_repair": None if rep_ is None else rep_["cost_before"],
+                         "repaired_after_scan": None if not vc.get("repair_after_scan") else vc["repair_after_scan"]["valves"],
+                         "repair_after_scan_adopted": None if not vc.get("repair_after_scan")
+                         else vc["repair_after_scan"]["adopted"]}, "wall_s": wall, "iterations": r["iterations"], "evaluations": r["function_evaluations"],
             "compile_s": r["timing_s"]["compile"], "run_s": r["timing_s"]["run"], "cost": r["cost"],
             "mse": r["mse"], "cost_truth": cost_truth, "n_residuals": n_res,
             "ape": ape, "sd_rel": sd_rel, "mape_table4": float(np.mean(t4)), "mape_all": r["mape_percent"],

@@ -22,6 +22,7 @@ adaptive solver.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import equinox as eqx
@@ -219,8 +220,6 @@ def anchored(pr: Problem) -> tuple[str, ...]:
 def volumes_fixed(pr: Problem) -> Problem:
     """The same problem with every initial volume held at its measured value (stage 1 of a fit
     with estimated volumes)."""
-    import dataclasses
-
     k = pr.lower.shape[0] - len(pr.volumes)
     nx = pr.x_index.shape[0] - len(pr.volumes)
     return dataclasses.replace(pr, x_index=pr.x_index[:nx], lower=pr.lower[:k], upper=pr.upper[:k], volumes=(),
@@ -233,8 +232,6 @@ def range_weighted(pr: Problem) -> Problem:
     its noise SD (``--weights range``, the study's eq. 20), a volume scalar's residual weighted
     as one sample of that noise (:data:`INITIAL_VOLUMES`): what :func:`build_problem` returns
     with ``weights="range"``. The problem itself if it is range-weighted already."""
-    import dataclasses
-
     if pr.weights == "range":
         return pr
     rng = jnp.max(pr.data, axis=1) - jnp.min(pr.data, axis=1)
@@ -316,8 +313,28 @@ def cost(z, pr: Problem):
     return jnp.sum(r * r)
 
 
-#: The cost jitted once, shared by :func:`truth_cost` and :func:`coordinate_scan`.
-_COST = jax.jit(cost)
+#: Tolerance of the plain solves that compare costs with a fit's (:func:`accurate_cost`),
+#: relative to the fit's own. A plain solve at the fit's tolerance does not control the error
+#: of the sensitivities, and its steps are fewer than the sensitivity solve's: on aortic
+#: stenosis D2 seed 7 (noise weights) at the lm estimate, 927 steps and cost 431.94 at rtol =
+#: atol = 1e-6, against 428.28 from the sensitivity solve the fit's cost comes from and 428.264 /
+#: 428.267 from plain solves at 1e-8 / 1e-10 (at the truth: 448.59 against 447.61, 447.57,
+#: 447.58) -- 0.9 % off, nine times the coordinate scan's threshold. At 1e-8: 1,897 steps, 19 ms
+#: against 8 ms.
+PLAIN_TOL_FACTOR = 1e-2
+
+
+def accurate_cost(z, pr: Problem):
+    """:func:`cost` from a plain solve at :data:`PLAIN_TOL_FACTOR` times the problem's
+    tolerances, so that it agrees with the cost of the sensitivity solve a fit reports (to
+    ~1e-4 relative where the plain solve at the fit's tolerance is off by ~1e-2)."""
+    o = pr.opts
+    return cost(z, dataclasses.replace(pr, opts=o._replace(rtol=o.rtol * PLAIN_TOL_FACTOR,
+                                                             atol=o.atol * PLAIN_TOL_FACTOR)))
+
+
+#: The accurate cost jitted once, shared by :func:`truth_cost` and :func:`coordinate_scan`.
+_COST = jax.jit(accurate_cost)
 
 
 # --------------------------------------------------------------------------------------------
@@ -518,7 +535,8 @@ def truth_point(patient: Patient, pr: Problem, params) -> np.ndarray:
 
 
 def truth_cost(patient: Patient, pr: Problem, params) -> float:
-    """The cost (eq. 19-22) at a synthetic file's truth (:func:`truth_point`), one plain solve.
+    """The cost (eq. 19-22) at a synthetic file's truth (:func:`truth_point`), one plain solve
+    at the tighter tolerance of :func:`accurate_cost`.
     A fit that ends above it is in a local minimum or unfinished; below it, the rest of its
     error is the noise's. Jitted, as the fits' costs are: on healthy D2 seed 0 the un-jitted
     value paper_tables stored before ``--refresh-truth-costs`` was 0.067740, this one 0.067633
@@ -747,6 +765,14 @@ SCAN_POINTS = 16
 #: the distance of an unpolished L-BFGS end from its minimum (~1e-3, choice 26c).
 SCAN_GAIN = 1e-3
 SCAN_ROUNDS = 3
+#: Valve check and scan, in turn, at most this many times: a scan refit that moves the estimate
+#: can leave a valve wrong at t = 0 that the repair before it did not (or could not) mend -- on
+#: healthy D2 seed 7, two-pass lm from `mid` ended its noise pass with R_PAT at its upper bound
+#: and the tricuspid shut at t = 0 (cost 4173.5); the repair's refit from there did not lower
+#: it, the scan took R_PAT back (809.6) with the tricuspid still shut (-19.6 noise SDs) and the
+#: truth's cost at 448.4. So after a scan that moved the estimate the check runs again, and a
+#: repair it adopts is followed by one more scan.
+REPAIR_SCAN_CYCLES = 2
 SCAN_Z = (0.01, 0.99)  # the grid's ends, in scaled units
 
 
@@ -759,7 +785,8 @@ def check_scan(points: int) -> None:
 def coordinate_scan(pr: Problem, z, points: int, batch: str = "parallel"):
     """Each unknown of ``z`` in turn at ``points`` scaled values evenly spaced over
     :data:`SCAN_Z`, the others held: (cost at ``z``, lowest scan cost, its unknown's index, its
-    scaled value, plain solves). The solves run as many at once as the CPU has cores unless
+    scaled value, plain solves, each at the tolerance of :func:`accurate_cost`). The solves run
+    as many at once as the CPU has cores unless
     ``batch`` is ``sequential``; a failed solve counts as an infinite cost."""
     import os
     from concurrent.futures import ThreadPoolExecutor
@@ -928,32 +955,41 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     phases = [(ph, b) for ph in res.phases]
     final_cost = float(final[b])
     stopped_by = [ph.stopped_by[b] for ph in res.phases if ph.stopped_by[b] != "not needed"][-1]
-    # the atrioventricular valves at t = 0 against the flow channels' first samples (VALVE_CHECKS)
+    # the atrioventricular valves at t = 0 against the flow channels' first samples (VALVE_CHECKS),
+    # then the coordinate scan (SCAN_POINTS); a scan that moves the estimate is followed by the
+    # check again (REPAIR_SCAN_CYCLES)
     checks = valve_checks(patient, pr, z)
-    repair = None
-    todo, zr = valve_repair_start(pr, z, checks)
-    if valve_check == "repair" and todo:
-        rr, c_new, extra_solves, stop = refit_last_stage(pr, zr, method, progress, batch)
-        adopted = bool(c_new < final_cost)
-        repair = {"valves": [c["valve"] for c in todo], "cost_before": final_cost, "cost_after": _finite_or_none(c_new),
-                  "adopted": adopted, "scaled_start": [float(v) for v in zr]}
-        phases += [(ph._replace(name=ph.name + " (t = 0 valve repair)"), 0) for ph in rr.phases]
-        repair["checks_before"] = checks
-        if adopted:
-            z, final_cost = rr.z[0], c_new
-            history = np.concatenate([history, rr.history[:, 0]])
-            stopped_by = stop
-            checks = valve_checks(patient, pr, z)
+    repairs = []
     names = unknown_names(params, pr)
-    scan_rec, scan_solves = None, 0
+    scan_rec, scan_solves, extra_solves = None, 0, 0
     if scan:
         scan_rec = {"points": scan, "gain": SCAN_GAIN, "scaled_before": [float(v) for v in z], "rounds": []}
-        for _ in range(SCAN_ROUNDS):
+    for cycle in range(REPAIR_SCAN_CYCLES):
+        repaired = False
+        todo, zr = valve_repair_start(pr, z, checks)
+        if valve_check == "repair" and todo:
+            rr, c_new, n, stop = refit_last_stage(pr, zr, method, progress, batch)
+            extra_solves += n
+            adopted = bool(c_new < final_cost)
+            repairs.append({"valves": [c["valve"] for c in todo], "cost_before": final_cost,
+                            "cost_after": _finite_or_none(c_new), "adopted": adopted,
+                            "scaled_start": [float(v) for v in zr], "after_scan": cycle > 0, "checks_before": checks})
+            label = " (t = 0 valve repair)" if cycle == 0 else " (t = 0 valve repair after the scan)"
+            phases += [(ph._replace(name=ph.name + label), 0) for ph in rr.phases]
+            if adopted:
+                z, final_cost, repaired = rr.z[0], c_new, True
+                history = np.concatenate([history, rr.history[:, 0]])
+                stopped_by = stop
+                checks = valve_checks(patient, pr, z)
+        if cycle > 0 and not repaired:
+            break  # the scan has already been run from this estimate
+        scanned = False
+        for _ in range(SCAN_ROUNDS if scan else 0):
             c0, c_best, i, v, n = coordinate_scan(pr, z, scan, batch)
             scan_solves += n
             rnd = {"cost_at_estimate": _finite_or_none(c0), "best_cost": _finite_or_none(c_best), "solves": n,
-                   "unknown": names[i],
-                   "scaled_from": float(z[i]), "scaled_to": v, "refit": None}
+                   "unknown": names[i], "scaled_from": float(z[i]), "scaled_to": v, "refit": None,
+                   "after_repair_after_scan": cycle > 0}
             scan_rec["rounds"].append(rnd)
             if not c_best < c0 * (1 - SCAN_GAIN):
                 break
@@ -965,15 +1001,19 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             rnd["refit"] = {"cost_before": final_cost, "cost_after": _finite_or_none(c_new), "adopted": bool(c_new < final_cost)}
             if not c_new < final_cost:
                 break
-            z, final_cost = rs.z[0], c_new
+            z, final_cost, scanned = rs.z[0], c_new, True
             history = np.concatenate([history, rs.history[:, 0]])
             stopped_by = stop
             checks = valve_checks(patient, pr, z)  # at the estimate the scan moved to
+        if not scanned:
+            break
+    repair = repairs[0] if repairs else None
+    repair_after_scan = repairs[1] if len(repairs) > 1 else None
     final_all = np.full(starts, np.nan)
     final_all[kept] = final
     solves_all = sum(int(np.sum(ph.evaluations)) for ph in res.phases) + (
         0 if scr is None else sum(int(np.sum(ph.evaluations)) for ph in scr.phases)) + (
-        0 if repair is None else extra_solves) + scan_solves
+        extra_solves) + scan_solves
     screen_time = {"compile": 0.0, "run": 0.0} if scr is None else {
         "compile": sum(ph.compile_s for ph in scr.phases), "run": sum(ph.run_s for ph in scr.phases)}
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
@@ -1036,7 +1076,8 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         "iterations": int(sum(ph.iterations[j] for ph, j in phases)),
         "function_evaluations": int(sum(ph.evaluations[j] for ph, j in phases)),
         "stopped_by": stopped_by,
-        "valve_check": {"rule": valve_check, "limit_sd": VALVE_T0_LIMIT, "at_t0": checks, "repair": repair},
+        "valve_check": {"rule": valve_check, "limit_sd": VALVE_T0_LIMIT, "at_t0": checks, "repair": repair,
+                        "repair_after_scan": repair_after_scan},
         "scan": scan_rec,
         "multistart": {
             "starts": starts,

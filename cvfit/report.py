@@ -165,30 +165,39 @@ def print_estimate(res: dict) -> None:
                      f"(#{', #'.join(str(j) for j in ms['kept'])}) fitted to the end")
         c.print(f"{head}: best is #{ms['best']}; {ms['reached_best_minimum']} of {n_fit} reached "
                 f"the same minimum ({ms['same_minimum_rule']})", highlight=False)
-    vc = res.get("valve_check")
-    if vc:
-        rep = vc.get("repair")
-        if rep:
-            what = "adopted" if rep["adopted"] else "not adopted (higher cost)"
-            after = "a failed solve" if rep["cost_after"] is None else f"{rep['cost_after']:.5g}"
-            c.print(f"t = 0 valve repair ({', '.join(rep['valves'])}): refitted with the atrial V(0) from the valve law, "
-                    f"cost {rep['cost_before']:.5g} -> {after}, {what}", highlight=False)
-        for ch in vc["at_t0"]:
-            if ch["misfit_sd"] is not None and abs(ch["misfit_sd"]) > vc["limit_sd"]:
-                c.print(f"[bold]! t = 0:[/] model {ch['channel']} {ch['model_flow'] + 0.0:.3g} mL/s against {ch['measured']:.3g} "
-                        f"measured ({ch['misfit_sd']:+.1f} noise SDs): the fit may be in a local minimum, its "
-                        f"{'right' if ch['valve'] == 'ti' else 'left'}-heart estimates biased (docs/model.md §22d); "
-                        "try --starts", highlight=False)
-    sc = res.get("scan")
-    for rnd in (sc or {}).get("rounds", []):
-        if rnd["refit"] is not None:
-            f = rnd["refit"]
-            after = "a failed solve" if f["cost_after"] is None else f"{f['cost_after']:.5g}"
-            at = "a failed solve" if rnd["cost_at_estimate"] is None else f"{rnd['cost_at_estimate']:.5g}"
-            c.print(f"coordinate scan: {rnd['unknown']} {rnd['scaled_from']:.3f} -> {rnd['scaled_to']:.3f} (scaled) lowers the "
-                    f"cost {at} -> {rnd['best_cost']:.5g}; refitted from there: "
-                    f"{f['cost_before']:.5g} -> {after}, {'adopted' if f['adopted'] else 'not adopted (higher cost)'}",
-                    highlight=False)
+    vc = res.get("valve_check") or {}
+    rounds = (res.get("scan") or {}).get("rounds", [])
+
+    def repair_line(rep, when):
+        what = "adopted" if rep["adopted"] else "not adopted (higher cost)"
+        after = "a failed solve" if rep["cost_after"] is None else f"{rep['cost_after']:.5g}"
+        c.print(f"t = 0 valve repair{when} ({', '.join(rep['valves'])}): refitted with the atrial V(0) from the "
+                f"valve law, cost {rep['cost_before']:.5g} -> {after}, {what}", highlight=False)
+
+    def scan_lines(second):
+        for rnd in rounds:
+            if rnd["refit"] is not None and bool(rnd.get("after_repair_after_scan")) == second:
+                f = rnd["refit"]
+                after = "a failed solve" if f["cost_after"] is None else f"{f['cost_after']:.5g}"
+                at = "a failed solve" if rnd["cost_at_estimate"] is None else f"{rnd['cost_at_estimate']:.5g}"
+                c.print(f"coordinate scan: {rnd['unknown']} {rnd['scaled_from']:.3f} -> {rnd['scaled_to']:.3f} (scaled) "
+                        f"lowers the cost {at} -> {rnd['best_cost']:.5g}; refitted from there: "
+                        f"{f['cost_before']:.5g} -> {after}, {'adopted' if f['adopted'] else 'not adopted (higher cost)'}",
+                        highlight=False)
+
+    # in the order they ran: repair, scan, then (where the scan moved the estimate) repair and scan again
+    if vc.get("repair"):
+        repair_line(vc["repair"], "")
+    scan_lines(False)
+    if vc.get("repair_after_scan"):
+        repair_line(vc["repair_after_scan"], " after the coordinate scan")
+    scan_lines(True)
+    for ch in vc.get("at_t0", []):
+        if ch["misfit_sd"] is not None and abs(ch["misfit_sd"]) > vc["limit_sd"]:
+            c.print(f"[bold]! t = 0:[/] model {ch['channel']} {ch['model_flow'] + 0.0:.3g} mL/s against {ch['measured']:.3g} "
+                    f"measured ({ch['misfit_sd']:+.1f} noise SDs): the fit may be in a local minimum, its "
+                    f"{'right' if ch['valve'] == 'ti' else 'left'}-heart estimates biased (docs/model.md §22d); "
+                    "try --starts", highlight=False)
     tm = res["timing_s"]
     at_truth = (f"; at the truth {res['cost_at_truth']:.5g}" if res.get("cost_at_truth") is not None else "")
     unit = {"noise": "chi-square: residuals in noise SDs", "range": "residuals in channel ranges"}.get(res.get("weights"), "")

@@ -422,13 +422,57 @@ def test_coordinate_scan_finds_the_cliff_of_a_valve_opening(cliff_d2):
     m = _misfits(pat, pr, z)
     assert np.unravel_index(int(np.argmax(m)), m.shape) == (list(pat.channels).index("Q_ti"), 38) and m.max() > 30
     c0, cb, i, v, n = E.coordinate_scan(pr, z, 16)
-    jc = jax.jit(E.cost)  # jitted as the scan's (un-jitted, the adaptive solve takes other steps)
+    jc = jax.jit(E.accurate_cost)  # jitted as the scan's (un-jitted, the adaptive solve takes other steps)
     assert n == 16 * z.size + 1 and c0 == pytest.approx(float(jc(jnp.asarray(z), pr)), rel=1e-9)
     assert names[i] == "R_PAT" and lo[i] + v * (hi[i] - lo[i]) < 0.012, (names[i], v)
     zb = z.copy()
     zb[i] = v
     assert cb == pytest.approx(float(jc(jnp.asarray(zb), pr)), rel=1e-9) and cb < 0.8 * c0, (cb, c0)
     assert _q_ti_38(pat, pr, zb) < 5
+
+
+def test_accurate_cost_agrees_with_the_sensitivity_solve(noisy_d2):
+    """Under noise weights a plain solve at the fit's tolerance (rtol = atol = 1e-6) misses the
+    converged cost (rtol 1e-10) by > 5e-4 relative at the truth of healthy D2 seed 0 (measured:
+    438.37 against 438.98); the sensitivity solve the fit's cost comes from and
+    :func:`accurate_cost` (the truth's cost, the coordinate scan) are within 1e-4 of it, so the
+    two can be compared."""
+    import dataclasses
+
+    pr, _ = E.build_problem(noisy_d2, PARAMS, weights="noise")
+    zt = jnp.asarray(E.truth_point(noisy_d2, pr, PARAMS))
+    tight = dataclasses.replace(pr, opts=solve.SolverOptions(rtol=1e-10, atol=1e-10))
+    c_ref = float(jax.jit(E.cost)(zt, tight))
+    r, _ = jax.jit(E.residuals_and_jacobian)(zt, pr)
+    assert float(jnp.sum(r * r)) == pytest.approx(c_ref, rel=1e-4)
+    assert float(jax.jit(E.accurate_cost)(zt, pr)) == pytest.approx(c_ref, rel=1e-4)
+    assert E.truth_cost(noisy_d2, pr, PARAMS) == pytest.approx(c_ref, rel=1e-4)
+    assert abs(float(jax.jit(E.cost)(zt, pr)) / c_ref - 1) > 5e-4
+
+
+def test_valve_check_runs_again_after_a_scan_that_moved_the_estimate(capsys):
+    """Healthy D2 seed 7, two-pass lm from `mid` (noise weights): the noise pass ends with R_PAT
+    at its upper bound and the tricuspid shut at t = 0, and the repair's refit does not lower
+    the cost (4173.5); the scan takes R_PAT back, the tricuspid still shut (809.6, the truth's
+    cost 447.6). The check after the scan repairs it: 424.57, the t = 0 flow within noise.
+    Before the check ran again (4c160dc) the fit ended at 809.6."""
+    pat = _synth("healthy", "--dataset", "D2", "--seed", "7")
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0)
+    vc = r["valve_check"]
+    assert vc["repair"]["valves"] == ["ti"] and not vc["repair"]["after_scan"]
+    rep = vc["repair_after_scan"]
+    assert rep["valves"] == ["ti"] and rep["after_scan"] and rep["adopted"], rep
+    assert rep["cost_before"] > 1.5 * r["cost_at_truth"] > r["cost_at_truth"] > rep["cost_after"] >= r["cost"]
+    assert abs(next(c for c in vc["at_t0"] if c["valve"] == "ti")["misfit_sd"]) < E.VALVE_T0_LIMIT
+    rounds = r["scan"]["rounds"]
+    assert any(x["refit"] and x["refit"]["adopted"] for x in rounds if not x["after_repair_after_scan"])
+    assert rounds[-1]["after_repair_after_scan"]  # a scan from the repaired estimate
+    assert any(ph["name"].endswith("(t = 0 valve repair after the scan)") for ph in r["phases"])
+    from cvfit.report import print_estimate
+
+    print_estimate(r)
+    err = " ".join(capsys.readouterr().err.split())
+    assert "t = 0 valve repair after the coordinate scan (ti)" in err and "! t = 0" not in err
 
 
 def test_scan_refit_leaves_the_plateau(cliff_d2):
