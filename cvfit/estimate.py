@@ -327,7 +327,7 @@ PLAIN_TOL_FACTOR = 1e-2
 def accurate_cost(z, pr: Problem):
     """:func:`cost` from a plain solve at :data:`PLAIN_TOL_FACTOR` times the problem's
     tolerances, so that it agrees with the cost of the sensitivity solve a fit reports (to
-    ~1e-4 relative where the plain solve at the fit's tolerance is off by ~1e-2)."""
+    ~1e-4 relative where the plain solve at the fit's tolerance is off by up to ~1e-2)."""
     o = pr.opts
     return cost(z, dataclasses.replace(pr, opts=o._replace(rtol=o.rtol * PLAIN_TOL_FACTOR,
                                                              atol=o.atol * PLAIN_TOL_FACTOR)))
@@ -770,7 +770,7 @@ SCAN_ROUNDS = 3
 #: healthy D2 seed 7, two-pass lm from `mid` ended its noise pass with R_PAT at its upper bound
 #: and the tricuspid shut at t = 0 (cost 4173.5); the repair's refit from there did not lower
 #: it, the scan took R_PAT back (809.6) with the tricuspid still shut (-19.6 noise SDs) and the
-#: truth's cost at 448.4. So after a scan that moved the estimate the check runs again, and a
+#: truth's cost at 447.6. So after a scan that moved the estimate the check runs again, and a
 #: repair it adopts is followed by one more scan.
 REPAIR_SCAN_CYCLES = 2
 SCAN_Z = (0.01, 0.99)  # the grid's ends, in scaled units
@@ -1007,8 +1007,8 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             checks = valve_checks(patient, pr, z)  # at the estimate the scan moved to
         if not scanned:
             break
-    repair = repairs[0] if repairs else None
-    repair_after_scan = repairs[1] if len(repairs) > 1 else None
+    repair = next((x for x in repairs if not x["after_scan"]), None)
+    repair_after_scan = next((x for x in repairs if x["after_scan"]), None)
     final_all = np.full(starts, np.nan)
     final_all[kept] = final
     solves_all = sum(int(np.sum(ph.evaluations)) for ph in res.phases) + (
