@@ -147,9 +147,15 @@ def run_cell(task: dict) -> dict:
     sc = r["scan"]
     refits = [] if sc is None else [x["refit"] for x in sc["rounds"] if x["refit"] is not None]
     adopted = [f for f in refits if f["adopted"]]
+    # the first refit the scan phase ran: the cost before it (rounds before releases in a cycle)
+    first = [] if sc is None else sorted(
+        [(x.get("cycle", 0), 0, x["refit"]["cost_before"]) for x in sc["rounds"] if x["refit"] is not None]
+        + [(x["cycle"], 1, x["cost_before"]) for x in sc.get("releases", [])])
     scan_sum = None if sc is None else {
-        "refits": len(refits), "adopted": len(adopted), "cost_before": refits[0]["cost_before"] if refits else r["cost"],
-        "ape_before": None if not adopted else {n: 100 * abs(rows[n]["lower"] + z * (rows[n]["upper"] - rows[n]["lower"])
+        "refits": len(refits), "adopted": len(adopted),
+        "releases": [{k: x[k] for k in ("unknown", "scaled_from", "cost_before", "cost_after", "adopted")}
+                     for x in sc.get("releases", [])], "cost_before": first[0][2] if first else r["cost"],
+        "ape_before": None if not (adopted or any(x["adopted"] for x in sc.get("releases", []))) else {n: 100 * abs(rows[n]["lower"] + z * (rows[n]["upper"] - rows[n]["lower"])
                                                              - rows[n]["truth"]) / abs(rows[n]["truth"])
                                                for n, z in zip(names, sc["scaled_before"])}}
     rep_ = vc["repair"]
@@ -159,9 +165,8 @@ def run_cell(task: dict) -> dict:
                          "repaired": None if rep_ is None else rep_["valves"],
                          "repair_adopted": None if rep_ is None else rep_["adopted"],
                          "cost_before_repair": None if rep_ is None else rep_["cost_before"],
-                         "repaired_after_scan": None if not vc.get("repair_after_scan") else vc["repair_after_scan"]["valves"],
-                         "repair_after_scan_adopted": None if not vc.get("repair_after_scan")
-                         else vc["repair_after_scan"]["adopted"]}, "wall_s": wall, "iterations": r["iterations"], "evaluations": r["function_evaluations"],
+                         "repairs_after_scan": [{"valves": x["valves"], "adopted": x["adopted"]}
+                                                for x in vc.get("repairs_after_scan", [])]}, "wall_s": wall, "iterations": r["iterations"], "evaluations": r["function_evaluations"],
             "compile_s": r["timing_s"]["compile"], "run_s": r["timing_s"]["run"], "cost": r["cost"],
             "mse": r["mse"], "cost_truth": cost_truth, "n_residuals": n_res,
             "ape": ape, "sd_rel": sd_rel, "mape_table4": float(np.mean(t4)), "mape_all": r["mape_percent"],
@@ -687,21 +692,26 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "Each fit of the current rules, before its coordinate scan and after it (docs/model.md 22e): each unknown "
               f"in turn at {a.scan} values over its bounds, the others held; where one lowers the cost by more than "
               "`cvfit.estimate.SCAN_GAIN`, the method's last stage refits from there and the lower cost is kept. "
-              "`refitted (adopted)` = fits where it refitted (and the refit's cost was lower); costs relative to the "
-              "truth's.", "",
-              "| case | dataset | method | fits | refitted (adopted) | cost / truth's, adopted fits (median): before → after | "
-              "fits at or below the truth's cost: before → after | MAPE: before → after |",
-              "|---|---|---|---|---|---|---|---|"]
+              "`refitted (adopted)` = fits where it refitted (and the refit's cost was lower); `released (adopted)` = "
+              "fits where an unknown ended within `cvfit.estimate.RELEASE_Z` (scaled) of a bound and the last stage "
+              "refitted from the middle of its bounds (stored before that rule existed: none); costs relative to the "
+              "truth's; `adopted fits` = fits a scan refit or a release moved.", "",
+              "| case | dataset | method | fits | refitted (adopted) | released (adopted) | cost / truth's, adopted fits (median): "
+              "before → after | fits at or below the truth's cost: before → after | MAPE: before → after |",
+              "|---|---|---|---|---|---|---|---|---|"]
         for c, d, m, rs in scanned:
             ss = [r["scan_summary"] for r in rs]
-            ad = [(r, x) for r, x in zip(rs, ss) if x["adopted"]]
+            rel = [x.get("releases", []) for x in ss]
+            ad = [(r, x) for r, x, y in zip(rs, ss, rel) if x["adopted"] or any(v["adopted"] for v in y)]
             before = [x["cost_before"] for x in ss]
-            mb = [np.mean([x["ape_before"][p] for p in TABLE4_ROWS if p in x["ape_before"]]) if x["adopted"]
+            mb = [np.mean([x["ape_before"][p] for p in TABLE4_ROWS if p in x["ape_before"]]) if x["ape_before"]
                   else r["mape_table4"] for r, x in zip(rs, ss)]
             ratio = ("-" if not ad else f"{np.median([x['cost_before'] / r['cost_truth'] for r, x in ad]):.3f} → "
                      f"{np.median([r['cost'] / r['cost_truth'] for r, _ in ad]):.3f}")
             tol = 1 + 1e-6
-            L.append(f"| {c} | {d} | {m} | {len(rs)} | {sum(x['refits'] > 0 for x in ss)} ({len(ad)}) | {ratio} | "
+            L.append(f"| {c} | {d} | {m} | {len(rs)} | {sum(x['refits'] > 0 for x in ss)} "
+                     f"({sum(x['adopted'] > 0 for x in ss)}) | {sum(bool(y) for y in rel)} "
+                     f"({sum(any(v['adopted'] for v in y) for y in rel)}) | {ratio} | "
                      f"{sum(b <= r['cost_truth'] * tol for b, r in zip(before, rs))} → "
                      f"{sum(r['cost'] <= r['cost_truth'] * tol for r in rs)} | {_ms(mb)} → "
                      f"{_ms([r['mape_table4'] for r in rs])} |")

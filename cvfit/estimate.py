@@ -765,14 +765,26 @@ SCAN_POINTS = 16
 #: the distance of an unpolished L-BFGS end from its minimum (~1e-3, choice 26c).
 SCAN_GAIN = 1e-3
 SCAN_ROUNDS = 3
-#: Valve check and scan, in turn, at most this many times: a scan refit that moves the estimate
-#: can leave a valve wrong at t = 0 that the repair before it did not (or could not) mend -- on
-#: healthy D2 seed 7, two-pass lm from `mid` ended its noise pass with R_PAT at its upper bound
-#: and the tricuspid shut at t = 0 (cost 4173.5); the repair's refit from there did not lower
-#: it, the scan took R_PAT back (809.6) with the tricuspid still shut (-19.6 noise SDs) and the
-#: truth's cost at 447.6. So after a scan that moved the estimate the check runs again, and a
-#: repair it adopts is followed by one more scan.
-REPAIR_SCAN_CYCLES = 2
+#: An unknown that a fit leaves within this (scaled) distance of a bound: refit from the
+#: middle of its bounds (RELEASE_TO), the others held where they are, and keep the lower cost.
+#: The fits work on u = logit(z) (docs/model.md 21), where d z / d u = z (1 - z): there the
+#: cost's gradient along it is a thousandth of what it is mid-range, so a fit that drifts to a
+#: bound stays. On aortic stenosis D3 seed 7, two-pass lm from `mid` (noise weights) ended
+#: with C_AS at 0.7997 (bounds 0.008-0.8; truth 0.08) and C_SAT at 0.92 (truth 1.6), cost
+#: 917.3 against the truth's 804.4; C_AS alone at mid-range costs 3737.6, so the coordinate
+#: scan never refits from there, but lm from that point reaches 786.12 (C_AS 0.0831, C_SAT
+#: 1.608), adam-lbfgs's minimum. Each unknown is released at most once per fit.
+RELEASE_Z = 1e-3
+RELEASE_TO = 0.5
+#: Valve check, scan and release, in turn, at most this many times: a scan or release refit
+#: that moves the estimate can leave a valve wrong at t = 0 that the repair before it did not
+#: (or could not) mend -- on healthy D2 seed 7, two-pass lm from `mid` ended its noise pass
+#: with R_PAT at its upper bound and the tricuspid shut at t = 0 (cost 4173.5); the repair's
+#: refit from there did not lower it, the scan took R_PAT back (809.6) with the tricuspid
+#: still shut (-19.6 noise SDs) and the truth's cost at 447.6. So after a scan or release that
+#: moved the estimate the check runs again, and after a repair it adopts (or a release) the
+#: scan runs again.
+REPAIR_SCAN_CYCLES = 3
 SCAN_Z = (0.01, 0.99)  # the grid's ends, in scaled units
 
 
@@ -956,14 +968,16 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     final_cost = float(final[b])
     stopped_by = [ph.stopped_by[b] for ph in res.phases if ph.stopped_by[b] != "not needed"][-1]
     # the atrioventricular valves at t = 0 against the flow channels' first samples (VALVE_CHECKS),
-    # then the coordinate scan (SCAN_POINTS); a scan that moves the estimate is followed by the
-    # check again (REPAIR_SCAN_CYCLES)
+    # then the coordinate scan (SCAN_POINTS) and the release of unknowns left at a bound
+    # (RELEASE_Z); an estimate they moved is checked again (REPAIR_SCAN_CYCLES)
     checks = valve_checks(patient, pr, z)
     repairs = []
     names = unknown_names(params, pr)
     scan_rec, scan_solves, extra_solves = None, 0, 0
     if scan:
-        scan_rec = {"points": scan, "gain": SCAN_GAIN, "scaled_before": [float(v) for v in z], "rounds": []}
+        scan_rec = {"points": scan, "gain": SCAN_GAIN, "scaled_before": [float(v) for v in z], "rounds": [],
+                    "release_z": RELEASE_Z, "releases": []}
+    released_names, released_prev = set(), False
     for cycle in range(REPAIR_SCAN_CYCLES):
         repaired = False
         todo, zr = valve_repair_start(pr, z, checks)
@@ -973,7 +987,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             adopted = bool(c_new < final_cost)
             repairs.append({"valves": [c["valve"] for c in todo], "cost_before": final_cost,
                             "cost_after": _finite_or_none(c_new), "adopted": adopted,
-                            "scaled_start": [float(v) for v in zr], "after_scan": cycle > 0, "checks_before": checks})
+                            "scaled_start": [float(v) for v in zr], "cycle": cycle, "checks_before": checks})
             label = " (t = 0 valve repair)" if cycle == 0 else " (t = 0 valve repair after the scan)"
             phases += [(ph._replace(name=ph.name + label), 0) for ph in rr.phases]
             if adopted:
@@ -981,15 +995,14 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
                 history = np.concatenate([history, rr.history[:, 0]])
                 stopped_by = stop
                 checks = valve_checks(patient, pr, z)
-        if cycle > 0 and not repaired:
+        if cycle > 0 and not (repaired or released_prev):
             break  # the scan has already been run from this estimate
-        scanned = False
+        moved = False
         for _ in range(SCAN_ROUNDS if scan else 0):
             c0, c_best, i, v, n = coordinate_scan(pr, z, scan, batch)
             scan_solves += n
             rnd = {"cost_at_estimate": _finite_or_none(c0), "best_cost": _finite_or_none(c_best), "solves": n,
-                   "unknown": names[i], "scaled_from": float(z[i]), "scaled_to": v, "refit": None,
-                   "after_repair_after_scan": cycle > 0}
+                   "unknown": names[i], "scaled_from": float(z[i]), "scaled_to": v, "refit": None, "cycle": cycle}
             scan_rec["rounds"].append(rnd)
             if not c_best < c0 * (1 - SCAN_GAIN):
                 break
@@ -1001,14 +1014,34 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             rnd["refit"] = {"cost_before": final_cost, "cost_after": _finite_or_none(c_new), "adopted": bool(c_new < final_cost)}
             if not c_new < final_cost:
                 break
-            z, final_cost, scanned = rs.z[0], c_new, True
+            z, final_cost, moved = rs.z[0], c_new, True
             history = np.concatenate([history, rs.history[:, 0]])
             stopped_by = stop
             checks = valve_checks(patient, pr, z)  # at the estimate the scan moved to
-        if not scanned:
+        released_prev = False
+        near = np.minimum(z, 1 - z)
+        for i in (np.argsort(near) if scan else []):
+            i = int(i)
+            if min(z[i], 1 - z[i]) >= RELEASE_Z or names[i] in released_names:
+                continue
+            released_names.add(names[i])  # once per fit: from where it was left, the refit is the same
+            zs = np.array(z, dtype=float)
+            zs[i] = RELEASE_TO
+            rs, c_new, n, stop = refit_last_stage(pr, zs, method, progress, batch)
+            scan_solves += n
+            phases += [(ph._replace(name=ph.name + " (release from a bound)"), 0) for ph in rs.phases]
+            ok = bool(c_new < final_cost)
+            scan_rec["releases"].append({"unknown": names[i], "scaled_from": float(z[i]), "scaled_to": RELEASE_TO,
+                                         "cost_before": final_cost, "cost_after": _finite_or_none(c_new),
+                                         "adopted": ok, "cycle": cycle})
+            if ok:
+                z, final_cost, moved, released_prev = rs.z[0], c_new, True, True
+                history = np.concatenate([history, rs.history[:, 0]])
+                stopped_by = stop
+                checks = valve_checks(patient, pr, z)
+        if not moved:
             break
-    repair = next((x for x in repairs if not x["after_scan"]), None)
-    repair_after_scan = next((x for x in repairs if x["after_scan"]), None)
+    repair = next((x for x in repairs if x["cycle"] == 0), None)
     final_all = np.full(starts, np.nan)
     final_all[kept] = final
     solves_all = sum(int(np.sum(ph.evaluations)) for ph in res.phases) + (
@@ -1077,7 +1110,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         "function_evaluations": int(sum(ph.evaluations[j] for ph, j in phases)),
         "stopped_by": stopped_by,
         "valve_check": {"rule": valve_check, "limit_sd": VALVE_T0_LIMIT, "at_t0": checks, "repair": repair,
-                        "repair_after_scan": repair_after_scan},
+                        "repairs_after_scan": [x for x in repairs if x["cycle"] > 0]},
         "scan": scan_rec,
         "multistart": {
             "starts": starts,

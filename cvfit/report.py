@@ -166,32 +166,36 @@ def print_estimate(res: dict) -> None:
         c.print(f"{head}: best is #{ms['best']}; {ms['reached_best_minimum']} of {n_fit} reached "
                 f"the same minimum ({ms['same_minimum_rule']})", highlight=False)
     vc = res.get("valve_check") or {}
-    rounds = (res.get("scan") or {}).get("rounds", [])
+    sc = res.get("scan") or {}
 
-    def repair_line(rep, when):
+    def repair_line(rep):
         what = "adopted" if rep["adopted"] else "not adopted (higher cost)"
         after = "a failed solve" if rep["cost_after"] is None else f"{rep['cost_after']:.5g}"
+        when = " after the coordinate scan" if rep.get("cycle", 0) > 0 else ""
         c.print(f"t = 0 valve repair{when} ({', '.join(rep['valves'])}): refitted with the atrial V(0) from the "
                 f"valve law, cost {rep['cost_before']:.5g} -> {after}, {what}", highlight=False)
 
-    def scan_lines(second):
-        for rnd in rounds:
-            if rnd["refit"] is not None and bool(rnd.get("after_repair_after_scan")) == second:
-                f = rnd["refit"]
-                after = "a failed solve" if f["cost_after"] is None else f"{f['cost_after']:.5g}"
+    def outcome(f):
+        after = "a failed solve" if f["cost_after"] is None else f"{f['cost_after']:.5g}"
+        return f"{f['cost_before']:.5g} -> {after}, {'adopted' if f['adopted'] else 'not adopted (higher cost)'}"
+
+    # in the order they ran, cycle by cycle: the valve repair, the scan's refits, the releases
+    repairs = ([vc["repair"]] if vc.get("repair") else []) + list(vc.get("repairs_after_scan", []))
+    for cycle in range(1 + max([x.get("cycle", 0) for x in repairs + sc.get("rounds", []) + sc.get("releases", [])],
+                               default=0)):
+        for rep in repairs:
+            if rep.get("cycle", 0) == cycle:
+                repair_line(rep)
+        for rnd in sc.get("rounds", []):
+            if rnd["refit"] is not None and rnd.get("cycle", 0) == cycle:
                 at = "a failed solve" if rnd["cost_at_estimate"] is None else f"{rnd['cost_at_estimate']:.5g}"
                 c.print(f"coordinate scan: {rnd['unknown']} {rnd['scaled_from']:.3f} -> {rnd['scaled_to']:.3f} (scaled) "
-                        f"lowers the cost {at} -> {rnd['best_cost']:.5g}; refitted from there: "
-                        f"{f['cost_before']:.5g} -> {after}, {'adopted' if f['adopted'] else 'not adopted (higher cost)'}",
+                        f"lowers the cost {at} -> {rnd['best_cost']:.5g}; refitted from there: {outcome(rnd['refit'])}",
                         highlight=False)
-
-    # in the order they ran: repair, scan, then (where the scan moved the estimate) repair and scan again
-    if vc.get("repair"):
-        repair_line(vc["repair"], "")
-    scan_lines(False)
-    if vc.get("repair_after_scan"):
-        repair_line(vc["repair_after_scan"], " after the coordinate scan")
-    scan_lines(True)
+        for rel in sc.get("releases", []):
+            if rel["cycle"] == cycle:
+                c.print(f"release from a bound: {rel['unknown']} at {rel['scaled_from']:.2g} (scaled) refitted from "
+                        f"{rel['scaled_to']:.2g}: {outcome(rel)}", highlight=False)
     for ch in vc.get("at_t0", []):
         if ch["misfit_sd"] is not None and abs(ch["misfit_sd"]) > vc["limit_sd"]:
             c.print(f"[bold]! t = 0:[/] model {ch['channel']} {ch['model_flow'] + 0.0:.3g} mL/s against {ch['measured']:.3g} "

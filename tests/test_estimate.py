@@ -459,20 +459,36 @@ def test_valve_check_runs_again_after_a_scan_that_moved_the_estimate(capsys):
     pat = _synth("healthy", "--dataset", "D2", "--seed", "7")
     r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0)
     vc = r["valve_check"]
-    assert vc["repair"]["valves"] == ["ti"] and not vc["repair"]["after_scan"]
-    rep = vc["repair_after_scan"]
-    assert rep["valves"] == ["ti"] and rep["after_scan"] and rep["adopted"], rep
+    assert vc["repair"]["valves"] == ["ti"] and vc["repair"]["cycle"] == 0
+    rep = vc["repairs_after_scan"][0]
+    assert rep["valves"] == ["ti"] and rep["cycle"] == 1 and rep["adopted"], rep
     assert rep["cost_before"] > 1.5 * r["cost_at_truth"] > r["cost_at_truth"] > rep["cost_after"] >= r["cost"]
     assert abs(next(c for c in vc["at_t0"] if c["valve"] == "ti")["misfit_sd"]) < E.VALVE_T0_LIMIT
     rounds = r["scan"]["rounds"]
-    assert any(x["refit"] and x["refit"]["adopted"] for x in rounds if not x["after_repair_after_scan"])
-    assert rounds[-1]["after_repair_after_scan"]  # a scan from the repaired estimate
+    assert any(x["refit"] and x["refit"]["adopted"] for x in rounds if x["cycle"] == 0)
+    assert rounds[-1]["cycle"] == 1  # a scan from the repaired estimate
     assert any(ph["name"].endswith("(t = 0 valve repair after the scan)") for ph in r["phases"])
     from cvfit.report import print_estimate
 
     print_estimate(r)
     err = " ".join(capsys.readouterr().err.split())
     assert "t = 0 valve repair after the coordinate scan (ti)" in err and "! t = 0" not in err
+
+
+def test_an_unknown_left_at_a_bound_is_released():
+    """Aortic stenosis D3 seed 7, two-pass lm from `mid` (noise weights): the fit drifts to C_AS
+    at 0.7997 of (0.008, 0.8) with C_SAT at 0.92 (truths 0.08, 1.6), cost 917.3 against the
+    truth's 804.4 (measured at 1e73632, before the release); C_AS alone moved back costs
+    more, so the coordinate scan stays. Released (refitted from the middle of its bounds), it
+    reaches 786.1 with C_AS and C_SAT within 10 % of the truth."""
+    pat = _synth("aortic_stenosis", "--dataset", "D3", "--seed", "7")
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0)
+    rel = [x for x in r["scan"]["releases"] if x["unknown"] == "C_AS"]
+    assert len(rel) == 1 and rel[0]["adopted"] and rel[0]["scaled_from"] > 1 - E.RELEASE_Z, r["scan"]["releases"]
+    assert rel[0]["cost_before"] > 1.1 * r["cost_at_truth"] > r["cost_at_truth"] > rel[0]["cost_after"] >= r["cost"]
+    rows = {x["name"]: x for x in r["parameters"]}
+    assert rows["C_AS"]["ape_percent"] < 10 and rows["C_SAT"]["ape_percent"] < 10
+    assert any(ph["name"].endswith("(release from a bound)") for ph in r["phases"])
 
 
 def test_scan_refit_leaves_the_plateau(cliff_d2):
