@@ -394,7 +394,11 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
          f"t = 0 valve check `{a.valve_check}`, coordinate scan `{a.scan or 'none'}`, adam-lbfgs with its "
          f"Levenberg–Marquardt polish (docs/model.md 22d, 22e, 22f, 26c; `{NO_REPAIR}` = a cell not yet rerun under "
          "these rules: its fits were stored before the check, the scan, the polish or the P_SAT(0) rule existed and "
-         "ran without them; fits stored before `--weights` count as `range`), "
+         "ran without them; fits stored before `--weights` count as `range`; with the scan, since 27880e4, an "
+         "unknown left at a bound is released (docs/model.md 22g) and the check, scan and release run up to three "
+         "times (22d); since 1e73632 the truth's and the scan's costs are plain solves at 1/100 of the fit's "
+         "tolerance (9a): the fits of older commits ran without these and are not marked; section \"The coordinate "
+         "scan\" counts the releases), "
          + ("unknowns: table 4's 15 rows (`paper`: eq. 28 with P_PAT(0) = P_PS(0)). "
             if a.initial_p_pat == "tied" else
             "unknowns: eq. 28 (`paper`, 16; MAPE over table 4's 15 rows, P_PAT left out as the study did). ")
