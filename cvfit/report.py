@@ -194,8 +194,10 @@ def print_estimate(res: dict) -> None:
                         highlight=False)
         for rel in sc.get("releases", []):
             if rel["cycle"] == cycle:
-                c.print(f"release from a bound: {rel['unknown']} at {rel['scaled_from']:.2g} (scaled) refitted from "
-                        f"{rel['scaled_to']:.2g}: {outcome(rel)}", highlight=False)
+                v = rel["scaled_from"]
+                c.print(f"release from a bound: {rel['unknown']} left {min(v, 1 - v):.1e} (scaled) from its "
+                        f"{'upper' if v > 0.5 else 'lower'} bound, refitted from the middle of its bounds: "
+                        f"{outcome(rel)}", highlight=False)
     for ch in vc.get("at_t0", []):
         if ch["misfit_sd"] is not None and abs(ch["misfit_sd"]) > vc["limit_sd"]:
             c.print(f"[bold]! t = 0:[/] model {ch['channel']} {ch['model_flow'] + 0.0:.3g} mL/s against {ch['measured']:.3g} "

@@ -475,7 +475,7 @@ def test_valve_check_runs_again_after_a_scan_that_moved_the_estimate(capsys):
     assert "t = 0 valve repair after the coordinate scan (ti)" in err and "! t = 0" not in err
 
 
-def test_an_unknown_left_at_a_bound_is_released():
+def test_an_unknown_left_at_a_bound_is_released(capsys):
     """Aortic stenosis D3 seed 7, two-pass lm from `mid` (noise weights): the fit drifts to C_AS
     at 0.7997 of (0.008, 0.8) with C_SAT at 0.92 (truths 0.08, 1.6), cost 917.3 against the
     truth's 804.4 (measured at 1e73632, before the release); C_AS alone moved back costs
@@ -489,6 +489,11 @@ def test_an_unknown_left_at_a_bound_is_released():
     rows = {x["name"]: x for x in r["parameters"]}
     assert rows["C_AS"]["ape_percent"] < 10 and rows["C_SAT"]["ape_percent"] < 10
     assert any(ph["name"].endswith("(release from a bound)") for ph in r["phases"])
+    from cvfit.report import print_estimate
+
+    print_estimate(r)
+    err = " ".join(capsys.readouterr().err.split())
+    assert "release from a bound: C_AS left" in err and "from its upper bound" in err
 
 
 def test_scan_refit_leaves_the_plateau(cliff_d2):
