@@ -1035,7 +1035,10 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
                                          "cost_before": final_cost, "cost_after": _finite_or_none(c_new),
                                          "adopted": ok, "cycle": cycle})
             if ok:
-                z, final_cost, moved, released_prev = rs.z[0], c_new, True, True
+                # another cycle only for a real move: a release that refinds its minimum (D1's
+                # unidentified C_AS, R_AS: gains < 1e-5) would rerun the scan for nothing
+                gain = c_new < final_cost * (1 - SCAN_GAIN)
+                z, final_cost, moved, released_prev = rs.z[0], c_new, moved or gain, released_prev or gain
                 history = np.concatenate([history, rs.history[:, 0]])
                 stopped_by = stop
                 checks = valve_checks(patient, pr, z)
