@@ -167,7 +167,8 @@ def run_cell(task: dict) -> dict:
                          "cost_before_repair": None if rep_ is None else rep_["cost_before"],
                          "repairs_after_scan": [{"valves": x["valves"], "adopted": x["adopted"]}
                                                 for x in vc.get("repairs_after_scan", [])]}, "wall_s": wall, "iterations": r["iterations"], "evaluations": r["function_evaluations"],
-            "compile_s": r["timing_s"]["compile"], "run_s": r["timing_s"]["run"], "cost": r["cost"],
+            "compile_s": r["timing_s"]["compile"], "run_s": r["timing_s"]["run"],
+            "time_by_stage_s": r["timing_s"]["by_stage"], "cost": r["cost"],
             "mse": r["mse"], "cost_truth": cost_truth, "n_residuals": n_res,
             "ape": ape, "sd_rel": sd_rel, "mape_table4": float(np.mean(t4)), "mape_all": r["mape_percent"],
             "reached_best": r["multistart"]["reached_best_minimum"],

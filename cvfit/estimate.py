@@ -973,7 +973,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     checks = valve_checks(patient, pr, z)
     repairs = []
     names = unknown_names(params, pr)
-    scan_rec, scan_solves, extra_solves = None, 0, 0
+    scan_rec, scan_solves, extra_solves, scan_time = None, 0, 0, 0.0
     if scan:
         scan_rec = {"points": scan, "gain": SCAN_GAIN, "scaled_before": [float(v) for v in z], "rounds": [],
                     "release_z": RELEASE_Z, "releases": []}
@@ -999,7 +999,9 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             break  # the scan has already been run from this estimate
         moved = False
         for _ in range(SCAN_ROUNDS if scan else 0):
+            t_s = time.perf_counter()
             c0, c_best, i, v, n = coordinate_scan(pr, z, scan, batch)
+            scan_time += time.perf_counter() - t_s
             scan_solves += n
             rnd = {"cost_at_estimate": _finite_or_none(c0), "best_cost": _finite_or_none(c_best), "solves": n,
                    "unknown": names[i], "scaled_from": float(z[i]), "scaled_to": v, "refit": None, "cycle": cycle}
@@ -1058,7 +1060,9 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     # at the estimate: fitted channels, inferred LV pressure, intervals (one sensitivity solve)
     p, x0 = point(jnp.asarray(z), pr)
     truth = patient.truth
+    t_s = time.perf_counter()
     ys, unc = at_estimate(patient, pr, names, theta, z, ic)
+    at_estimate_time = time.perf_counter() - t_s
     rows = []
     for i, n in enumerate(names):
         is_par = i < len(params)
@@ -1104,7 +1108,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         "cost": final_cost,
         "mse": final_cost / n_res,
         "n_residuals": n_res,
-        "cost_at_truth": None if truth is None else truth_cost(patient, pr, params),
+        "cost_at_truth": None,
         "cost_history": [float(c) for c in history],
         "phases": [{"name": ph.name, "iterations": int(ph.iterations[j]), "evaluations": int(ph.evaluations[j]),
                     "stopped_by": ph.stopped_by[j], "compile_s": ph.compile_s, "run_s": ph.run_s}
@@ -1131,6 +1135,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         "timing_s": {
             "compile": float(screen_time["compile"] + sum(ph.compile_s for ph, _ in phases)),
             "run": float(screen_time["run"] + sum(ph.run_s for ph, _ in phases)),
+            "by_stage": stage_times(screen_time, phases, scan_time, at_estimate_time),
         },
         "initial_state": {s: float(v) for s, v in zip(reg.STATES, np.asarray(x0))},
         "initial_state_source": ic.source,
@@ -1151,7 +1156,32 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             "V_lv": [float(v) for v in ys[:, model.OUTPUT_INDEX["V_lv"]]],
         },
     }
+    if truth is not None:
+        t_s = time.perf_counter()
+        out["cost_at_truth"] = truth_cost(patient, pr, params)
+        out["timing_s"]["by_stage"]["cost at the truth"] = time.perf_counter() - t_s
     out["timing_s"]["total"] = time.perf_counter() - t_all
+    return out
+
+
+#: The refit stages of :func:`run_estimate`, by the label its phases' names end with.
+REFIT_STAGES = {" (t = 0 valve repair)": "valve repair", " (t = 0 valve repair after the scan)": "valve repair",
+                " (scan refit)": "scan refit", " (release from a bound)": "release from a bound"}
+
+
+def stage_times(screen_time: dict, phases, scan_s: float, at_estimate_s: float) -> dict[str, float]:
+    """Seconds (compile + run) of each stage of an estimate: ``screen`` (the screened starts),
+    ``fit`` (the method's own phases), each refit stage of :data:`REFIT_STAGES`, ``scan solves``
+    (the coordinate scan's plain solves) and ``at the estimate`` (its sensitivity solve and
+    intervals). :func:`run_estimate` adds ``cost at the truth`` when the file has one; the rest
+    of ``total`` is building the problem and the valve checks."""
+    out = {"screen": float(screen_time["compile"] + screen_time["run"]), "fit": 0.0}
+    out.update({v: 0.0 for v in REFIT_STAGES.values()})
+    for ph, _ in phases:
+        stage = next((v for k, v in REFIT_STAGES.items() if ph.name.endswith(k)), "fit")
+        out[stage] += float(ph.compile_s + ph.run_s)
+    out["scan solves"] = float(scan_s)
+    out["at the estimate"] = float(at_estimate_s)
     return out
 
 

@@ -211,6 +211,9 @@ def print_estimate(res: dict) -> None:
             f"{res['iterations']} iterations, "
             f"{res['function_evaluations']} model solves; stopped: {res['stopped_by']}; "
             f"time {tm['total']:.1f} s (compile {tm['compile']:.1f} s, run {tm['run']:.1f} s)", highlight=False)
+    if tm.get("by_stage"):
+        c.print("time by stage (compile + run): " + ", ".join(f"{k} {v:.1f} s" for k, v in tm["by_stage"].items() if v > 0),
+                highlight=False)
 
 
 def plot_estimate(res: dict, path: str) -> None:

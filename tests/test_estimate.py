@@ -618,7 +618,17 @@ def test_pipe_synth_into_estimate(tmp_path):
     assert res["scan"]["points"] == E.SCAN_POINTS and res["scan"]["rounds"], res["scan"]
     assert res["valve_check"]["rule"] == "repair" and [c["valve"] for c in res["valve_check"]["at_t0"]] == ["mi", "ti"]
     assert res["stopped_by"] and res["function_evaluations"] >= res["iterations"] >= 1
-    assert res["timing_s"]["compile"] > 0 and res["timing_s"]["run"] > 0
+    tm = res["timing_s"]
+    assert tm["compile"] > 0 and tm["run"] > 0
+    st = tm["by_stage"]  # the phases' time split by stage, the scan's solves, the solve at the estimate
+    refits = set(E.REFIT_STAGES.values())
+    assert abs(st["screen"] + st["fit"] + sum(st[s] for s in refits) - tm["compile"] - tm["run"]) < 1e-6, tm
+    for stage in refits:
+        assert (st[stage] > 0) == any(ph["name"].endswith(label) for ph in res["phases"]
+                                      for label, v in E.REFIT_STAGES.items() if v == stage), (stage, res["phases"])
+    assert st["fit"] > 0 and st["scan solves"] > 0 and st["at the estimate"] > 0
+    assert st["cost at the truth"] > 0  # synth writes the truth
+    assert sum(st.values()) <= tm["total"], tm
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert "E_lv_s =" in r.stderr  # the table went to stderr
 
