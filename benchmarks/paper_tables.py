@@ -467,6 +467,26 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     L += ["", f"Timings are per fit with `fits at once` fits running at once on the {os.cpu_count()} cores; "
           "`model solves` counts one sensitivity solve (or, for fd-adam, one batch of 2k + 1 plain solves) per "
           "evaluation.", ""]
+    staged = [r for r in recs if r.get("time_by_stage_s") and r["subset"] == "paper" and r["seed"] is not None]
+    if staged:
+        stages = list(dict.fromkeys(k for r in staged for k in r["time_by_stage_s"]))
+        L += ["### Where a fit's time goes (mean s a fit; the fits that store it)", "",
+              "| method | dataset | fits | wall | " + " | ".join(stages) + " | other |",
+              "|---|---|---|---|" + "---|" * (len(stages) + 1)]
+        for m in methods:
+            for d in DATASETS:
+                rs = [r for r in staged if r["method"] == m and r["dataset"] == d]
+                if not rs:
+                    continue
+                by = {k: np.mean([r["time_by_stage_s"].get(k, 0.0) for r in rs]) for k in stages}
+                other = np.mean([r["wall_s"] - sum(r["time_by_stage_s"].values()) for r in rs])
+                L.append(f"| {m} | {d} | {len(rs)} | {np.mean([r['wall_s'] for r in rs]):.1f} | "
+                         + " | ".join(f"{by[k]:.1f}" for k in stages) + f" | {other:.1f} |")
+        L += ["", "Each stage's compile and run time (`cvfit estimate`'s `timing_s.by_stage`): `fit` is the method's "
+              "own phases, the refit stages are those of the valve check (22d), the coordinate scan (22e) and the "
+              "release from a bound (22g), `scan solves` the scan's plain solves, `at the estimate` the sensitivity "
+              "solve of the intervals; `other` is the rest of the wall time (the problem's set-up, the valve checks).",
+              ""]
 
     # evidence
     L += ["## Why a cell misses: optimiser or data?", "",
