@@ -1174,7 +1174,7 @@ def stage_times(screen_time: dict, phases, scan_s: float, at_estimate_s: float) 
     ``fit`` (the method's own phases), each refit stage of :data:`REFIT_STAGES`, ``scan solves``
     (the coordinate scan's plain solves) and ``at the estimate`` (its sensitivity solve and
     intervals). :func:`run_estimate` adds ``cost at the truth`` when the file has one; the rest
-    of ``total`` is building the problem and the valve checks."""
+    of ``total`` is building the problem, the valve checks and the output."""
     out = {"screen": float(screen_time["compile"] + screen_time["run"]), "fit": 0.0}
     out.update({v: 0.0 for v in REFIT_STAGES.values()})
     for ph, _ in phases:

@@ -623,9 +623,10 @@ def test_pipe_synth_into_estimate(tmp_path):
     st = tm["by_stage"]  # the phases' time split by stage, the scan's solves, the solve at the estimate
     refits = set(E.REFIT_STAGES.values())
     assert abs(st["screen"] + st["fit"] + sum(st[s] for s in refits) - tm["compile"] - tm["run"]) < 1e-6, tm
-    for stage in refits:
-        assert (st[stage] > 0) == any(ph["name"].endswith(label) for ph in res["phases"]
-                                      for label, v in E.REFIT_STAGES.items() if v == stage), (stage, res["phases"])
+    vc, sc = res["valve_check"], res["scan"]  # each refit stage has time iff the JSON records that it ran
+    assert (st["valve repair"] > 0) == (vc["repair"] is not None or bool(vc["repairs_after_scan"])), (st, vc)
+    assert (st["scan refit"] > 0) == any(x["refit"] is not None for x in sc["rounds"]), (st, sc)
+    assert (st["release from a bound"] > 0) == bool(sc["releases"]), (st, sc)
     assert st["fit"] > 0 and st["scan solves"] > 0 and st["at the estimate"] > 0
     assert st["cost at the truth"] > 0  # synth writes the truth
     assert sum(st.values()) <= tm["total"], tm
