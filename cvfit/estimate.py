@@ -988,7 +988,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             repairs.append({"valves": [c["valve"] for c in todo], "cost_before": final_cost,
                             "cost_after": _finite_or_none(c_new), "adopted": adopted,
                             "scaled_start": [float(v) for v in zr], "cycle": cycle, "checks_before": checks})
-            label = " (t = 0 valve repair)" if cycle == 0 else " (t = 0 valve repair after the scan)"
+            label = REPAIR_LABEL if cycle == 0 else REPAIR_AFTER_SCAN_LABEL
             phases += [(ph._replace(name=ph.name + label), 0) for ph in rr.phases]
             if adopted:
                 z, final_cost, repaired = rr.z[0], c_new, True
@@ -1012,7 +1012,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             zs[i] = v
             rs, c_new, n, stop = refit_last_stage(pr, zs, method, progress, batch)
             scan_solves += n
-            phases += [(ph._replace(name=ph.name + " (scan refit)"), 0) for ph in rs.phases]
+            phases += [(ph._replace(name=ph.name + SCAN_REFIT_LABEL), 0) for ph in rs.phases]
             rnd["refit"] = {"cost_before": final_cost, "cost_after": _finite_or_none(c_new), "adopted": bool(c_new < final_cost)}
             if not c_new < final_cost:
                 break
@@ -1031,7 +1031,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
             zs[i] = RELEASE_TO
             rs, c_new, n, stop = refit_last_stage(pr, zs, method, progress, batch)
             scan_solves += n
-            phases += [(ph._replace(name=ph.name + " (release from a bound)"), 0) for ph in rs.phases]
+            phases += [(ph._replace(name=ph.name + RELEASE_LABEL), 0) for ph in rs.phases]
             ok = bool(c_new < final_cost)
             scan_rec["releases"].append({"unknown": names[i], "scaled_from": float(z[i]), "scaled_to": RELEASE_TO,
                                          "cost_before": final_cost, "cost_after": _finite_or_none(c_new),
@@ -1164,9 +1164,14 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     return out
 
 
+#: What :func:`run_estimate` appends to the names of its refits' phases.
+REPAIR_LABEL = " (t = 0 valve repair)"
+REPAIR_AFTER_SCAN_LABEL = " (t = 0 valve repair after the scan)"
+SCAN_REFIT_LABEL = " (scan refit)"
+RELEASE_LABEL = " (release from a bound)"
 #: The refit stages of :func:`run_estimate`, by the label its phases' names end with.
-REFIT_STAGES = {" (t = 0 valve repair)": "valve repair", " (t = 0 valve repair after the scan)": "valve repair",
-                " (scan refit)": "scan refit", " (release from a bound)": "release from a bound"}
+REFIT_STAGES = {REPAIR_LABEL: "valve repair", REPAIR_AFTER_SCAN_LABEL: "valve repair",
+                SCAN_REFIT_LABEL: "scan refit", RELEASE_LABEL: "release from a bound"}
 
 
 def stage_times(screen_time: dict, phases, scan_s: float, at_estimate_s: float) -> dict[str, float]:
