@@ -46,13 +46,16 @@ def main() -> None:
     ap.add_argument("--weights", default="range", choices=("range", "noise"),
                     help="cvfit estimate --weights (default range: the rule every stored result ran under, so their "
                          "commands reproduce them; noise writes ..._weights-noise)")
+    ap.add_argument("--rescue-starts", type=int, default=16,
+                    help="cvfit estimate --rescue-starts (runs stored before the option existed: 0, written ..._rescue-0)")
     ap.add_argument("--tables-from", default=None,
                     help="a results JSON of this script: rewrite its tables from the stored fits, run nothing")
     a = ap.parse_args()
     if a.tables_from:
         stored = json.loads(Path(a.tables_from).read_text())
         args = argparse.Namespace(**{"initial_volumes": "measured", "initial_p_pat": "estimated",
-                                     "initial_p_sat": "measured", "weights": "range", **stored["args"],
+                                     "initial_p_sat": "measured", "weights": "range", "rescue_starts": 0,
+                                     **stored["args"],
                                      "tables_from": a.tables_from})
         if any("cost_truth" not in r for r in stored["runs"]):  # runs from before it was recorded
             for r in stored["runs"]:
@@ -77,9 +80,13 @@ def main() -> None:
     for seed in range(a.seeds):
         pat = synthesize(case, a.dataset, seed)
         r = run_estimate(pat, params, a.method, start=a.start, volumes=a.initial_volumes, p_pat=a.initial_p_pat,
-                         p_sat=a.initial_p_sat, weights=a.weights)
+                         p_sat=a.initial_p_sat, weights=a.weights, rescue_starts=a.rescue_starts)
         cost_truth = r["cost_at_truth"]
-        runs.append({"seed": seed, "cost": r["cost"], "cost_truth": cost_truth, "rows": [
+        rs = r["rescue"]
+        runs.append({"seed": seed, "cost": r["cost"], "cost_truth": cost_truth, "wall_s": r["timing_s"]["total"],
+                     "goodness_of_fit": r["goodness_of_fit"],
+                     "rescue": None if rs is None else {k: rs[k] for k in ("trigger", "attempts", "adopted", "cost_after")},
+                     "rows": [
             {k: row[k] for k in ("name", "estimate", "truth", "ci95", "identifiable", "ape_percent")}
             for row in r["parameters"]]})
         inside = {row["name"]: row["ci95"][0] <= row["truth"] <= row["ci95"][1] for row in r["parameters"]}
@@ -117,7 +124,9 @@ def write(a, runs, wall, commit) -> None:
             + ("" if a.initial_p_pat == "tied" else f"_p-pat-{a.initial_p_pat}")
             # the files of the runs before --initial-p-sat existed (measured) keep their names
             + ("" if a.initial_p_sat == "measured" else f"_p-sat-{a.initial_p_sat}")
-            + ("" if a.weights == "range" else f"_weights-{a.weights}"))
+            + ("" if a.weights == "range" else f"_weights-{a.weights}")
+            # a rescue needs a failed goodness-of-fit test, so only under noise weights can it change a fit
+            + ("" if a.weights == "range" or a.rescue_starts == 16 else f"_rescue-{a.rescue_starts}"))
     if wall is None and (out / f"{stem}.md").exists():  # a rewrite keeps the run's wall time
         import re
 
@@ -125,7 +134,7 @@ def write(a, runs, wall, commit) -> None:
         wall = None if m is None else 60 * float(m.group(1))
     lines = [f"# Coverage of 95 % intervals: {a.case}, {a.dataset}, {a.method} from `{a.start}`, params `{a.params}`, initial volumes `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`, P_SAT(0) `{a.initial_p_sat}`, weights `{a.weights}`", "",
              f"Command: `python benchmarks/coverage.py --case {a.case} --dataset {a.dataset} --seeds {a.seeds} "
-             f"--method {a.method} --start {a.start} --params {a.params} --initial-volumes {a.initial_volumes} --initial-p-pat {a.initial_p_pat} --initial-p-sat {a.initial_p_sat} --weights {a.weights}` · commit {commit} · {platform.machine()} "
+             f"--method {a.method} --start {a.start} --params {a.params} --initial-volumes {a.initial_volumes} --initial-p-pat {a.initial_p_pat} --initial-p-sat {a.initial_p_sat} --weights {a.weights} --rescue-starts {a.rescue_starts}` · commit {commit} · {platform.machine()} "
              f"{os.cpu_count()} cores · cvfit {cvfit.__version__} · "
              + (f"{wall / 60:.1f} min." if wall is not None else "wall time not stored.")
              + (f" Tables rewritten from `{Path(a.tables_from).name}` by `benchmarks/coverage.py --tables-from`."
@@ -148,6 +157,16 @@ def write(a, runs, wall, commit) -> None:
                         f"`coverage % (cost ≤ truth)` counts only the other {len(good)}.", ""]
         lines[-2] = lines[-2].replace("| stated SD % |", "| stated SD % | coverage % (cost ≤ truth) |")
         lines[-1] += "---|"
+    if any(r.get("goodness_of_fit") for r in runs):
+        rescued = [r for r in runs if r.get("rescue")]
+        p = [r["goodness_of_fit"]["p_value"] for r in runs]
+        lines[-2:-2] = [f"Goodness of fit (chi-square, `cvfit estimate`'s `goodness_of_fit`): p from {min(p):.2g} to "
+                        f"{max(p):.2g}; {sum(not r['goodness_of_fit']['passed'] for r in runs)} of {n} reported fits "
+                        f"fail it. Rescued (the `--start` fit failed it): {len(rescued)} of {n}"
+                        + (": " + "; ".join(
+                            f"seed {r['seed']} {r['rescue']['trigger']['cost']:.1f} (p {r['rescue']['trigger']['p_value']:.1g})"
+                            f" -> {r['cost']:.1f} after {len(r['rescue']['attempts'])} fit(s), {r['wall_s']:.0f} s"
+                            for r in rescued) if rescued else "") + ".", ""]
     cover = {}
     for i, nme in enumerate(names):
         rows = [r["rows"][i] for r in runs]

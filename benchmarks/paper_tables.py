@@ -175,6 +175,8 @@ def run_cell(task: dict) -> dict:
             "stopped_by": [ph["stopped_by"] for ph in r["phases"]],
             "history_mse": [c / n_res for c in r["cost_history"]] if seed in (0, None) else None,
             "scan_summary": scan_sum,
+            "goodness_of_fit": r["goodness_of_fit"],
+            "rescue": None if r["rescue"] is None else {k: r["rescue"][k] for k in ("trigger", "attempts", "adopted")},
             "commit": task["commit"]}
 
 
@@ -204,7 +206,18 @@ def covered(r: dict, a) -> bool:
     """Whether stored fit ``r`` was run under the rules the tables of this invocation cover."""
     return (same_rules(r, a) and lbfgs_rule(r) == current_lbfgs_rule(r["method"])
             and valve_rule(r) in (None, a.valve_check) and scan_rule(r) == a.scan and psat_rule(r) == a.initial_p_sat
-            and weights_rule(r) == a.weights)
+            and weights_rule(r) == a.weights and rescue_unchanged(r))
+
+
+def rescue_unchanged(r: dict) -> bool:
+    """Whether ``cvfit estimate``'s goodness-of-fit rescue (``--rescue-starts``, on by default)
+    leaves stored fit ``r`` as it is: it ran with the rescue, or the rescue would not have run --
+    no test without noise weights, and none for a fit that passes it."""
+    from cvfit.uncertainty import goodness_of_fit
+
+    if "rescue" in r or weights_rule(r) != "noise":
+        return True
+    return goodness_of_fit(r["cost"], r["n_residuals"], len(r["ape"]))["passed"]
 
 
 #: Marks a cell whose fits were all stored under an older rule -- before ``--valve-check``

@@ -206,6 +206,7 @@ def estimate(
     weights: Annotated[str, typer.Option("--weights", help="How each channel's residuals are scaled: noise (divided by the channel's noise_sd: the cost is the chi-square and the fit the maximum-likelihood estimate), range (divided by the channel's measured max - min, the study's eq. 20) or auto (noise when every channel states noise_sd, else range).")] = "auto",
     valve_check: Annotated[str, typer.Option("--valve-check", help="The mitral and tricuspid valves at t = 0 (end-diastole, when they close): each fit's model flow there is checked against the flow channel's first sample. repair: where it misses by more than 4 noise SDs, set the atrium's initial volume so the valve law gives the measured flow, refit from there and keep the lower cost; report: check only.")] = "repair",
     scan: Annotated[int, typer.Option("--scan", help="After the fit, each unknown in turn is set to SCAN values spread over its bounds, the others held; where one lowers the cost by more than 0.1 %, the method's last stage refits from there and the lower cost is kept (up to 3 rounds); then each unknown left within 1e-3 (scaled) of a bound is refitted from the middle of its bounds, the lower cost kept. An estimate these moved gets the valve check again (up to 3 cycles). 0: no scan, no release.")] = 16,
+    rescue_starts: Annotated[int, typer.Option("--rescue-starts", help="Under noise weights each fit gets the chi-square goodness-of-fit test (p = P(chi2 with n - k degrees of freedom >= cost) >= 1e-3). A fit that fails it with fewer --starts than this is fitted again: this many Latin-hypercube starts are screened as --starts screens them, and the whole estimate runs from the best, then the next, until one passes (at most 4); the lowest cost is reported. 0: no rescue.")] = 16,
     rtol: Annotated[float, typer.Option("--rtol", help="ODE relative tolerance.")] = 1e-6,
     atol: Annotated[float, typer.Option("--atol", help="ODE absolute tolerance.")] = 1e-6,
     out: Annotated[str, typer.Option("--out", "-o", help="JSON results file, or - for stdout; with several patients an existing directory (one <id>.json each + summary.json) or -.")] = "-",
@@ -233,10 +234,11 @@ def estimate(
             raise InputError(f"--seed: must be >= 0, got {seed}")
         if starts < 1 or starts > 256:
             raise InputError(f"--starts: must be in 1..256, got {starts}")
-        from .estimate import (check_flows, check_keep, check_p_pat, check_p_sat, check_scan, check_valve_check,
-                               check_volumes, check_weights)
+        from .estimate import (check_flows, check_keep, check_p_pat, check_p_sat, check_rescue, check_scan,
+                               check_valve_check, check_volumes, check_weights)
 
         check_keep(starts, keep)
+        check_rescue(rescue_starts)
         check_valve_check(valve_check)
         check_scan(scan)
         check_flows(initial_flows)
@@ -271,7 +273,7 @@ def estimate(
                                     opts=SolverOptions(rtol=rtol, atol=atol), starts=starts, flows=initial_flows,
                                     volumes=initial_volumes, p_pat=initial_p_pat, keep=keep,
                                     valve_check=valve_check, scan=scan, p_sat=initial_p_sat,
-                                    weights=weights)
+                                    weights=weights, rescue_starts=rescue_starts)
         if not several:
             emit(results[0], out, plot, quiet, plot_estimate, print_estimate)
             return
@@ -295,7 +297,9 @@ def summary_row(r: dict) -> dict:
     """One line of the several-patients summary: the elastances with their intervals."""
     rows = {x["name"]: x for x in r["parameters"]}
     row = {"patient": r["patient"], "cost": r["cost"], "mape_percent": r["mape_percent"],
-           "wall_s": r["timing_s"]["total"], "stopped_by": r["stopped_by"]}
+           "wall_s": r["timing_s"]["total"], "stopped_by": r["stopped_by"],
+           "goodness_of_fit_p": None if r.get("goodness_of_fit") is None else r["goodness_of_fit"]["p_value"],
+           "rescued": r.get("rescue") is not None and r["rescue"]["adopted"]}
     for n in ("E_lv_s", "E_lv_d"):
         row[n] = r["elastances"][n]
         if n in rows:

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import model, solve
+from . import model, solve, uncertainty
 from . import registry as reg
 from .schema import InputError, Patient
 
@@ -626,8 +626,6 @@ def at_estimate(patient: Patient, pr: Problem, names, theta, z, ic: InitialState
     """Outputs at the estimate and its confidence intervals / identifiability
     (:mod:`cvfit.uncertainty`), including the error of the measured initial state where its SDs
     are known -- all from one sensitivity solve. Returns (ys (n_t, n_out), Uncertainty)."""
-    from . import uncertainty
-
     dirs = np.array([d for d, _ in ic.errors]).reshape(-1, len(reg.STATES))
     ys, r, J, J_ic, result = jax.jit(jacobians_at)(jnp.asarray(z), pr, jnp.asarray(dirs))
     solve.check(result, "model solve at the estimate")
@@ -919,17 +917,119 @@ def refit_last_stage(pr: Problem, z0, method: str, progress=None, batch: str = "
     return rr, c, sum(int(np.sum(ph.evaluations)) for ph in rr.phases), stop
 
 
+#: Latin-hypercube starts the rescue screens (``--rescue-starts``; 0: no rescue) and the most of
+#: them it fits, in the screen's order, until one passes the goodness-of-fit test
+#: (:func:`rescue`). On the 6 mitral regurgitation D2 files whose lm fit from `mid` fails it
+#: (seeds 22, 26, 30, 36, 38, 47, noise weights), the best of 8 screened starts reached the
+#: truth's basin on 5; on seed 38 the 3 best of those 8 did not, the best of 16 did.
+RESCUE_STARTS = 16
+RESCUE_FITS = 4
+
+
+def check_rescue(starts: int) -> None:
+    """InputError unless ``starts`` is 0 (no rescue) or in 2..256."""
+    if starts != 0 and not 2 <= starts <= 256:
+        raise InputError(f"--rescue-starts: must be 0 (no rescue) or in 2..256, got {starts}")
+
+
 def run_estimate(patient: Patient, params, method: str, start: str = "nominal", seed: int | None = None,
                  opts: solve.SolverOptions = solve.SolverOptions(), progress=None, starts: int = 1,
                  batch: str = "parallel", flows: str = "quasi-steady", volumes: str = "estimated",
                  p_pat: str = "tied", keep: int | None = None, valve_check: str = "repair",
-                 scan: int = SCAN_POINTS, p_sat: str = "estimated", weights: str = "auto") -> dict:
+                 scan: int = SCAN_POINTS, p_sat: str = "estimated", weights: str = "auto",
+                 rescue_starts: int = RESCUE_STARTS) -> dict:
     """The whole estimate as a JSON-ready dict. ``starts`` > 1: ``start`` then a Latin
     hypercube (:func:`starting_points`); with ``keep`` < ``starts`` (default: 2) only the
     ``keep`` chosen by the screen (:func:`screen_starts`) are fitted, each from its starting
     point, ``keep`` >= ``starts`` fits every start. ``valve_check``: :data:`VALVE_CHECKS`.
     ``scan``: points per unknown of the coordinate scan after the fit (:data:`SCAN_POINTS`; 0:
-    none). ``weights``: :data:`RESIDUAL_WEIGHTS`."""
+    none). ``weights``: :data:`RESIDUAL_WEIGHTS`. Under noise weights the fit gets the
+    chi-square test (:func:`cvfit.uncertainty.goodness_of_fit`, ``goodness_of_fit`` in the
+    output); one that fails it with fewer than ``rescue_starts`` starts is rescued
+    (:func:`rescue`; 0: never)."""
+    import time
+
+    t_all = time.perf_counter()
+    check_rescue(rescue_starts)
+    kw = dict(start=start, seed=seed, opts=opts, progress=progress, batch=batch, flows=flows, volumes=volumes,
+              p_pat=p_pat, valve_check=valve_check, scan=scan, p_sat=p_sat, weights=weights)
+    out = _estimate_once(patient, params, method, starts=starts, keep=keep, **kw)
+    gof = out["goodness_of_fit"]
+    if gof is None or gof["passed"] or rescue_starts <= starts:
+        out["rescue"] = None
+        return out
+    return rescue(patient, params, method, out, rescue_starts, t_all, **kw)
+
+
+def rescue(patient: Patient, params, method: str, first: dict, n_starts: int, t_all: float, **kw) -> dict:
+    """A fit that failed the goodness-of-fit test, fitted again from other starts: the
+    multi-start screen (:func:`screen_starts`) over ``--start`` and ``n_starts`` Latin-hypercube
+    points (:func:`starting_points`), then the whole estimate (fit, valve repair, scan,
+    release) from each screened point in the screen's order -- the ``--start`` point excepted,
+    ``first`` is its fit -- until one passes the test, at most :data:`RESCUE_FITS`. The output
+    is the lowest-cost estimate's, with ``rescue`` saying what was tried; its ``phases``,
+    iterations, solves and times count every fit."""
+    import time
+
+    from . import fit as F
+
+    params = list(params)
+    pr, _ = build_problem(patient, params, kw["opts"], kw["flows"], kw["volumes"], kw["p_pat"], kw["p_sat"],
+                          kw["weights"])
+    Z0 = starting_points(pr, params, kw["start"], kw["seed"], n_starts + 1)
+    t_s = time.perf_counter()
+    _, scr = screen_starts(pr, Z0, 2, kw["progress"], kw["batch"])
+    screen_wall = time.perf_counter() - t_s
+    c = scr.history[-1] if len(scr.history) else np.full(Z0.shape[0], np.inf)
+    c = np.where(np.isfinite(c), c, np.inf)
+    order = 1 + np.argsort(c[1:], kind="stable")
+    runs, attempts = [first], []
+    for j in order[:RESCUE_FITS]:
+        j = int(j)
+        r = _estimate_once(patient, params, method, starts=1, keep=None, z_start=Z0[j], **kw)
+        g = r["goodness_of_fit"]
+        attempts.append({"start": j, "screen_cost": _finite_or_none(c[j]), "cost": r["cost"], "p_value": g["p_value"],
+                         "passed": g["passed"], "seconds": r["timing_s"]["total"]})
+        runs.append(r)
+        if g["passed"]:
+            break
+    b = int(np.argmin([r["cost"] for r in runs]))
+    out = dict(runs[b])
+    screen_s = {"compile": sum(ph.compile_s for ph in scr.phases), "run": sum(ph.run_s for ph in scr.phases)}
+    out["rescue"] = {
+        "trigger": {"cost": first["cost"], "p_value": first["goodness_of_fit"]["p_value"],
+                    "p_limit": first["goodness_of_fit"]["p_limit"]},
+        "starts_screened": n_starts, "screen_iterations": F.SCREEN_ITERATIONS, "screen_wall_s": screen_wall,
+        "screen_costs": [_finite_or_none(v) for v in c], "scaled_starts": [[float(v) for v in row] for row in Z0],
+        "max_fits": RESCUE_FITS, "attempts": attempts, "adopted": b > 0,
+        "reported": "the --start fit" if b == 0 else f"the fit from rescue start {attempts[b - 1]['start']}",
+        "cost_before": first["cost"], "cost_after": out["cost"],
+    }
+    # every fit's phases and time: the reported one's own first, then the others'
+    order_runs = [b] + [i for i in range(len(runs)) if i != b]
+    out["phases"] = [dict(ph, name=("" if i == 0 else f"rescue start {attempts[i - 1]['start']}: ") + ph["name"])
+                     for i in order_runs for ph in runs[i]["phases"]]
+    out["iterations"] = int(sum(ph["iterations"] for ph in out["phases"]))
+    out["function_evaluations"] = int(sum(ph["evaluations"] for ph in out["phases"]))
+    out["multistart"] = dict(out["multistart"], model_solves_all_starts=int(
+        sum(r["multistart"]["model_solves_all_starts"] for r in runs)
+        + sum(int(np.sum(ph.evaluations)) for ph in scr.phases)))
+    stages = {k: sum(r["timing_s"]["by_stage"].get(k, 0.0) for r in runs) for k in runs[b]["timing_s"]["by_stage"]}
+    stages["screen"] += screen_s["compile"] + screen_s["run"]
+    out["timing_s"] = {"compile": float(sum(r["timing_s"]["compile"] for r in runs) + screen_s["compile"]),
+                       "run": float(sum(r["timing_s"]["run"] for r in runs) + screen_s["run"]),
+                       "by_stage": stages, "total": time.perf_counter() - t_all}
+    return out
+
+
+def _estimate_once(patient: Patient, params, method: str, start: str = "nominal", seed: int | None = None,
+                   opts: solve.SolverOptions = solve.SolverOptions(), progress=None, starts: int = 1,
+                   batch: str = "parallel", flows: str = "quasi-steady", volumes: str = "estimated",
+                   p_pat: str = "tied", keep: int | None = None, valve_check: str = "repair",
+                   scan: int = SCAN_POINTS, p_sat: str = "estimated", weights: str = "auto",
+                   z_start=None) -> dict:
+    """:func:`run_estimate` without the rescue; ``z_start``: one scaled starting point to fit
+    from instead of ``start``'s (``starts`` must be 1)."""
     import time
 
     from . import fit as F
@@ -945,7 +1045,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     check_scan(scan)
     keep = min(DEFAULT_KEEP if keep is None else keep, starts)
     pr, ic = build_problem(patient, params, opts, flows, volumes, p_pat, p_sat, weights)
-    Z0 = starting_points(pr, params, start, seed, starts)
+    Z0 = starting_points(pr, params, start, seed, starts) if z_start is None else np.asarray(z_start, float)[None]
     kept, scr = np.arange(starts), None
     if keep < starts:
         kept, scr = screen_starts(pr, Z0, keep, progress, batch)
@@ -1108,6 +1208,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
         "cost": final_cost,
         "mse": final_cost / n_res,
         "n_residuals": n_res,
+        "goodness_of_fit": uncertainty.goodness_of_fit(final_cost, n_res, len(names)) if pr.weights == "noise" else None,
         "cost_at_truth": None,
         "cost_history": [float(c) for c in history],
         "phases": [{"name": ph.name, "iterations": int(ph.iterations[j]), "evaluations": int(ph.evaluations[j]),
@@ -1179,7 +1280,9 @@ def stage_times(screen_time: dict, phases, scan_s: float, at_estimate_s: float) 
     ``fit`` (the method's own phases), each refit stage of :data:`REFIT_STAGES`, ``scan solves``
     (the coordinate scan's plain solves) and ``at the estimate`` (its sensitivity solve and
     intervals). :func:`run_estimate` adds ``cost at the truth`` when the file has one; the rest
-    of ``total`` is building the problem, the valve checks and the output."""
+    of ``total`` is building the problem, the valve checks and the output. A stage that runs
+    several starts at once (the screen; the fit with ``--starts`` and ``--batch parallel``)
+    counts each start's seconds, so on 2 cores it can exceed its wall time."""
     out = {"screen": float(screen_time["compile"] + screen_time["run"]), "fit": 0.0}
     out.update({v: 0.0 for v in REFIT_STAGES.values()})
     for ph, _ in phases:

@@ -211,6 +211,22 @@ def print_estimate(res: dict) -> None:
             f"{res['iterations']} iterations, "
             f"{res['function_evaluations']} model solves; stopped: {res['stopped_by']}; "
             f"time {tm['total']:.1f} s (compile {tm['compile']:.1f} s, run {tm['run']:.1f} s)", highlight=False)
+    gof = res.get("goodness_of_fit")
+    if gof is not None:
+        verdict = "passed" if gof["passed"] else "[bold]failed[/]"
+        c.print(f"goodness of fit: chi-square {gof['chi_square']:.5g} on {gof['dof']} degrees of freedom, "
+                f"p = {gof['p_value']:.2g} ({verdict}: limit {gof['p_limit']:g})", highlight=False)
+    rs = res.get("rescue")
+    if rs is not None:
+        tried = "; ".join(f"#{a['start']} (screen {a['screen_cost']:.3g}) -> {a['cost']:.5g}, p = {a['p_value']:.2g}"
+                          for a in rs["attempts"])
+        c.print(f"rescue: the --start fit (cost {rs['trigger']['cost']:.5g}, p = {rs['trigger']['p_value']:.2g}) failed the "
+                f"test; {rs['starts_screened']} Latin-hypercube starts screened, fitted from {tried}; reported: "
+                f"{rs['reported']}", highlight=False)
+    if gof is not None and not gof["passed"]:
+        c.print("[bold]! goodness of fit:[/] the cost is above what the stated noise allows: a local minimum, noise_sd "
+                "understated, or a model that does not describe these data; the intervals assume none of these "
+                "(try --starts 32)", highlight=False)
     if tm.get("by_stage"):
         c.print("time by stage (compile + run): " + ", ".join(f"{k} {v:.1f} s" for k, v in tm["by_stage"].items() if v > 0),
                 highlight=False)
@@ -273,7 +289,7 @@ def plot_estimate(res: dict, path: str) -> None:
 def print_summary(rows: list) -> None:
     """Several patients: the LV elastances with their 95 % intervals, one line each."""
     t = Table(title=f"cvfit estimate: {len(rows)} patients")
-    for col in ("patient", "E_lv_s", "95 % CI", "E_lv_d", "95 % CI", "cost", "MAPE %", "s"):
+    for col in ("patient", "E_lv_s", "95 % CI", "E_lv_d", "95 % CI", "cost", "fit p", "MAPE %", "s"):
         t.add_column(col, justify="left" if col == "patient" else "right")
 
     def ci(row, n):
@@ -282,6 +298,8 @@ def print_summary(rows: list) -> None:
 
     for row in rows:
         mape = row.get("mape_percent")
+        p = row.get("goodness_of_fit_p")
+        p_txt = "-" if p is None else f"{p:.2g}" + (" (rescued)" if row.get("rescued") else "")
         t.add_row(row["patient"], f"{row['E_lv_s']:.4g}", ci(row, "E_lv_s"), f"{row['E_lv_d']:.4g}", ci(row, "E_lv_d"),
-                  f"{row['cost']:.4g}", "-" if mape is None else f"{mape:.2f}", f"{row['wall_s']:.1f}")
+                  f"{row['cost']:.4g}", p_txt, "-" if mape is None else f"{mape:.2f}", f"{row['wall_s']:.1f}")
     Console(stderr=True, width=max(110, Console(stderr=True).width)).print(t)

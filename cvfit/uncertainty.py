@@ -34,6 +34,13 @@ Z95 = 1.959963984540054
 RCOND = 1e-10
 REL_WIDTH = 0.5
 CORR = 0.95
+#: p-value below which a noise-weighted fit fails :func:`goodness_of_fit`. Over the stored
+#: noise-weighted lm fits of 50 seeds each (benchmarks/results/coverage_*_weights-noise.json:
+#: healthy D2 / D3, aortic stenosis D2, mitral regurgitation D2) the 194 fits at or below the
+#: truth's cost have p >= 0.062 and the 6 above it (one local minimum, 1.48-1.68 x the truth's
+#: cost) p <= 1.2e-11; a fit at the global minimum of a correct model fails with probability
+#: ~ this limit.
+GOF_P_LIMIT = 1e-3
 
 
 class Uncertainty(NamedTuple):
@@ -66,6 +73,24 @@ def covariance(J: np.ndarray, sigma2: np.ndarray, J_nuisance: np.ndarray | None 
     null = Vt[~keep]  # unconstrained directions
     unresolved = np.any(np.abs(null) > 1e-6, axis=0) if null.size else np.zeros(J.shape[1], dtype=bool)
     return cov, unresolved
+
+
+def goodness_of_fit(chi_square: float, n_residuals: int, k: int, p_limit: float = GOF_P_LIMIT) -> dict:
+    """The chi-square test of a noise-weighted fit. With every residual divided by its noise
+    SD, the cost at the global minimum of a correct model is ~ chi^2 with ``n - k`` degrees of
+    freedom (``n`` residuals, ``k`` unknowns; linearised, bounds inactive), so
+
+        p = P(chi^2_{n-k} >= cost)            (scipy.stats.chi2.sf)
+
+    ``passed`` is ``p >= p_limit``. A fit that fails is in a local minimum, or the stated
+    noise SDs are too small, or the model does not describe the data: its intervals, which
+    assume none of these, are not to be trusted."""
+    from scipy.stats import chi2
+
+    dof = int(n_residuals - k)
+    p = float(chi2.sf(chi_square, dof)) if dof > 0 and np.isfinite(chi_square) else float("nan")
+    return {"chi_square": float(chi_square), "dof": dof, "p_value": p, "p_limit": float(p_limit),
+            "passed": bool(p >= p_limit)}
 
 
 def noise_variances(r: np.ndarray, channel_of: np.ndarray, k: int, stated: np.ndarray | None):

@@ -630,6 +630,10 @@ def test_pipe_synth_into_estimate(tmp_path):
     assert st["fit"] > 0 and st["scan solves"] > 0 and st["at the estimate"] > 0
     assert st["cost at the truth"] > 0  # synth writes the truth
     assert sum(st.values()) <= tm["total"], tm
+    gof = res["goodness_of_fit"]  # noise weights (synth states every channel's noise_sd): the chi-square test
+    assert gof["chi_square"] == res["cost"] and gof["dof"] == res["n_residuals"] - len(res["estimated"]) == 484
+    assert gof["passed"] and gof["p_value"] >= U.GOF_P_LIMIT and res["rescue"] is None
+    assert "goodness of fit: chi-square" in " ".join(r.stderr.split())
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert "E_lv_s =" in r.stderr  # the table went to stderr
 
@@ -704,6 +708,7 @@ def test_non_finite_and_negative_volume(tmp_path):
     (["--initial-p-pat", "free"], "--initial-p-pat: unknown rule 'free'"),
     (["--valve-check", "fix"], "--valve-check: unknown rule 'fix'"),
     (["--scan", "1"], "--scan: must be 0 (no scan) or in 2..64, got 1"),
+    (["--rescue-starts", "1"], "--rescue-starts: must be 0 (no rescue) or in 2..256, got 1"),
     (["--initial-p-sat", "free"], "--initial-p-sat: unknown rule 'free'"),
     (["--weights", "flat"], "--weights: unknown rule 'flat'"),
     (["--starts", "4", "--keep", "1"], "--keep: must be >= 2 with --starts > 1"),
@@ -785,6 +790,120 @@ def test_multistart_screen_keeps_the_start_and_the_best_other(noisy_d2, lm_mid_n
     assert final[0] == r1["cost"] and r["cost"] <= r1["cost"]
     assert len(r["cost_history"]) >= r["iterations"]  # a start that stopped first is padded with its last cost
     assert ms["model_solves_all_starts"] >= 4 * (F.SCREEN_ITERATIONS + 1) + r["function_evaluations"]
+
+
+def test_a_local_minimum_fails_the_goodness_of_fit_test_and_is_rescued():
+    """Mitral regurgitation D2 seed 22, two-pass lm from `mid` (noise weights): the --start fit
+    ends in a local minimum -- cost 841.3 against the truth's 542.6, C_AS 0.33 and R_SAT 0.0087
+    (truths 0.08, 0.05) -- and neither the scan nor the release leaves it; chi-square p = 1e-21
+    on 484 degrees of freedom. The rescue's best screened start reaches 530.9 (p = 0.069), C_AS
+    0.04 % off (measured before this test, at the commit that added the rescue). One of 6 such
+    files of 50 (benchmarks/results/coverage_mitral_regurgitation_D2_lm_mid_p-sat-estimated_
+    weights-noise_rescue-0.md)."""
+    pat = _synth("mitral_regurgitation", "--dataset", "D2", "--seed", "22")
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0)
+    rs = r["rescue"]
+    assert rs["trigger"]["p_value"] < 1e-10 and rs["trigger"]["cost"] > 1.4 * r["cost_at_truth"], rs["trigger"]
+    assert rs["adopted"] and rs["attempts"][-1]["passed"] and len(rs["attempts"]) <= E.RESCUE_FITS
+    assert r["goodness_of_fit"]["passed"] and r["cost"] <= r["cost_at_truth"] and r["cost"] == rs["cost_after"]
+    rows = {x["name"]: x for x in r["parameters"]}
+    assert rows["C_AS"]["ape_percent"] < 10 and rows["E_lv_s"]["ape_percent"] < 2, rows["C_AS"]
+    # the --start fit's phases are counted, after the reported fit's own
+    assert r["phases"][0]["name"].startswith(f"rescue start {rs['attempts'][-1]['start']}: ")
+    assert any(not ph["name"].startswith("rescue start") for ph in r["phases"])
+    tm = r["timing_s"]
+    st = tm["by_stage"]  # the screen counts each of its starts' seconds (17 starts on the cores at once)
+    assert st["screen"] > 0 and rs["screen_wall_s"] > 0 and sum(v for k, v in st.items() if k != "screen") <= tm["total"]
+    assert abs(sum(st[k] for k in ("screen", "fit", *E.REFIT_STAGES.values())) - tm["compile"] - tm["run"]) < 1e-6
+
+
+def _fake_rescue(monkeypatch, patient, costs: dict, screen, n: int):
+    """run_estimate's rescue with its screen and fits faked: start ``j``'s whole estimate ends
+    at ``costs[j]`` (504 residuals, 20 unknowns, as healthy D2 with --params paper) and the
+    screen gives ``screen``. Returns the scaled starts, in the rescue's order."""
+    from collections import namedtuple
+    from types import SimpleNamespace
+
+    pr, _ = E.build_problem(patient, PARAMS, weights="noise")
+    Z0 = E.starting_points(pr, PARAMS, "mid", None, n + 1)
+    Phase = namedtuple("Phase", "compile_s run_s evaluations")
+
+    def screen_starts(pr_, Z, keep, progress=None, batch="parallel"):
+        assert np.array_equal(Z, Z0)  # --start and the n Latin-hypercube points
+        return None, SimpleNamespace(history=np.asarray(screen, float)[None], phases=[Phase(1.0, 2.0, np.full(n + 1, 13))])
+
+    def once(patient_, params, method, starts=1, keep=None, z_start=None, **kw):
+        j = 0 if z_start is None else next(i for i in range(n + 1) if np.array_equal(Z0[i], z_start))
+        g = U.goodness_of_fit(costs[j], 504, 20) if kw["weights"] == "noise" else None
+        return {"cost": costs[j], "goodness_of_fit": g, "start_index": j,
+                "phases": [{"name": "LM", "iterations": 10, "evaluations": 11, "stopped_by": "x", "compile_s": 1.0,
+                            "run_s": 4.0}],
+                "multistart": {"model_solves_all_starts": 11},
+                "timing_s": {"compile": 1.0, "run": 4.0, "total": 6.0, "by_stage": {"screen": 0.0, "fit": 5.0}}}
+
+    monkeypatch.setattr(E, "screen_starts", screen_starts)
+    monkeypatch.setattr(E, "_estimate_once", once)
+    return Z0
+
+
+def test_rescue_fits_the_screened_starts_in_order_until_one_passes(monkeypatch, noisy_d2):
+    """The --start fit fails the goodness-of-fit test (cost 800 on 484 degrees of freedom): the
+    other starts are fitted in the screen's order (a failed screen last) until one passes --
+    #3 (790) fails, #4 (470) passes, #6 is never fitted -- and the lowest cost is reported, its
+    phases first, every fit's phases, iterations and times counted."""
+    screen = [0.5, 0.3, np.nan, 0.1, 0.2, 0.4, 0.25]  # order of the others: 3, 4, 6, 1, 5, 2
+    _fake_rescue(monkeypatch, noisy_d2, {0: 800.0, 3: 790.0, 4: 470.0, 6: 460.0}, screen, 6)
+    r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", weights="noise", rescue_starts=6)
+    rs = r["rescue"]
+    assert [(a["start"], a["passed"]) for a in rs["attempts"]] == [(3, False), (4, True)]
+    assert rs["trigger"]["cost"] == 800.0 and rs["adopted"] and r["start_index"] == 4 and r["cost"] == 470.0
+    assert rs["cost_before"] == 800.0 and rs["cost_after"] == 470.0 and rs["screen_costs"][2] is None
+    assert [ph["name"] for ph in r["phases"]] == ["rescue start 4: LM", "LM", "rescue start 3: LM"]
+    assert r["iterations"] == 30 and r["function_evaluations"] == 33
+    assert r["multistart"]["model_solves_all_starts"] == 3 * 11 + 7 * 13
+    tm = r["timing_s"]
+    assert tm["compile"] == 3 * 1.0 + 1.0 and tm["run"] == 3 * 4.0 + 2.0
+    assert tm["by_stage"] == {"screen": 3.0, "fit": 15.0}
+
+
+def test_report_says_what_the_rescue_tried(monkeypatch, noisy_d2, lm_mid_no_repair, capsys):
+    """The rescue's record (from the faked rescue above) and a failed test, printed with a real
+    estimate's table."""
+    screen = [0.5, 0.3, np.nan, 0.1, 0.2, 0.4, 0.25]
+    _fake_rescue(monkeypatch, noisy_d2, {0: 800.0, 3: 790.0, 4: 470.0}, screen, 6)
+    fake = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", weights="noise", rescue_starts=6)
+    from cvfit.report import print_estimate
+
+    print_estimate(dict(lm_mid_no_repair, goodness_of_fit=fake["goodness_of_fit"], rescue=fake["rescue"]))
+    err = " ".join(capsys.readouterr().err.split())
+    assert "goodness of fit: chi-square 470 on 484 degrees of freedom" in err and "(passed" in err
+    p = {c: f"{U.goodness_of_fit(c, 504, 20)['p_value']:.2g}" for c in (800.0, 790.0, 470.0)}
+    assert (f"rescue: the --start fit (cost 800, p = {p[800.0]}) failed the test; 6 Latin-hypercube starts screened, "
+            f"fitted from #3 (screen 0.1) -> 790, p = {p[790.0]}; #4 (screen 0.2) -> 470, p = {p[470.0]}; reported: the "
+            "fit from rescue start 4") in err, err
+    assert "! goodness of fit" not in err
+    print_estimate(dict(lm_mid_no_repair, goodness_of_fit=U.goodness_of_fit(800.0, 504, 20), rescue=None))
+    err = " ".join(capsys.readouterr().err.split())
+    assert "(failed: limit 0.001)" in err and "! goodness of fit: the cost is above what the stated noise allows" in err
+
+
+@pytest.mark.parametrize("costs,weights,rescue_starts,attempts,reported", [
+    # every fit fails: at most RESCUE_FITS, the lowest cost reported
+    ({0: 800.0, 1: 700.0, 2: 900.0, 3: 650.0, 4: 750.0, 5: 600.0, 6: 620.0}, "noise", 6, [3, 4, 6, 1], 6),
+    ({0: 800.0, 1: 900.0, 2: 900.0, 3: 900.0, 4: 900.0, 5: 900.0, 6: 900.0}, "noise", 6, [3, 4, 6, 1], 0),
+    ({0: 470.0}, "noise", 6, None, 0),  # passed: no rescue
+    ({0: 800.0}, "noise", 0, None, 0),  # --rescue-starts 0
+    ({0: 800.0}, "range", 6, None, 0),  # no test without noise weights
+])
+def test_rescue_when_and_what(monkeypatch, noisy_d2, costs, weights, rescue_starts, attempts, reported):
+    _fake_rescue(monkeypatch, noisy_d2, costs, [0.5, 0.3, np.nan, 0.1, 0.2, 0.4, 0.25], 6)
+    r = E.run_estimate(noisy_d2, PARAMS, "lm", start="mid", weights=weights, rescue_starts=rescue_starts)
+    assert r["start_index"] == reported
+    if attempts is None:
+        assert r["rescue"] is None
+    else:
+        assert [a["start"] for a in r["rescue"]["attempts"]] == attempts and len(attempts) == E.RESCUE_FITS
+        assert r["cost"] == min(costs[j] for j in [0, *attempts]) and r["rescue"]["adopted"] == (reported != 0)
 
 
 def test_several_patients_write_one_result_each_and_a_summary(tmp_path):

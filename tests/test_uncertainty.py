@@ -99,3 +99,18 @@ def test_fixed_noisy_inputs_widen_the_intervals_as_analytic():
     cov = sigma**2 * P + G @ np.diag(sw**2) @ G.T
     np.testing.assert_allclose(u.sd, np.sqrt(np.diag(cov)), rtol=1e-10)
     assert np.all(u.sd > u0.sd) and "propagated" in u.noise_model
+
+
+def test_goodness_of_fit_against_the_closed_form_survival_function():
+    """chi^2 with 2 and 4 degrees of freedom: P(X >= x) = exp(-x/2) and exp(-x/2) (1 + x/2)."""
+    for x in (0.5, 3.0, 12.0):
+        g2 = U.goodness_of_fit(x, 22, 20)
+        assert g2["dof"] == 2 and abs(g2["p_value"] - np.exp(-x / 2)) < 1e-12 * max(1, np.exp(-x / 2))
+        g4 = U.goodness_of_fit(x, 24, 20)
+        assert abs(g4["p_value"] - np.exp(-x / 2) * (1 + x / 2)) < 1e-12
+    # the limit: exp(-x/2) = 1e-3 at x = 2 ln 1000
+    edge = 2 * np.log(1 / U.GOF_P_LIMIT)
+    assert U.goodness_of_fit(edge * 0.999, 22, 20)["passed"] and not U.goodness_of_fit(edge * 1.001, 22, 20)["passed"]
+    # no degrees of freedom left, or no finite cost: no p-value, not passed
+    for g in (U.goodness_of_fit(1.0, 20, 20), U.goodness_of_fit(float("inf"), 504, 20)):
+        assert np.isnan(g["p_value"]) and not g["passed"]
