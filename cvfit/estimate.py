@@ -920,8 +920,9 @@ def refit_last_stage(pr: Problem, z0, method: str, progress=None, batch: str = "
 #: Latin-hypercube starts the rescue screens (``--rescue-starts``; 0: no rescue) and the most of
 #: them it fits, in the screen's order, until one passes the goodness-of-fit test
 #: (:func:`rescue`). On the 6 mitral regurgitation D2 files whose lm fit from `mid` fails it
-#: (seeds 22, 26, 30, 36, 38, 47, noise weights), the best of 8 screened starts reached the
-#: truth's basin on 5; on seed 38 the 3 best of those 8 did not, the best of 16 did.
+#: (seeds 22, 26, 30, 36, 38, 47, noise weights), with 16 the first fit passed on all 6, with
+#: 8 on 5 (the second on the sixth); every reported fit below the truth's cost, 36 s a file
+#: either way against ~20 s for one fit (benchmarks/results/rescue_mitral_regurgitation_D2_lm.md).
 RESCUE_STARTS = 16
 RESCUE_FITS = 4
 
