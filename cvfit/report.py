@@ -218,15 +218,15 @@ def print_estimate(res: dict) -> None:
                 f"p = {gof['p_value']:.2g} ({verdict}: limit {gof['p_limit']:g})", highlight=False)
     rs = res.get("rescue")
     if rs is not None:
-        tried = "; ".join(f"#{a['start']} (screen {a['screen_cost']:.3g}) -> {a['cost']:.5g}, p = {a['p_value']:.2g}"
-                          for a in rs["attempts"])
+        tried = "; ".join(f"#{a['start']} (screen {'failed' if a['screen_cost'] is None else format(a['screen_cost'], '.3g')}) "
+                          f"-> {a['cost']:.5g}, p = {a['p_value']:.2g}" for a in rs["attempts"])
         c.print(f"rescue: the --start fit (cost {rs['trigger']['cost']:.5g}, p = {rs['trigger']['p_value']:.2g}) failed the "
                 f"test; {rs['starts_screened']} Latin-hypercube starts screened, fitted from {tried}; reported: "
                 f"{rs['reported']}", highlight=False)
     if gof is not None and not gof["passed"]:
         c.print("[bold]! goodness of fit:[/] the cost is above what the stated noise allows: a local minimum, noise_sd "
                 "understated, or a model that does not describe these data; the intervals assume none of these "
-                "(try --starts 32)", highlight=False)
+                "(check each channel's noise_sd; a wider search: --rescue-starts 64)", highlight=False)
     if tm.get("by_stage"):
         c.print("time by stage (compile + run): " + ", ".join(f"{k} {v:.1f} s" for k, v in tm["by_stage"].items() if v > 0),
                 highlight=False)

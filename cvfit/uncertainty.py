@@ -35,11 +35,11 @@ RCOND = 1e-10
 REL_WIDTH = 0.5
 CORR = 0.95
 #: p-value below which a noise-weighted fit fails :func:`goodness_of_fit`. Over the stored
-#: noise-weighted lm fits of 50 seeds each (benchmarks/results/coverage_*_weights-noise.json:
-#: healthy D2 / D3, aortic stenosis D2, mitral regurgitation D2) the 194 fits at or below the
-#: truth's cost have p >= 0.062 and the 6 above it (one local minimum, 1.48-1.68 x the truth's
-#: cost) p <= 1.2e-11; a fit at the global minimum of a correct model fails with probability
-#: ~ this limit.
+#: noise-weighted fits before the rescue (coverage runs of 50 seeds at 9decc5a, lm: healthy D2
+#: / D3, aortic stenosis D2, mitral regurgitation D2; the paper tables' 130) the fits at or
+#: below the truth's cost have p >= 0.062 and the 6 above it (one local minimum, 1.48-1.68 x
+#: the truth's cost) p <= 1.2e-11 (benchmarks/results/goodness_of_fit.md); a fit at the global
+#: minimum of a correct model fails with probability ~ this limit.
 GOF_P_LIMIT = 1e-3
 
 
