@@ -922,7 +922,8 @@ def refit_last_stage(pr: Problem, z0, method: str, progress=None, batch: str = "
 #: (:func:`rescue`). On the 6 mitral regurgitation D2 files whose lm fit from `mid` fails it
 #: (seeds 22, 26, 30, 36, 38, 47, noise weights), with 16 the first fit passed on all 6, with
 #: 8 on 5 (the second on the sixth); every reported fit below the truth's cost, 36 s a file
-#: either way against ~20 s for one fit (benchmarks/results/rescue_mitral_regurgitation_D2_lm.md).
+#: either way (benchmarks/results/rescue_mitral_regurgitation_D2_lm.md; the 50-seed coverage
+#: run of that file with the rescue averaged 23 s a file).
 RESCUE_STARTS = 16
 RESCUE_FITS = 4
 
