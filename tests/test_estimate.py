@@ -940,3 +940,14 @@ def test_several_patients_bad_file_fails_before_any_fit(tmp_path, noisy_d2):
     assert r.exit_code == 2 and "bad.json" in r.stderr and list(outdir.iterdir()) == []
     r = runner.invoke(app, ["estimate", str(good), str(good), "--out", str(good), "-q"])
     assert r.exit_code == 2 and "must be an existing directory" in r.stderr
+
+
+def test_rescue_option_says_what_the_code_does():
+    """``--rescue-starts``'s default and help name the constants the rescue runs with."""
+    from typer.main import get_command
+
+    est = get_command(app).commands["estimate"]
+    opt = next(p for p in est.params if p.name == "rescue_starts")
+    assert opt.default == E.RESCUE_STARTS
+    limit = opt.help.split("degrees of freedom >= cost) >= ")[1].split(")")[0]
+    assert f"at most {E.RESCUE_FITS}" in opt.help and float(limit) == U.GOF_P_LIMIT, opt.help
