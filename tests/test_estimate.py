@@ -797,7 +797,7 @@ def test_a_local_minimum_fails_the_goodness_of_fit_test_and_is_rescued():
     ends in a local minimum -- cost 841.3 against the truth's 542.6, C_AS 0.33 and R_SAT 0.0087
     (truths 0.08, 0.05) -- and neither the scan nor the release leaves it; chi-square p = 1e-21
     on 484 degrees of freedom. The rescue's best screened start reaches 530.9 (p = 0.069), C_AS
-    0.04 % off (measured before this test, at the commit that added the rescue). One of 6 such
+    0.04 % off (benchmarks/results/rescue_mitral_regurgitation_D2_lm.md, 67481ec). One of 6 such
     files of 50 (benchmarks/results/coverage_mitral_regurgitation_D2_lm_mid_p-sat-estimated_
     weights-noise_rescue-0.md)."""
     pat = _synth("mitral_regurgitation", "--dataset", "D2", "--seed", "22")
