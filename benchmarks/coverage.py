@@ -48,6 +48,9 @@ def main() -> None:
                          "commands reproduce them; noise writes ..._weights-noise)")
     ap.add_argument("--rescue-starts", type=int, default=16,
                     help="cvfit estimate --rescue-starts (runs stored before the option existed: 0, written ..._rescue-0)")
+    ap.add_argument("--profile", default="wide",
+                    help="cvfit estimate --profile (runs stored before the option existed: none; under noise weights "
+                         "any other rule writes ..._profile-<rule>)")
     ap.add_argument("--tables-from", default=None,
                     help="a results JSON of this script: rewrite its tables from the stored fits, run nothing")
     a = ap.parse_args()
@@ -55,6 +58,7 @@ def main() -> None:
         stored = json.loads(Path(a.tables_from).read_text())
         args = argparse.Namespace(**{"initial_volumes": "measured", "initial_p_pat": "estimated",
                                      "initial_p_sat": "measured", "weights": "range", "rescue_starts": 0,
+                                     "profile": "none",
                                      **stored["args"],
                                      "tables_from": a.tables_from})
         if any("cost_truth" not in r for r in stored["runs"]):  # runs from before it was recorded
@@ -80,14 +84,17 @@ def main() -> None:
     for seed in range(a.seeds):
         pat = synthesize(case, a.dataset, seed)
         r = run_estimate(pat, params, a.method, start=a.start, volumes=a.initial_volumes, p_pat=a.initial_p_pat,
-                         p_sat=a.initial_p_sat, weights=a.weights, rescue_starts=a.rescue_starts)
+                         p_sat=a.initial_p_sat, weights=a.weights, rescue_starts=a.rescue_starts, profile=a.profile)
         cost_truth = r["cost_at_truth"]
         rs = r["rescue"]
         runs.append({"seed": seed, "cost": r["cost"], "cost_truth": cost_truth, "wall_s": r["timing_s"]["total"],
                      "goodness_of_fit": r["goodness_of_fit"],
                      "rescue": None if rs is None else {k: rs[k] for k in ("trigger", "attempts", "adopted", "cost_after")},
+                     "profile": None if not r.get("profile") else {
+                         k: r["profile"].get(k) for k in ("profiled", "rounds", "fits", "seconds", "final")},
                      "rows": [
             {k: row[k] for k in ("name", "estimate", "truth", "ci95", "identifiable", "ape_percent")}
+            | {k: row[k] for k in ("interval", "ci95_linearised") if k in row}
             for row in r["parameters"]]})
         inside = {row["name"]: row["ci95"][0] <= row["truth"] <= row["ci95"][1] for row in r["parameters"]}
         print(f"seed {seed}: E_lv_s {'in' if inside['E_lv_s'] else 'OUT'}, E_lv_d {'in' if inside['E_lv_d'] else 'OUT'}, "
@@ -126,7 +133,9 @@ def write(a, runs, wall, commit) -> None:
             + ("" if a.initial_p_sat == "measured" else f"_p-sat-{a.initial_p_sat}")
             + ("" if a.weights == "range" else f"_weights-{a.weights}")
             # a rescue needs a failed goodness-of-fit test, so only under noise weights can it change a fit
-            + ("" if a.weights == "range" or a.rescue_starts == 16 else f"_rescue-{a.rescue_starts}"))
+            + ("" if a.weights == "range" or a.rescue_starts == 16 else f"_rescue-{a.rescue_starts}")
+            # profiles need noise weights; the files of the runs before --profile existed (none) keep their names
+            + ("" if a.weights == "range" or a.profile == "none" else f"_profile-{a.profile}"))
     if wall is None and (out / f"{stem}.md").exists():  # a rewrite keeps the run's wall time
         import re
 
@@ -134,7 +143,7 @@ def write(a, runs, wall, commit) -> None:
         wall = None if m is None else 60 * float(m.group(1))
     lines = [f"# Coverage of 95 % intervals: {a.case}, {a.dataset}, {a.method} from `{a.start}`, params `{a.params}`, initial volumes `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`, P_SAT(0) `{a.initial_p_sat}`, weights `{a.weights}`", "",
              f"Command: `python benchmarks/coverage.py --case {a.case} --dataset {a.dataset} --seeds {a.seeds} "
-             f"--method {a.method} --start {a.start} --params {a.params} --initial-volumes {a.initial_volumes} --initial-p-pat {a.initial_p_pat} --initial-p-sat {a.initial_p_sat} --weights {a.weights} --rescue-starts {a.rescue_starts}` · commit {commit} · {platform.machine()} "
+             f"--method {a.method} --start {a.start} --params {a.params} --initial-volumes {a.initial_volumes} --initial-p-pat {a.initial_p_pat} --initial-p-sat {a.initial_p_sat} --weights {a.weights} --rescue-starts {a.rescue_starts} --profile {a.profile}` · commit {commit} · {platform.machine()} "
              f"{os.cpu_count()} cores · cvfit {cvfit.__version__} · "
              + (f"{wall / 60:.1f} min." if wall is not None else "wall time not stored.")
              + (f" Tables rewritten from `{Path(a.tables_from).name}` by `benchmarks/coverage.py --tables-from`."
@@ -167,6 +176,23 @@ def write(a, runs, wall, commit) -> None:
                             f"seed {r['seed']} {r['rescue']['trigger']['cost']:.1f} (p {r['rescue']['trigger']['p_value']:.1g})"
                             f" -> {r['cost']:.1f} after {len(r['rescue']['attempts'])} fit(s), {r['wall_s']:.0f} s"
                             for r in rescued) if rescued else "") + ".", ""]
+    profiled = [r for r in runs if r.get("profile") and r["profile"].get("profiled") is not None]
+    if profiled:
+        moved = [r for r in profiled if any(x.get("lower_minimum") and x["lower_minimum"]["adopted"]
+                                            for x in r["profile"].get("rounds") or [])]
+        any_profiled = sum(any(x["profiled"] for x in r["profile"].get("rounds") or []) for r in profiled)
+        lines[-2:-2] = [f"Profiles (`cvfit estimate --profile {a.profile}`): {any_profiled} "
+                        f"of {n} fits profiled at least one unknown, {sum(r['profile'].get('fits') or 0 for r in profiled)} profile fits, "
+                        f"{np.mean([r['profile'].get('seconds') or 0.0 for r in profiled]):.1f} s a file on average. A profile found a lower "
+                        f"minimum and the estimate moved there in {len(moved)} of {n}"
+                        + (": " + "; ".join(f"seed {r['seed']} ("
+                                            + ", ".join(f"{x['lower_minimum']['unknown']} {x['cost']:.1f} -> "
+                                                        f"{x['lower_minimum']['refit_cost']:.1f}"
+                                                        for x in r["profile"].get("rounds") or [] if x.get("lower_minimum"))
+                                            + ")" for r in moved) if moved else "")
+                        + ". `profiled in % of seeds`: the seeds whose reported interval is the profile's.", ""]
+        lines[-2] = lines[-2].replace("| flagged in % of seeds |", "| flagged in % of seeds | profiled in % of seeds |")
+        lines[-1] += "---|"
     cover = {}
     for i, nme in enumerate(names):
         rows = [r["rows"][i] for r in runs]
@@ -177,7 +203,8 @@ def write(a, runs, wall, commit) -> None:
         sd = np.array([100 * (row["ci95"][1] - row["ci95"][0]) / 2 / Z95 / abs(row["truth"]) for row in rows])
         lines.append(f"| {nme} | {100 * cover[nme]:.0f} | {np.median([row['ape_percent'] for row in rows]):.2f} | "
                      f"{np.median(hw):.1f} | {100 * np.mean([not row['identifiable'] for row in rows]):.0f} | "
-                     f"{err.mean():+.2f} | {err.std(ddof=1):.2f} | {sd.mean():.2f} |"
+                     + (f"{100 * np.mean([row.get('interval') == 'profile' for row in rows]):.0f} | " if profiled else "")
+                     + f"{err.mean():+.2f} | {err.std(ddof=1):.2f} | {sd.mean():.2f} |"
                      + ((f" {100 * np.mean([r['rows'][i]['ci95'][0] <= r['rows'][i]['truth'] <= r['rows'][i]['ci95'][1] for r in good]):.0f} |"
                          if good else " – |") if all("cost_truth" in r for r in runs) else ""))
     out.mkdir(parents=True, exist_ok=True)

@@ -207,6 +207,7 @@ def estimate(
     valve_check: Annotated[str, typer.Option("--valve-check", help="The mitral and tricuspid valves at t = 0 (end-diastole, when they close): each fit's model flow there is checked against the flow channel's first sample. repair: where it misses by more than 4 noise SDs, set the atrium's initial volume so the valve law gives the measured flow, refit from there and keep the lower cost; report: check only.")] = "repair",
     scan: Annotated[int, typer.Option("--scan", help="After the fit, each unknown in turn is set to SCAN values spread over its bounds, the others held; where one lowers the cost by more than 0.1 %, the method's last stage refits from there and the lower cost is kept (up to 3 rounds); then each unknown left within 1e-3 (scaled) of a bound is refitted from the middle of its bounds, the lower cost kept. An estimate these moved gets the valve check again (up to 3 cycles). 0: no scan, no release.")] = 16,
     rescue_starts: Annotated[int, typer.Option("--rescue-starts", help="Under noise weights each fit gets the chi-square goodness-of-fit test (p = P(chi2 with n - k degrees of freedom >= cost) >= 1e-3). A fit that fails it with fewer --starts than this is fitted again: this many Latin-hypercube starts are screened as --starts screens them, and the whole estimate runs from the best, then the next, until one passes (at most 4); the lowest cost is reported. 0: no rescue.")] = 16,
+    profile: Annotated[str, typer.Option("--profile", help="Profile-likelihood 95 % intervals (noise weights): each picked unknown is held at values stepping out from the estimate while the others are refitted, and its interval is where the cost stays within 3.84 of the minimum. wide: the unknowns whose linearised interval is wider than +-50 % of the estimate or reaches a bound; all; none; or a comma-separated list of unknowns. A profile point below the estimate's cost is a better fit: the estimate refits from there (at most 2 times).")] = "wide",
     rtol: Annotated[float, typer.Option("--rtol", help="ODE relative tolerance.")] = 1e-6,
     atol: Annotated[float, typer.Option("--atol", help="ODE absolute tolerance.")] = 1e-6,
     out: Annotated[str, typer.Option("--out", "-o", help="JSON results file, or - for stdout; with several patients an existing directory (one <id>.json each + summary.json) or -.")] = "-",
@@ -273,7 +274,7 @@ def estimate(
                                     opts=SolverOptions(rtol=rtol, atol=atol), starts=starts, flows=initial_flows,
                                     volumes=initial_volumes, p_pat=initial_p_pat, keep=keep,
                                     valve_check=valve_check, scan=scan, p_sat=initial_p_sat,
-                                    weights=weights, rescue_starts=rescue_starts)
+                                    weights=weights, rescue_starts=rescue_starts, profile=profile)
         if not several:
             emit(results[0], out, plot, quiet, plot_estimate, print_estimate)
             return

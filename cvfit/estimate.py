@@ -917,6 +917,118 @@ def refit_last_stage(pr: Problem, z0, method: str, progress=None, batch: str = "
     return rr, c, sum(int(np.sum(ph.evaluations)) for ph in rr.phases), stop
 
 
+def check_profile_rule(rule: str, names, weights: str):
+    """The ``--profile`` rule resolved (:func:`cvfit.profile.check_profile`); a list of names or
+    ``all`` under range weights is an InputError (the cost is then no chi-square, so it has no
+    threshold), ``wide`` there profiles nothing."""
+    from . import profile as P
+
+    r = P.check_profile(rule, names)
+    if weights != "noise" and r not in ("wide", "none"):
+        raise InputError("--profile: profile intervals need noise weights (--weights noise, every channel's "
+                         "noise_sd stated): under range weights the cost is no chi-square")
+    return r
+
+
+def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: InitialState, rule, method: str,
+             batch: str = "parallel") -> dict:
+    """Profile-likelihood intervals (:mod:`cvfit.profile`) of the unknowns ``rule`` picks at the
+    estimate ``z`` (noise weights only). Where a profile finds a point below the estimate's cost
+    by :data:`cvfit.profile.PROFILE_GAIN`, the method's last stage refits every unknown from
+    there, the estimate moves to it (its intervals computed again) and the profiles start over,
+    at most :data:`cvfit.profile.PROFILE_ROUNDS` times; the valve check, scan and release are
+    not run again. Returns a dict: ``record`` (the JSON ``profile``: None when nothing was
+    profiled), ``final`` (name -> Profile of the reported estimate), ``moved`` and, if so, the
+    new ``z``, ``cost``, ``ys``, ``unc``, ``histories``, ``stopped_by``; ``phases`` of the
+    refits, ``profile_s`` and ``at_estimate_s`` (the intervals computed again)."""
+    import time
+
+    from . import profile as P
+
+    out = {"record": None, "final": {}, "moved": False, "phases": [], "histories": [], "profile_s": 0.0,
+           "at_estimate_s": 0.0}
+    if rule == "none" or pr.weights != "noise":
+        if rule != "none":
+            out["record"] = {"rule": rule, "profiled": [], "skipped": "range weights: the cost is no chi-square"}
+        return out
+    lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
+    rounds, solves, fits = [], 0, 0
+    for rnd in range(P.PROFILE_ROUNDS + 1):
+        theta = lo + z * (hi - lo)
+        wide = ~np.isfinite(unc.sd) | (uncertainty.Z95 * unc.sd > uncertainty.REL_WIDTH * np.abs(theta))
+        todo = P.selected(rule, list(names), wide, unc.bound_active)
+        done, better = {}, None
+        for i in todo:
+            pf = P.profile_unknown(pr, z, cost, i, (unc.ci_low[i], unc.ci_high[i]), names[i], batch)
+            done[names[i]] = pf
+            out["profile_s"] += pf.seconds
+            solves += pf.lower.solves + pf.upper.solves
+            fits += pf.lower.fits + pf.upper.fits
+            if pf.better is not None:
+                better = (i, pf.better)
+                break  # the others are profiled from the lower minimum
+        rec = {"cost": cost, "profiled": list(done), "lower_minimum": None}
+        rounds.append(rec)
+        if better is None:
+            out["final"] = done
+            break
+        i, (v, c, zv) = better
+        zs = np.array(zv, dtype=float)
+        zs[i] = (v - lo[i]) / (hi[i] - lo[i])
+        rr, c_new, n, stop = refit_last_stage(pr, zs, method, None, batch)
+        solves += n
+        out["phases"] += list(rr.phases)
+        rec["lower_minimum"] = {"unknown": names[i], "value": float(v), "profile_cost": float(c),
+                                "refit_cost": _finite_or_none(c_new), "adopted": bool(c_new < cost)}
+        if not c_new < cost:
+            break
+        z, cost = np.asarray(rr.z[0], dtype=float), c_new
+        out.update(moved=True, z=z, cost=cost, stopped_by=stop)
+        out["histories"].append(rr.history[:, 0])
+        t_s = time.perf_counter()
+        ys, unc = at_estimate(patient, pr, names, lo + z * (hi - lo), z, ic)
+        out["at_estimate_s"] += time.perf_counter() - t_s
+        out.update(ys=ys, unc=unc)
+    final = rounds[-1]["lower_minimum"] is None
+    out["record"] = {
+        "rule": rule if isinstance(rule, str) else ",".join(rule), "threshold": P.PROFILE_DELTA,
+        "profiled": list(out["final"]), "rounds": rounds, "fits": fits, "model_solves": solves,
+        "seconds": out["profile_s"],
+        "final": final,
+        "note": None if final else ("the last round's profile found a lower minimum: the estimate moved there and "
+                                    "its intervals are the linearised ones"),
+    }
+    return out
+
+
+def _profiled_row(row: dict, pf, lower: float, upper: float, sd_inputs: float) -> None:
+    """Put profile ``pf``'s interval into an output row: ``ci95`` becomes it (each side widened in
+    quadrature by the part of the linearised SD due to the measured inputs held in the fit,
+    ``sd_inputs``, and clipped to the bounds), ``ci95_linearised`` keeps the other, ``profile``
+    the points; a side that reaches its bound is flagged."""
+    from . import profile as P
+
+    est = row["estimate"]
+    lo_p, hi_p = pf.interval
+    w = (uncertainty.Z95 * sd_inputs) ** 2 if np.isfinite(sd_inputs) else 0.0
+    lo_c = lo_p if not pf.lower.crossed else max(lower, est - np.sqrt((est - lo_p) ** 2 + w))
+    hi_c = hi_p if not pf.upper.crossed else min(upper, est + np.sqrt((hi_p - est) ** 2 + w))
+    row["ci95_linearised"] = row["ci95"]
+    row["ci95"] = [float(min(lo_c, est)), float(max(hi_c, est))]
+    row["interval"] = "profile"
+    row["profile"] = pf.to_json(P.PROFILE_DELTA)
+    row["bound_active"] = bool(not pf.lower.crossed or not pf.upper.crossed)
+    for s, side in (("lower", pf.lower), ("upper", pf.upper)):
+        if not side.crossed:
+            row["flags"] = row["flags"] + [f"profile: the data do not bound it from {'below' if s == 'lower' else 'above'} "
+                                           f"(the profile stays within {P.PROFILE_DELTA:.2f} of the minimum up to its "
+                                           f"{s} bound)"]
+    if pf.lower.dip or pf.upper.dip:
+        row["flags"] = row["flags"] + ["profile: rises above the threshold and falls back below it further out "
+                                       "(the interval spans both)"]
+    row["identifiable"] = not row["flags"]
+
+
 #: Latin-hypercube starts the rescue screens (``--rescue-starts``; 0: no rescue) and the most of
 #: them it fits, in the screen's order, until one passes the goodness-of-fit test
 #: (:func:`rescue`). On the 6 mitral regurgitation D2 files whose lm fit from `mid` fails it
@@ -939,7 +1051,7 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
                  batch: str = "parallel", flows: str = "quasi-steady", volumes: str = "estimated",
                  p_pat: str = "tied", keep: int | None = None, valve_check: str = "repair",
                  scan: int = SCAN_POINTS, p_sat: str = "estimated", weights: str = "auto",
-                 rescue_starts: int = RESCUE_STARTS) -> dict:
+                 rescue_starts: int = RESCUE_STARTS, profile: str = "wide") -> dict:
     """The whole estimate as a JSON-ready dict. ``starts`` > 1: ``start`` then a Latin
     hypercube (:func:`starting_points`); with ``keep`` < ``starts`` (default: 2) only the
     ``keep`` chosen by the screen (:func:`screen_starts`) are fitted, each from its starting
@@ -948,13 +1060,15 @@ def run_estimate(patient: Patient, params, method: str, start: str = "nominal", 
     none). ``weights``: :data:`RESIDUAL_WEIGHTS`. Under noise weights the fit gets the
     chi-square test (:func:`cvfit.uncertainty.goodness_of_fit`, ``goodness_of_fit`` in the
     output); one that fails it with fewer than ``rescue_starts`` starts is rescued
-    (:func:`rescue`; 0: never)."""
+    (:func:`rescue`; 0: never). ``profile``: which unknowns get a profile-likelihood interval
+    (:data:`cvfit.profile.PROFILE_RULES` or a comma-separated list of names; noise weights only,
+    :func:`profiles`)."""
     import time
 
     t_all = time.perf_counter()
     check_rescue(rescue_starts)
     kw = dict(start=start, seed=seed, opts=opts, progress=progress, batch=batch, flows=flows, volumes=volumes,
-              p_pat=p_pat, valve_check=valve_check, scan=scan, p_sat=p_sat, weights=weights)
+              p_pat=p_pat, valve_check=valve_check, scan=scan, p_sat=p_sat, weights=weights, profile=profile)
     out = _estimate_once(patient, params, method, starts=starts, keep=keep, **kw)
     gof = out["goodness_of_fit"]
     if gof is None or gof["passed"] or rescue_starts <= starts:
@@ -1029,7 +1143,7 @@ def _estimate_once(patient: Patient, params, method: str, start: str = "nominal"
                    batch: str = "parallel", flows: str = "quasi-steady", volumes: str = "estimated",
                    p_pat: str = "tied", keep: int | None = None, valve_check: str = "repair",
                    scan: int = SCAN_POINTS, p_sat: str = "estimated", weights: str = "auto",
-                   z_start=None) -> dict:
+                   z_start=None, profile: str = "wide") -> dict:
     """:func:`run_estimate` without the rescue; ``z_start``: one scaled starting point to fit
     from instead of ``start``'s (``starts`` must be 1)."""
     import time
@@ -1047,6 +1161,8 @@ def _estimate_once(patient: Patient, params, method: str, start: str = "nominal"
     check_scan(scan)
     keep = min(DEFAULT_KEEP if keep is None else keep, starts)
     pr, ic = build_problem(patient, params, opts, flows, volumes, p_pat, p_sat, weights)
+    names = unknown_names(params, pr)
+    profile_rule = check_profile_rule(profile, names, pr.weights)
     Z0 = starting_points(pr, params, start, seed, starts) if z_start is None else np.asarray(z_start, float)[None]
     kept, scr = np.arange(starts), None
     if keep < starts:
@@ -1074,7 +1190,6 @@ def _estimate_once(patient: Patient, params, method: str, start: str = "nominal"
     # (RELEASE_Z); an estimate they moved is checked again (REPAIR_SCAN_CYCLES)
     checks = valve_checks(patient, pr, z)
     repairs = []
-    names = unknown_names(params, pr)
     scan_rec, scan_solves, extra_solves, scan_time = None, 0, 0, 0.0
     if scan:
         scan_rec = {"points": scan, "gain": SCAN_GAIN, "scaled_before": [float(v) for v in z], "rounds": [],
@@ -1160,11 +1275,21 @@ def _estimate_once(patient: Patient, params, method: str, start: str = "nominal"
     theta = lo + z * (hi - lo)
     theta0 = lo + z0 * (hi - lo)
     # at the estimate: fitted channels, inferred LV pressure, intervals (one sensitivity solve)
-    p, x0 = point(jnp.asarray(z), pr)
     truth = patient.truth
     t_s = time.perf_counter()
     ys, unc = at_estimate(patient, pr, names, theta, z, ic)
     at_estimate_time = time.perf_counter() - t_s
+    # the profiles of the unknowns the rule picks; a lower minimum one finds is refitted from
+    prof = profiles(patient, pr, names, z, final_cost, ys, unc, ic, profile_rule, method, batch)
+    if prof["moved"]:
+        z, final_cost, ys, unc = prof["z"], prof["cost"], prof["ys"], prof["unc"]
+        theta = lo + z * (hi - lo)
+        history = np.concatenate([history, *prof["histories"]])
+        stopped_by = prof["stopped_by"]
+        checks = valve_checks(patient, pr, z)
+    phases += [(ph._replace(name=ph.name + PROFILE_LABEL), 0) for ph in prof["phases"]]
+    solves_all += prof["record"].get("model_solves", 0) if prof["record"] else 0
+    p, x0 = point(jnp.asarray(z), pr)
     rows = []
     for i, n in enumerate(names):
         is_par = i < len(params)
@@ -1182,7 +1307,10 @@ def _estimate_once(patient: Patient, params, method: str, start: str = "nominal"
             "bound_active": bool(unc.bound_active[i]),
             "identifiable": not unc.flags[i],
             "flags": unc.flags[i],
+            "interval": "linearised",
         }
+        if n in prof["final"]:
+            _profiled_row(row, prof["final"][n], lo[i], hi[i], unc.sd_inputs[i])
         if truth is not None:
             tv = truth.parameters[n] if is_par else truth.initial_state[n]
             row["truth"] = float(tv)
@@ -1222,6 +1350,7 @@ def _estimate_once(patient: Patient, params, method: str, start: str = "nominal"
         "valve_check": {"rule": valve_check, "limit_sd": VALVE_T0_LIMIT, "at_t0": checks, "repair": repair,
                         "repairs_after_scan": [x for x in repairs if x["cycle"] > 0]},
         "scan": scan_rec,
+        "profile": prof["record"],
         "multistart": {
             "starts": starts,
             "batch": batch,
@@ -1238,7 +1367,8 @@ def _estimate_once(patient: Patient, params, method: str, start: str = "nominal"
         "timing_s": {
             "compile": float(screen_time["compile"] + sum(ph.compile_s for ph, _ in phases)),
             "run": float(screen_time["run"] + sum(ph.run_s for ph, _ in phases)),
-            "by_stage": stage_times(screen_time, phases, scan_time, at_estimate_time),
+            "by_stage": stage_times(screen_time, phases, scan_time, at_estimate_time + prof["at_estimate_s"],
+                                    prof["profile_s"]),
         },
         "initial_state": {s: float(v) for s, v in zip(reg.STATES, np.asarray(x0))},
         "initial_state_source": ic.source,
@@ -1272,16 +1402,19 @@ REPAIR_LABEL = " (t = 0 valve repair)"
 REPAIR_AFTER_SCAN_LABEL = " (t = 0 valve repair after the scan)"
 SCAN_REFIT_LABEL = " (scan refit)"
 RELEASE_LABEL = " (release from a bound)"
+PROFILE_LABEL = " (refit from a profile's lower minimum)"
 #: The refit stages of :func:`run_estimate`, by the label its phases' names end with.
 REFIT_STAGES = {REPAIR_LABEL: "valve repair", REPAIR_AFTER_SCAN_LABEL: "valve repair",
-                SCAN_REFIT_LABEL: "scan refit", RELEASE_LABEL: "release from a bound"}
+                SCAN_REFIT_LABEL: "scan refit", RELEASE_LABEL: "release from a bound",
+                PROFILE_LABEL: "profile refit"}
 
 
-def stage_times(screen_time: dict, phases, scan_s: float, at_estimate_s: float) -> dict[str, float]:
+def stage_times(screen_time: dict, phases, scan_s: float, at_estimate_s: float,
+                profile_s: float = 0.0) -> dict[str, float]:
     """Seconds (compile + run) of each stage of an estimate: ``screen`` (the screened starts),
     ``fit`` (the method's own phases), each refit stage of :data:`REFIT_STAGES`, ``scan solves``
-    (the coordinate scan's plain solves) and ``at the estimate`` (its sensitivity solve and
-    intervals). :func:`run_estimate` adds ``cost at the truth`` when the file has one; the rest
+    (the coordinate scan's plain solves), ``at the estimate`` (its sensitivity solve and
+    intervals) and ``profiles`` (their fits' wall time, :func:`profiles`). :func:`run_estimate` adds ``cost at the truth`` when the file has one; the rest
     of ``total`` is building the problem, the valve checks and the output. A stage that runs
     several starts at once (the screen; the fit with ``--starts`` and ``--batch parallel``)
     counts each start's seconds, so on 2 cores it can exceed its wall time."""
@@ -1292,6 +1425,7 @@ def stage_times(screen_time: dict, phases, scan_s: float, at_estimate_s: float) 
         out[stage] += float(ph.compile_s + ph.run_s)
     out["scan solves"] = float(scan_s)
     out["at the estimate"] = float(at_estimate_s)
+    out["profiles"] = float(profile_s)
     return out
 
 

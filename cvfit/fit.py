@@ -354,6 +354,23 @@ def _lm(pr, z0, progress):
     return Z, hist, phases
 
 
+#: A profile point's fit (:mod:`cvfit.profile`) stops once its cost has not fallen by
+#: STATIONARY relative in this many Levenberg-Marquardt steps. Warm-started from the previous
+#: point, LM's own test took 33-39 steps on aortic stenosis D3 seed 34, the cost within 0.01
+#: of its end after 2-10 of them (the profile needs it to ~0.1 against its 3.84 threshold).
+PROFILE_STATIONARY_STEPS = 5
+
+
+def profile_point_fit(pr: Problem, z0):
+    """Levenberg-Marquardt from one point ``z0`` to :data:`PROFILE_STATIONARY_STEPS` (the ``lm``
+    method's compiled step). Returns (z, final cost -- inf if none --, model solves)."""
+    Z, hist, ph, _ = _least_squares(pr, np.atleast_2d(np.asarray(z0, dtype=float)),
+                                    optx.LevenbergMarquardt(rtol=QN_RTOL, atol=QN_ATOL), "Levenberg-Marquardt",
+                                    None, LM_MAX, stationary_steps=PROFILE_STATIONARY_STEPS)
+    c = float(np.asarray(hist[-1])[0]) if hist else float("inf")
+    return Z[0], c, int(ph.evaluations[0])
+
+
 def fit(pr: Problem, Z0, method: str, progress: Progress | None = None) -> FitResult:
     """Run ``method`` (one of :data:`METHODS`, or ``screen``: :data:`SCREEN_ITERATIONS`
     Levenberg-Marquardt iterations) from scaled starts ``Z0`` ((N, k) or (k,)), all N starts

@@ -135,7 +135,8 @@ def print_estimate(res: dict) -> None:
         t.add_column("APE %", justify="right")
     for r in res["parameters"]:
         ci = r.get("ci95")
-        ci_txt = "-" if ci is None else f"{ci[0]:.3g} – {ci[1]:.3g}" + (" *" if r.get("bound_active") else "")
+        ci_txt = "-" if ci is None else (f"{ci[0]:.3g} – {ci[1]:.3g}" + (" p" if r.get("interval") == "profile" else "")
+                                         + (" *" if r.get("bound_active") else ""))
         if r.get("identifiable") is False:
             ci_txt += " !"
         row = [r["name"], r["unit"], f"{r['estimate']:.4g}" + (" (bound)" if r["at_bound"] else ""), ci_txt,
@@ -146,8 +147,8 @@ def print_estimate(res: dict) -> None:
     c.print(t)
     flagged = [r for r in res["parameters"] if r.get("flags")]
     if flagged:
-        c.print(f"[bold]Identifiability[/] (95 % intervals: {res.get('noise_model', '')}; * = interval reaches a bound; "
-                "! = flagged):")
+        c.print(f"[bold]Identifiability[/] (95 % intervals: {res.get('noise_model', '')}; p = profile likelihood; "
+                "* = interval reaches a bound; ! = flagged):")
         for r in flagged:
             c.print(f"  ! {r['name']}: " + "; ".join(r["flags"]), highlight=False)
     e = res["elastances"]
@@ -198,6 +199,22 @@ def print_estimate(res: dict) -> None:
                 c.print(f"release from a bound: {rel['unknown']} left {min(v, 1 - v):.1e} (scaled) from its "
                         f"{'upper' if v > 0.5 else 'lower'} bound, refitted from the middle of its bounds: "
                         f"{outcome(rel)}", highlight=False)
+    pf = res.get("profile")
+    if pf:
+        for rnd in pf.get("rounds", []):
+            lm = rnd.get("lower_minimum")
+            if lm is not None:
+                after = "a failed solve" if lm["refit_cost"] is None else f"{lm['refit_cost']:.5g}"
+                c.print(f"profile of {lm['unknown']}: at {lm['value']:.4g} the cost is {lm['profile_cost']:.5g}, below the "
+                        f"estimate's {rnd['cost']:.5g}; refitted from there: {after}, "
+                        f"{'adopted' if lm['adopted'] else 'not adopted (higher cost)'}", highlight=False)
+        if pf.get("skipped"):
+            c.print(f"profiles: none ({pf['skipped']})", highlight=False)
+        elif pf.get("profiled"):
+            c.print(f"profile-likelihood intervals (cost within {pf['threshold']:.2f} of the minimum, the others refitted): "
+                    f"{', '.join(pf['profiled'])}; {pf['fits']} fits, {pf['seconds']:.1f} s", highlight=False)
+        if pf.get("note"):
+            c.print(f"[bold]! profile:[/] {pf['note']}", highlight=False)
     for ch in vc.get("at_t0", []):
         if ch["misfit_sd"] is not None and abs(ch["misfit_sd"]) > vc["limit_sd"]:
             c.print(f"[bold]! t = 0:[/] model {ch['channel']} {ch['model_flow'] + 0.0:.3g} mL/s against {ch['measured']:.3g} "

@@ -51,6 +51,10 @@ class Uncertainty(NamedTuple):
     correlation: np.ndarray  # (k, k), nan where undefined
     flags: list  # per unknown: list of strings, empty when identifiable
     noise_model: str
+    #: (k,) physical units: the part of ``sd`` due to the measured initial-state inputs held in
+    #: the fit (``sqrt(diag(G diag(sd^2) G^T)) (ub - lb)``; zeros when there are none). A profile
+    #: interval (:mod:`cvfit.profile`) holds them too, and is widened by it.
+    sd_inputs: np.ndarray | None = None
 
 
 def covariance(J: np.ndarray, sigma2: np.ndarray, J_nuisance: np.ndarray | None = None,
@@ -118,6 +122,10 @@ def analyse(names, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, z: n
         how += f"; error of {J_nuisance.shape[1]} measured initial-state inputs propagated"
     width = upper - lower
     sd = np.sqrt(np.maximum(np.diag(cov_z), 0.0)) * width
+    sd_inputs = np.zeros(k)
+    if J_nuisance is not None and J_nuisance.size:
+        cov_data, _ = covariance(J, sigma2)
+        sd_inputs = np.sqrt(np.maximum(np.diag(cov_z) - np.diag(cov_data), 0.0)) * width
     sd = np.where(unresolved, np.inf, sd)
     lo = np.maximum(theta - Z95 * sd, lower)
     hi = np.minimum(theta + Z95 * sd, upper)
@@ -138,4 +146,4 @@ def analyse(names, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, z: n
         if partners:
             f.append("correlated with " + ", ".join(f"{names[j]} ({corr[i, j]:+.3f})" for j in partners))
         flags.append(f)
-    return Uncertainty(sd, lo, hi, bound_active, corr, flags, how)
+    return Uncertainty(sd, lo, hi, bound_active, corr, flags, how, sd_inputs)

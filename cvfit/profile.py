@@ -1,0 +1,225 @@
+"""Profile-likelihood intervals of single unknowns, and the lower minima a profile finds.
+
+Under noise weights the cost is the chi-square, ``-2 log L`` up to a constant. The profile of
+unknown ``i`` is the cost minimised over the other unknowns with ``theta_i`` held at ``v``,
+
+    PL_i(v) = min { cost(theta) : theta_i = v },        d_i(v) = PL_i(v) - cost(theta_hat),
+
+and its 95 % interval is ``{v : d_i(v) <= chi2_{1, 0.95} = 3.841}`` (Wilks' theorem; Raue et
+al. 2009, *Bioinformatics* 25:1923). Unlike the linearised interval ``theta_i +- 1.96 sd``
+(:mod:`cvfit.uncertainty`) it follows the cost's shape where the model is far from linear in an
+unknown, and it can reach a bound (the data do not bound the unknown there) or be longer on
+one side than the other.
+
+**How it is traced** (:func:`profile_unknown`). Each side of the estimate in turn: ``theta_i``
+is set to the linearised interval's end, then to the points of a grid of
+:data:`PROFILE_POINTS` values over the unknown's bounds (log-spaced when the lower bound is
+> 0) beyond it, each a Levenberg-Marquardt fit of the others from the previous point's optimum
+(continuation; :func:`cvfit.fit.profile_point_fit`); the side stops once ``d`` exceeds
+:data:`PROFILE_STOP`, a fit fails, or the bound is reached. Where ``d`` crosses the threshold
+between two points, :data:`PROFILE_REFINE` more fits refine the crossing by the secant rule on
+the signed root ``sqrt(d)`` (about linear in the unknown where the model is), and the interval's
+end is the last secant's root. The two sides run at once on a 2-core CPU.
+
+**A lower minimum.** A profile point whose cost is below the estimate's by more than
+:data:`PROFILE_GAIN` (relative) is a better fit the others-held coordinate scan could not see
+(the unknown and the others must move together): on aortic stenosis D3 seed 34 (lm from
+`mid`, noise weights) the fit ended with C_AS at 0.0129 (truth 0.08) and cost 842.36, and the
+profile reached 830.10 at C_AS = 0.097. The estimate then refits every unknown from that point
+and profiles again (:data:`PROFILE_ROUNDS`).
+
+A held unknown is given equal lower and upper bounds, so that ``theta_i = v`` whatever its
+scaled value: the profile's fits have the estimate's shapes and run its compiled programs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
+
+import numpy as np
+
+#: chi2_{1, 0.95}: the profile's rise at the ends of its 95 % interval.
+PROFILE_DELTA = 3.841458820694124
+#: Grid of each unknown's bounds the profile steps through beyond the linearised interval.
+PROFILE_POINTS = 16
+#: A side stops once the profile has risen this far above the estimate's cost (about 4
+#: standard errors in the signed root): beyond it a second minimum would be behind a barrier
+#: higher than any the stored fits showed (aortic stenosis D3 seed 34: 4.8).
+PROFILE_STOP = 16.0
+#: Secant fits that refine each crossing of the threshold.
+PROFILE_REFINE = 2
+#: Relative gain a profile point needs over the estimate to count as a lower minimum: the
+#: coordinate scan's (:data:`cvfit.estimate.SCAN_GAIN`).
+PROFILE_GAIN = 1e-3
+#: Profiles traced again after a lower minimum was adopted, at most.
+PROFILE_ROUNDS = 2
+#: ``cvfit estimate --profile``: ``wide`` (default) profiles every unknown whose linearised
+#: interval is wider than +-50 % of it or reaches a bound; ``all``, ``none``, or a list of names.
+PROFILE_RULES = ("wide", "all", "none")
+
+
+class Side(NamedTuple):
+    """One side of a profile: the points (value, d) from the estimate outward."""
+
+    values: list
+    rises: list
+    end: float  # the interval's end on this side
+    crossed: bool  # False: the profile stays below the threshold up to the bound (or the fits failed)
+    dip: bool  # the profile rose above the threshold and fell back below it further out
+    fits: int
+    solves: int
+    better: tuple | None  # (value, cost, z) of a point below the estimate's cost by PROFILE_GAIN
+
+
+class Profile(NamedTuple):
+    name: str
+    lower: Side
+    upper: Side
+    seconds: float
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return (self.lower.end, self.upper.end)
+
+    @property
+    def better(self):
+        cands = [s.better for s in (self.lower, self.upper) if s.better is not None]
+        return min(cands, key=lambda b: b[1]) if cands else None
+
+    def to_json(self, threshold: float = PROFILE_DELTA) -> dict:
+        pts = sorted(zip(self.lower.values + self.upper.values, self.lower.rises + self.upper.rises))
+        return {
+            "ci95": [float(self.lower.end), float(self.upper.end)],
+            "threshold": threshold,
+            "lower_crossed": self.lower.crossed, "upper_crossed": self.upper.crossed,
+            "dip_beyond_crossing": self.lower.dip or self.upper.dip,
+            "points": [[float(v), None if not np.isfinite(d) else float(d)] for v, d in pts],
+            "fits": self.lower.fits + self.upper.fits,
+            "model_solves": self.lower.solves + self.upper.solves,
+            "seconds": self.seconds,
+        }
+
+
+def held(pr, i: int, value: float):
+    """``pr`` with unknown ``i`` held at ``value`` (equal lower and upper bounds)."""
+    return dataclasses.replace(pr, lower=pr.lower.at[i].set(value), upper=pr.upper.at[i].set(value))
+
+
+def _coord(v, positive: bool):
+    return np.log(v) if positive else v
+
+
+def _uncoord(x, positive: bool):
+    return float(np.exp(x)) if positive else float(x)
+
+
+def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
+                    batch: str = "parallel", threshold: float = PROFILE_DELTA) -> Profile:
+    """The profile of unknown ``i`` of problem ``pr`` (bounds as built, not held) at the scaled
+    estimate ``z`` of cost ``cost``; ``linear_interval`` (lo, hi): the linearised 95 % interval,
+    where each side's first point goes. See the module docstring."""
+    from . import fit as F
+
+    lo_b, hi_b = float(pr.lower[i]), float(pr.upper[i])
+    z = np.asarray(z, dtype=float)
+    theta = lo_b + z[i] * (hi_b - lo_b)
+    positive = lo_b > 0
+    grid = np.geomspace(lo_b, hi_b, PROFILE_POINTS) if positive else np.linspace(lo_b, hi_b, PROFILE_POINTS)
+    gain = PROFILE_GAIN * cost
+
+    def fit_at(v, zw):
+        zv, c, n = F.profile_point_fit(held(pr, i, v), zw)
+        return (c - cost if np.isfinite(c) else float("inf")), zv, n
+
+    def side(sign: int) -> Side:
+        first = float(np.clip(linear_interval[0] if sign < 0 else linear_interval[1], lo_b, hi_b))
+        # outward from the estimate: the linearised end and the grid points on this side
+        seq = sorted({v for v in [first, *map(float, grid)] if sign * (v - theta) > 1e-9 * abs(theta)},
+                     key=lambda v: sign * (v - theta))
+        vals, rises, zs = [theta], [0.0], [z]
+        fits = solves = 0
+        better = None
+        zw = z
+        for v in seq:
+            d, zv, n = fit_at(v, zw)
+            fits, solves = fits + 1, solves + n
+            vals.append(v), rises.append(d), zs.append(zv)
+            if np.isfinite(d) and d < -gain and (better is None or d < better[1] - cost):
+                better = (v, cost + d, zv)
+            if not np.isfinite(d) or d > PROFILE_STOP:
+                break
+            zw = zv
+        # the outermost crossing of the threshold (the hull of the set below it)
+        inside = [j for j, d in enumerate(rises) if np.isfinite(d) and d <= threshold]
+        jo = inside[-1]
+        dip = any(not (np.isfinite(d) and d <= threshold) for d in rises[:jo])
+        if jo == len(rises) - 1:  # below the threshold up to the bound (the grid's last point)
+            return Side(vals[1:], rises[1:], lo_b if sign < 0 else hi_b, False, dip, fits, solves, better)
+        a, b = jo, jo + 1
+        va, da, za = vals[a], rises[a], zs[a]
+        vb, db = vals[b], rises[b]
+        end = vb
+        for it in range(PROFILE_REFINE + 1):
+            xa, xb = _coord(va, positive), _coord(vb, positive)
+            if np.isfinite(db):
+                sa, sb = np.sqrt(max(da, 0.0)), np.sqrt(db)
+                t = (np.sqrt(threshold) - sa) / (sb - sa) if sb > sa else 0.5
+                t = float(np.clip(t, 0.05, 0.95)) if it < PROFILE_REFINE else float(np.clip(t, 0.0, 1.0))
+            else:
+                t = 0.5
+            vc = _uncoord(xa + t * (xb - xa), positive)
+            if it == PROFILE_REFINE:
+                end = vc
+                break
+            dc, zc, n = fit_at(vc, za)
+            fits, solves = fits + 1, solves + n
+            vals.append(vc), rises.append(dc), zs.append(zc)
+            if np.isfinite(dc) and dc < -gain and (better is None or dc < better[1] - cost):
+                better = (vc, cost + dc, zc)
+            if np.isfinite(dc) and dc <= threshold:
+                va, da, za = vc, dc, zc
+            else:
+                vb, db = vc, dc
+        order = np.argsort([sign * (v - theta) for v in vals[1:]])
+        return Side([vals[1:][j] for j in order], [rises[1:][j] for j in order], float(end), True, dip, fits,
+                    solves, better)
+
+    t0 = time.perf_counter()
+    if batch == "sequential":
+        lower, upper = side(-1), side(+1)
+    else:
+        with ThreadPoolExecutor(min(2, os.cpu_count() or 1)) as ex:
+            lower, upper = ex.map(side, (-1, +1))
+    return Profile(name, lower, upper, time.perf_counter() - t0)
+
+
+def check_profile(rule: str, names) -> tuple[str, ...] | str:
+    """The unknowns ``rule`` names (a rule of :data:`PROFILE_RULES` is returned as is); raises
+    InputError for an unknown name."""
+    from .schema import InputError
+
+    if rule in PROFILE_RULES:
+        return rule
+    picked = tuple(n.strip() for n in rule.split(",") if n.strip())
+    if not picked:
+        raise InputError("--profile: empty list; give wide, all, none or unknowns' names")
+    bad = [n for n in picked if n not in names]
+    if bad:
+        raise InputError(f"--profile: {', '.join(bad)} not among the estimated unknowns ({', '.join(names)})")
+    return picked
+
+
+def selected(rule, names, wide, bound_active) -> list[int]:
+    """Indices of the unknowns to profile: ``rule`` from :func:`check_profile`; ``wide`` and
+    ``bound_active`` per unknown, from the linearised intervals."""
+    if rule == "none":
+        return []
+    if rule == "all":
+        return list(range(len(names)))
+    if rule == "wide":
+        return [j for j in range(len(names)) if wide[j] or bound_active[j]]
+    return [names.index(n) for n in rule]
