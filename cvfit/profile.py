@@ -118,11 +118,15 @@ def _uncoord(x, positive: bool):
 
 
 def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
-                    batch: str = "parallel", threshold: float = PROFILE_DELTA) -> Profile:
+                    batch: str = "parallel", threshold: float = PROFILE_DELTA, fit_point=None) -> Profile:
     """The profile of unknown ``i`` of problem ``pr`` (bounds as built, not held) at the scaled
     estimate ``z`` of cost ``cost``; ``linear_interval`` (lo, hi): the linearised 95 % interval,
-    where each side's first point goes. See the module docstring."""
+    where each side's first point goes. ``fit_point(pr_held, z0) -> (z, cost, model solves)``
+    fits the others with unknown ``i`` held (default :func:`cvfit.fit.profile_point_fit`). See
+    the module docstring."""
     from . import fit as F
+
+    fit_point = F.profile_point_fit if fit_point is None else fit_point
 
     lo_b, hi_b = float(pr.lower[i]), float(pr.upper[i])
     z = np.asarray(z, dtype=float)
@@ -132,7 +136,7 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
     gain = PROFILE_GAIN * cost
 
     def fit_at(v, zw):
-        zv, c, n = F.profile_point_fit(held(pr, i, v), zw)
+        zv, c, n = fit_point(held(pr, i, v), zw)
         return (c - cost if np.isfinite(c) else float("inf")), zv, n
 
     def side(sign: int) -> Side:

@@ -613,8 +613,8 @@ def test_pipe_synth_into_estimate(tmp_path):
     assert kinds == ["parameter"] * 12 + ["initial pressure"] * 4 + ["initial volume"] * 4, kinds
     assert res["estimated"][15] == "P_SAT" and res["initial_p_sat"] == "estimated"
     assert res["estimated_initial_volumes"] == ["V_la", "V_lv", "V_ra", "V_rv"] and res["mape_percent"] is not None
-    assert res["phases"][-1]["name"].endswith(("(initial volumes free)", "(t = 0 valve repair)", "(scan refit)")), \
-        res["phases"]
+    assert res["phases"][-1]["name"].endswith(("(initial volumes free)", "(t = 0 valve repair)", "(scan refit)",
+                                               E.PROFILE_LABEL)), res["phases"]
     assert res["scan"]["points"] == E.SCAN_POINTS and res["scan"]["rounds"], res["scan"]
     assert res["valve_check"]["rule"] == "repair" and [c["valve"] for c in res["valve_check"]["at_t0"]] == ["mi", "ti"]
     assert res["stopped_by"] and res["function_evaluations"] >= res["iterations"] >= 1
@@ -627,6 +627,10 @@ def test_pipe_synth_into_estimate(tmp_path):
     assert (st["valve repair"] > 0) == (vc["repair"] is not None or bool(vc["repairs_after_scan"])), (st, vc)
     assert (st["scan refit"] > 0) == any(x["refit"] is not None for x in sc["rounds"]), (st, sc)
     assert (st["release from a bound"] > 0) == bool(sc["releases"]), (st, sc)
+    pf = res["profile"]  # noise weights: the wide unknowns' profiles, and a refit from a lower minimum they find
+    assert (st["profile refit"] > 0) == any(x["lower_minimum"] for x in pf["rounds"]), (st, pf)
+    assert (st["profiles"] > 0) == (pf["fits"] > 0) and pf["seconds"] == st["profiles"], (st, pf)
+    assert pf["profiled"] == [row["name"] for row in res["parameters"] if row["interval"] == "profile"]
     assert st["fit"] > 0 and st["scan solves"] > 0 and st["at the estimate"] > 0
     assert st["cost at the truth"] > 0  # synth writes the truth
     assert sum(st.values()) <= tm["total"], tm
@@ -711,6 +715,8 @@ def test_non_finite_and_negative_volume(tmp_path):
     (["--rescue-starts", "1"], "--rescue-starts: must be 0 (no rescue) or in 2..256, got 1"),
     (["--initial-p-sat", "free"], "--initial-p-sat: unknown rule 'free'"),
     (["--weights", "flat"], "--weights: unknown rule 'flat'"),
+    (["--profile", "E_lv_s,E_zz"], "--profile: E_zz not among the estimated unknowns"),
+    (["--profile", "E_lv_s", "--weights", "range"], "--profile: profile intervals need noise weights"),
     (["--starts", "4", "--keep", "1"], "--keep: must be >= 2 with --starts > 1"),
     (["--plot", "x.jpg"], "--plot: x.jpg must end in .png"),
     (["--plot", "/nonexistent/dir/x.png"], "--plot: directory /nonexistent/dir does not exist"),
@@ -951,3 +957,49 @@ def test_rescue_option_says_what_the_code_does():
     assert opt.default == E.RESCUE_STARTS
     limit = opt.help.split("degrees of freedom >= cost) >= ")[1].split(")")[0]
     assert f"at most {E.RESCUE_FITS}" in opt.help and float(limit) == U.GOF_P_LIMIT, opt.help
+
+
+def test_a_profile_takes_the_fit_out_of_a_local_minimum(capsys):
+    """Aortic stenosis D3 seed 34, lm from `mid` (noise weights): the fit, scan and release end
+    with C_AS at 0.0129 (truth 0.08), cost 842.36 -- below the truth's 844.33, so no test on
+    the truth's cost or the chi-square catches it -- and a linearised C_AS interval (0.008, 0.020)
+    that misses the truth. C_AS's profile (its interval is wide) falls to 829.2 at 0.093: the
+    estimate refits from there (829.08, C_AS 0.0916). The profiled interval of R_AS is checked
+    against the cost itself: held at the interval's crossed end, the refit of the others rises
+    3.84 above the minimum."""
+    from cvfit import profile as P
+    from cvfit.report import print_estimate
+
+    pat = _synth("aortic_stenosis", "--dataset", "D3", "--seed", "34")
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0)
+    first = r["profile"]["rounds"][0]
+    lm = first["lower_minimum"]
+    assert lm["unknown"] == "C_AS" and lm["adopted"], r["profile"]
+    assert first["cost"] > r["cost_at_truth"] - 3 and lm["refit_cost"] <= lm["profile_cost"] < first["cost"] - 10
+    assert r["cost"] == lm["refit_cost"] < r["cost_at_truth"] and r["profile"]["final"]
+    rows = {x["name"]: x for x in r["parameters"]}
+    assert rows["C_AS"]["ape_percent"] < 20 and rows["C_AS"]["interval"] == "linearised"
+    assert rows["C_AS"]["ci95"][0] <= 0.08 <= rows["C_AS"]["ci95"][1]
+    prof = [x for x in r["parameters"] if x["interval"] == "profile"]
+    assert prof and set(r["profile"]["profiled"]) == {x["name"] for x in prof}
+    pr, _ = E.build_problem(pat, PARAMS, weights="noise")
+    names = list(r["estimated"])
+    lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
+    z = (np.array([x["estimate"] for x in r["parameters"]]) - lo) / (hi - lo)
+    checked = 0
+    for row in prof:
+        i = names.index(row["name"])
+        for side, j in (("lower", 0), ("upper", 1)):
+            if row["profile"][f"{side}_crossed"]:
+                v = row["profile"]["ci95"][j]
+                _, c, _ = F.profile_point_fit(P.held(pr, i, v), z)
+                assert abs(c - r["cost"] - P.PROFILE_DELTA) < 0.3, (row["name"], side, v, c - r["cost"])
+                checked += 1
+        # the reported interval holds the profile's, widened for the measured inputs held in the fit
+        assert row["ci95"][0] <= row["profile"]["ci95"][0] and row["ci95"][1] >= row["profile"]["ci95"][1]
+        assert row["ci95_linearised"] != row["ci95"]
+    assert checked >= 1
+    print_estimate(r)
+    err = " ".join(capsys.readouterr().err.split())
+    assert "profile of C_AS: at 0.09327 the cost is 829.2" in err and "adopted" in err
+    assert "profile-likelihood intervals" in err and " p " in err

@@ -1,0 +1,179 @@
+"""Profile-likelihood intervals (cvfit.profile): known answers on small least-squares problems
+whose profiles are exact, then the model (tests/test_estimate.py has the end-to-end case)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cvfit import profile as P
+
+
+class Box(eqx.Module):
+    """What cvfit.profile needs of a problem: the bounds of the unknowns."""
+
+    lower: jax.Array
+    upper: jax.Array
+
+
+def exact_fit(residual):
+    """A ``fit_point`` for a residual function of theta: the others minimised exactly (scipy,
+    tight), the held unknown at its collapsed bound."""
+    from scipy.optimize import least_squares
+
+    def fit_point(box, z0):
+        lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+        free = hi > lo
+        theta0 = lo + np.asarray(z0) * (hi - lo)
+
+        def r(x):
+            th = theta0.copy()
+            th[free] = x
+            return residual(th)
+
+        sol = least_squares(r, theta0[free], xtol=1e-14, ftol=1e-14, gtol=1e-14)
+        th = theta0.copy()
+        th[free] = sol.x
+        z = np.where(free, (th - lo) / np.where(free, hi - lo, 1.0), 0.5)
+        return z, float(np.sum(r(sol.x) ** 2)), 1
+
+    return fit_point
+
+
+def _linear(seed=0):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(40, 3)) * np.array([8.0, 3.0, 1.0])
+    theta_true = np.array([1.0, 2.0, 3.0])
+    b = A @ theta_true + rng.normal(size=40)  # unit noise: the cost is the chi-square
+    return A, b
+
+
+@pytest.mark.parametrize("shrink", [1.0, 0.4, 3.0])
+def test_profile_of_a_linear_model_is_the_exact_interval(shrink):
+    """For a linear model the profile is exactly quadratic, d(v) = (v - theta_hat)^2 / var, so
+    its 95 % interval is theta_hat -+ sqrt(3.8415 var) whatever the linearised interval the
+    profile starts from (here exact, 0.4x and 3x as wide)."""
+    A, b = _linear()
+    res = lambda th: A @ th - b  # noqa: E731
+    theta_hat = np.linalg.lstsq(A, b, rcond=None)[0]
+    cov = np.linalg.inv(A.T @ A)
+    box = Box(jnp.array([0.1, 0.1, 0.1]), jnp.array([10.0, 10.0, 10.0]))
+    lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+    z = (theta_hat - lo) / (hi - lo)
+    cost = float(np.sum(res(theta_hat) ** 2))
+    for i in range(3):
+        h = np.sqrt(P.PROFILE_DELTA * cov[i, i])
+        lin = (theta_hat[i] - shrink * h, theta_hat[i] + shrink * h)
+        pf = P.profile_unknown(box, z, cost, i, lin, fit_point=exact_fit(res), batch="sequential")
+        assert pf.lower.crossed and pf.upper.crossed and not (pf.lower.dip or pf.upper.dip)
+        assert pf.better is None
+        np.testing.assert_allclose(pf.interval, [theta_hat[i] - h, theta_hat[i] + h], rtol=0, atol=2e-3 * h)
+        # every traced point on the exact parabola
+        for side in (pf.lower, pf.upper):
+            np.testing.assert_allclose(side.rises, (np.array(side.values) - theta_hat[i]) ** 2 / cov[i, i],
+                                       rtol=1e-6, atol=1e-9)
+
+
+def _double_well(w, tilt_at):
+    """cost(a, b) = w^2 (a - 1)^2 (a - 3)^2 + (b - a)^2 + 0.09 (a - tilt_at)^2: wells at a ~ 1
+    and a ~ 3, the one at ``tilt_at`` the lower, a barrier ~ w^2 at a = 2."""
+    return lambda th: np.array([w * (th[0] - 1) * (th[0] - 3), th[1] - th[0], 0.3 * (th[0] - tilt_at)])
+
+
+def _local_minimum(res, a0):
+    from scipy.optimize import least_squares
+
+    sol = least_squares(res, np.array([a0, a0]), xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    return sol.x, float(np.sum(res(sol.x) ** 2))
+
+
+def test_a_profile_finds_the_lower_well():
+    """Fitted into the well at a ~ 1 (cost 0.33), a's profile walks over a low barrier (~1.1 <
+    3.84) into the well at a ~ 3 (cost ~ 0): a lower minimum, returned as ``better``."""
+    res = _double_well(1.0, tilt_at=3.0)
+    x, cost = _local_minimum(res, 1.0)
+    assert 0.9 < x[0] < 1.1 and cost > 0.3
+    box = Box(jnp.array([0.5, 0.0]), jnp.array([5.0, 6.0]))
+    lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+    pf = P.profile_unknown(box, (x - lo) / (hi - lo), cost, 0, (x[0] - 0.1, x[0] + 0.1), fit_point=exact_fit(res),
+                           batch="sequential")
+    v, c, zv = pf.better
+    assert 2.5 < v < 3.5 and c < cost - 0.2  # a grid point in the other well, not its bottom
+    assert pf.upper.better is not None and pf.lower.better is None
+
+
+def test_a_second_well_behind_a_barrier_is_inside_the_interval():
+    """Fitted into the global well at a ~ 1 with the other well at a ~ 3 only 0.36 higher but
+    behind a barrier of ~9 (above 3.84, below the stop at 16): the set within 3.84 is two
+    pieces; the interval is their hull and says so (``dip``)."""
+    res = _double_well(3.0, tilt_at=1.0)
+    x, cost = _local_minimum(res, 1.0)
+    box = Box(jnp.array([0.5, 0.0]), jnp.array([5.0, 6.0]))
+    lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+    pf = P.profile_unknown(box, (x - lo) / (hi - lo), cost, 0, (x[0] - 0.2, x[0] + 0.2), fit_point=exact_fit(res),
+                           batch="sequential")
+    assert pf.better is None
+    assert pf.upper.dip and not pf.lower.dip and pf.upper.crossed and pf.lower.crossed
+    assert max(pf.upper.rises) > P.PROFILE_DELTA  # it went over the barrier
+    # the hull's upper end: beyond the second well's bottom, where its side rises through 3.84
+    a = np.linspace(3.0, 3.6, 60001)
+    d = 9 * (a - 1) ** 2 * (a - 3) ** 2 + 0.09 * (a - 1) ** 2 - cost
+    exact = a[np.argmax(d > P.PROFILE_DELTA)]
+    assert abs(pf.upper.end - exact) < 5e-3
+    assert 0.5 < pf.lower.end < x[0]
+
+
+def test_a_flat_profile_reaches_both_bounds():
+    """A model in which a does not appear beyond its tie to b: the profile is flat, the
+    interval is the bounds and neither side crossed."""
+    res = lambda th: np.array([th[1] - 2.0, 0.0 * th[0]])  # noqa: E731
+    box = Box(jnp.array([0.5, 0.0]), jnp.array([5.0, 6.0]))
+    pf = P.profile_unknown(box, np.array([0.4, 1 / 3]), 0.0, 0, (1.0, 3.0), fit_point=exact_fit(res),
+                           batch="sequential")
+    assert pf.interval == (0.5, 5.0)
+    assert not pf.lower.crossed and not pf.upper.crossed
+    assert pf.lower.fits + pf.upper.fits <= 2 + P.PROFILE_POINTS
+
+
+def test_a_failed_fit_ends_the_side():
+    """Beyond 1.5 half-widths above the estimate the fit fails (an infinite cost, as a failed
+    model solve gives): the side stops at the first failed point and the crossing is put
+    between the last point inside the threshold and it."""
+    A, b = _linear()
+    ok = exact_fit(lambda th: A @ th - b)
+    theta_hat = np.linalg.lstsq(A, b, rcond=None)[0]
+    h = np.sqrt(P.PROFILE_DELTA * np.linalg.inv(A.T @ A)[0, 0])
+    fail_above = theta_hat[0] + 1.5 * h
+
+    def fit_point(box, z0):
+        if float(box.lower[0]) > fail_above:
+            return np.asarray(z0), float("inf"), 1
+        return ok(box, z0)
+
+    box = Box(jnp.full(3, 0.1), jnp.full(3, 10.0))
+    lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+    cost = float(np.sum((A @ theta_hat - b) ** 2))
+    pf = P.profile_unknown(box, (theta_hat - lo) / (hi - lo), cost, 0, (theta_hat[0] - 0.5 * h, theta_hat[0] + 0.5 * h),
+                           fit_point=fit_point, batch="sequential")
+    assert any(not np.isfinite(d) for d in pf.upper.rises)
+    assert pf.upper.crossed and theta_hat[0] + 0.5 * h < pf.upper.end <= fail_above
+    assert pf.lower.crossed and abs(pf.lower.end - (theta_hat[0] - h)) < 2e-3 * h
+
+
+def test_check_profile_names_the_problem():
+    from cvfit.schema import InputError
+
+    names = ("E_lv_s", "C_AS")
+    assert P.check_profile("wide", names) == "wide"
+    assert P.check_profile(" C_AS ,E_lv_s", names) == ("C_AS", "E_lv_s")
+    with pytest.raises(InputError, match="--profile: R_AS not among the estimated unknowns"):
+        P.check_profile("C_AS,R_AS", names)
+    with pytest.raises(InputError, match="--profile: empty list"):
+        P.check_profile(",", names)
+    assert P.selected("wide", names, [False, True], [False, False]) == [1]
+    assert P.selected("wide", names, [False, False], [True, False]) == [0]
+    assert P.selected("all", names, [False, False], [False, False]) == [0, 1]
+    assert P.selected(("C_AS",), names, [False, False], [False, False]) == [1]
