@@ -980,7 +980,8 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
         out["phases"] += list(rr.phases)
         rec["lower_minimum"] = {"unknown": names[i], "value": float(v), "profile_cost": float(c),
                                 "refit_cost": _finite_or_none(c_new), "adopted": bool(c_new < cost)}
-        if not c_new < cost:
+        if not c_new < cost:  # (a descent from below the estimate's cost: not seen) the profiles stand
+            out["final"] = done
             break
         z, cost = np.asarray(rr.z[0], dtype=float), c_new
         out.update(moved=True, z=z, cost=cost, stopped_by=stop)
@@ -989,7 +990,7 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
         ys, unc = at_estimate(patient, pr, names, lo + z * (hi - lo), z, ic)
         out["at_estimate_s"] += time.perf_counter() - t_s
         out.update(ys=ys, unc=unc)
-    final = rounds[-1]["lower_minimum"] is None
+    final = rounds[-1]["lower_minimum"] is None or not rounds[-1]["lower_minimum"]["adopted"]
     out["record"] = {
         "rule": rule if isinstance(rule, str) else ",".join(rule), "threshold": P.PROFILE_DELTA,
         "profiled": list(out["final"]), "rounds": rounds, "fits": fits, "model_solves": solves,
