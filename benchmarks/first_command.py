@@ -6,7 +6,7 @@ Runs ``cvfit estimate cases/patients/healthy_D2_seed0.json --plot <tmp>.png -o <
 subprocess with an empty persistent compilation cache (``CVFIT_CACHE_DIR`` set to a fresh
 temporary directory), as a newcomer's first run would, and records the exit code, the wall
 time, and from the JSON the cost, the truth's cost, the iterations, the goodness of fit, the
-rescue and the time by stage. Writes ``benchmarks/results/first_command.md`` and ``.json``.
+rescue, the profiles and the time by stage. Writes ``benchmarks/results/first_command.md`` and ``.json``.
 """
 
 from __future__ import annotations
@@ -51,6 +51,8 @@ def main() -> None:
         rows = {x["name"]: x for x in r["parameters"]}
         rec.update({k: r[k] for k in ("cost", "cost_at_truth", "iterations", "function_evaluations", "goodness_of_fit",
                                       "rescue", "stopped_by")},
+                   profile=None if not r.get("profile") else {k: r["profile"].get(k) for k in
+                                                                ("profiled", "rounds", "fits", "seconds")},
                    timing_s=r["timing_s"], elastances=r["elastances"],
                    ape={n: rows[n].get("ape_percent") for n in ("E_lv_s", "E_lv_d")})
     L = ["# The README's first command, timed", "",
@@ -66,6 +68,11 @@ def main() -> None:
               "" if g is None else f"Goodness of fit: chi-square {g['chi_square']:.2f} on {g['dof']} degrees of freedom, "
               f"p = {g['p_value']:.2g} ({'passed' if g['passed'] else 'failed'}); rescue: "
               f"{'none' if r['rescue'] is None else r['rescue']['reported']}.",
+              "" if not rec["profile"] else
+              f"Profiles: {', '.join(rec['profile']['profiled']) or 'none'} ({rec['profile']['fits']} fits, "
+              f"{rec['profile']['seconds']:.1f} s); lower minima found: "
+              + (", ".join(f"{x['lower_minimum']['unknown']} {x['cost']:.2f} -> {x['lower_minimum']['refit_cost']:.2f}"
+                           for x in rec["profile"]["rounds"] if x.get("lower_minimum")) or "none") + ".",
               f"Time: compile {r['timing_s']['compile']:.1f} s, run {r['timing_s']['run']:.1f} s; by stage: "
               + ", ".join(f"{k} {v:.1f} s" for k, v in st.items() if v > 0) + "."]
     out = ROOT / "benchmarks" / "results"

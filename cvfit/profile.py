@@ -17,9 +17,11 @@ is set to the linearised interval's end, then to the points of a grid of
 > 0) beyond it, each a Levenberg-Marquardt fit of the others from the previous point's optimum
 (continuation; :func:`cvfit.fit.profile_point_fit`); the side stops once ``d`` exceeds
 :data:`PROFILE_STOP`, a fit fails, or the bound is reached. Where ``d`` crosses the threshold
-between two points, :data:`PROFILE_REFINE` more fits refine the crossing by the secant rule on
-the signed root ``sqrt(d)`` (about linear in the unknown where the model is), and the interval's
-end is the last secant's root. The two sides run at once on a 2-core CPU.
+between two points, up to :data:`PROFILE_REFINE` more fits refine the crossing by the secant
+rule on the signed root ``sqrt(d)`` (linear in the unknown for a linear model) -- bisection where
+the secant root falls within 10 % of an inner end far below the threshold -- until a point's rise is within
+:data:`PROFILE_CROSS_TOL` of the threshold; that point, else the last bracket's secant root (or
+its middle), is the interval's end. The two sides run at once on a 2-core CPU.
 
 **A lower minimum.** A profile point whose cost is below the estimate's by more than
 :data:`PROFILE_GAIN` (relative) is a better fit the others-held coordinate scan could not see
@@ -50,8 +52,13 @@ PROFILE_POINTS = 16
 #: standard errors in the signed root): beyond it a second minimum would be behind a barrier
 #: higher than any the stored fits showed (aortic stenosis D3 seed 34: 4.8).
 PROFILE_STOP = 16.0
-#: Secant fits that refine each crossing of the threshold.
-PROFILE_REFINE = 2
+#: Fits that refine each crossing of the threshold: the secant rule on the signed root, or
+#: bisection where the bracket is far from a line (on healthy D2 seed 0, P_PVN's profile
+#: rises from 0.2 to 3,575 between 13.6 and 16.0 mmHg: a valve that opens); they stop once a
+#: point's rise is within PROFILE_CROSS_TOL of the threshold (1.3 % of the half-width of a
+#: linear model's interval).
+PROFILE_REFINE = 3
+PROFILE_CROSS_TOL = 0.1
 #: Relative gain a profile point needs over the estimate to count as a lower minimum: the
 #: coordinate scan's (:data:`cvfit.estimate.SCAN_GAIN`).
 PROFILE_GAIN = 1e-3
@@ -166,19 +173,29 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
         a, b = jo, jo + 1
         va, da, za = vals[a], rises[a], zs[a]
         vb, db = vals[b], rises[b]
-        end = vb
-        for it in range(PROFILE_REFINE + 1):
+
+        def fraction(last: bool) -> float:
+            """Where in the bracket (0: its inner end, 1: its outer) the next point goes: the
+            secant root of the signed root sqrt(d) against sqrt(threshold), kept 5 % inside
+            the bracket while refining; the middle where an end failed, or where the root falls
+            within 10 % of an inner end still more than 4 tolerances below the threshold: a
+            cliff, such as a valve that opens, which the line does not see."""
+            if not np.isfinite(db):
+                return 0.5
+            sa, sb = np.sqrt(max(da, 0.0)), np.sqrt(db)
+            t = (np.sqrt(threshold) - sa) / (sb - sa) if sb > sa else 0.5
+            if t < 0.1 and da < threshold - 4 * PROFILE_CROSS_TOL:
+                return 0.5
+            return float(np.clip(t, 0.0, 1.0) if last else np.clip(t, 0.05, 0.95))
+
+        def at(t):
             xa, xb = _coord(va, positive), _coord(vb, positive)
-            if np.isfinite(db):
-                sa, sb = np.sqrt(max(da, 0.0)), np.sqrt(db)
-                t = (np.sqrt(threshold) - sa) / (sb - sa) if sb > sa else 0.5
-                t = float(np.clip(t, 0.05, 0.95)) if it < PROFILE_REFINE else float(np.clip(t, 0.0, 1.0))
-            else:
-                t = 0.5
-            vc = _uncoord(xa + t * (xb - xa), positive)
-            if it == PROFILE_REFINE:
-                end = vc
-                break
+            return _uncoord(xa + t * (xb - xa), positive)
+
+        # a bracket end within the tolerance of the threshold needs no refining
+        near = any(np.isfinite(d) and abs(d - threshold) <= PROFILE_CROSS_TOL for d in (da, db))
+        for _ in range(0 if near else PROFILE_REFINE):
+            vc = at(fraction(last=False))
             dc, zc, n = fit_at(vc, za)
             fits, solves = fits + 1, solves + n
             vals.append(vc), rises.append(dc), zs.append(zc)
@@ -188,6 +205,9 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
                 va, da, za = vc, dc, zc
             else:
                 vb, db = vc, dc
+            if np.isfinite(dc) and abs(dc - threshold) <= PROFILE_CROSS_TOL:
+                break
+        end = at(fraction(last=True))
         order = np.argsort([sign * (v - theta) for v in vals[1:]])
         return Side([vals[1:][j] for j in order], [rises[1:][j] for j in order], float(end), True, dip, fits,
                     solves, better)

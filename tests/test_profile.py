@@ -177,3 +177,18 @@ def test_check_profile_names_the_problem():
     assert P.selected("wide", names, [False, False], [True, False]) == [0]
     assert P.selected("all", names, [False, False], [False, False]) == [0, 1]
     assert P.selected(("C_AS",), names, [False, False], [False, False]) == [1]
+
+
+def test_a_cliff_is_bracketed_by_bisection():
+    """A profile that rises gently to 1.44 and then, past a = 1.6, by (1000 (a - 1.6))^2 (a
+    valve that opens): the signed root is no line across the bracket, so the refining fits
+    bisect and the crossing (a = 1.6015) is found to a fraction of the grid's spacing, not put
+    near the bracket's gentle end as the secant rule would."""
+    res = lambda th: np.array([(th[0] - 1) / 0.5, 1000 * max(th[0] - 1.6, 0.0), th[1] - th[0]])  # noqa: E731
+    box = Box(jnp.array([0.5, 0.0]), jnp.array([5.0, 6.0]))
+    lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+    x = np.array([1.0, 1.0])
+    pf = P.profile_unknown(box, (x - lo) / (hi - lo), 0.0, 0, (0.5, 1.5), fit_point=exact_fit(res), batch="sequential")
+    grid = np.geomspace(0.5, 5.0, P.PROFILE_POINTS)
+    spacing = grid[grid > 1.6][0] - grid[grid < 1.6][-1]
+    assert pf.upper.crossed and abs(pf.upper.end - 1.6015) < spacing / 6, (pf.upper.end, pf.upper.values, pf.upper.rises)
