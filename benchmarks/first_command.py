@@ -53,6 +53,9 @@ def main() -> None:
                                       "rescue", "stopped_by")},
                    profile=None if not r.get("profile") else {k: r["profile"].get(k) for k in
                                                                 ("profiled", "rounds", "fits", "seconds")},
+                   profiled={x["name"]: {"estimate": x["estimate"], "ci95": x["ci95"],
+                                         "ci95_linearised": x["ci95_linearised"]}
+                             for x in r["parameters"] if x.get("interval") == "profile"},
                    timing_s=r["timing_s"], elastances=r["elastances"],
                    ape={n: rows[n].get("ape_percent") for n in ("E_lv_s", "E_lv_d")})
     L = ["# The README's first command, timed", "",
@@ -72,7 +75,10 @@ def main() -> None:
               f"Profiles: {', '.join(rec['profile']['profiled']) or 'none'} ({rec['profile']['fits']} fits, "
               f"{rec['profile']['seconds']:.1f} s); lower minima found: "
               + (", ".join(f"{x['lower_minimum']['unknown']} {x['cost']:.2f} -> {x['lower_minimum']['refit_cost']:.2f}"
-                           for x in rec["profile"]["rounds"] if x.get("lower_minimum")) or "none") + ".",
+                           for x in rec["profile"]["rounds"] if x.get("lower_minimum")) or "none") + "; "
+              + "; ".join(f"{n} {v['estimate']:.4g}: profile ({v['ci95'][0]:.4g}, {v['ci95'][1]:.4g}), linearised "
+                          f"({v['ci95_linearised'][0]:.4g}, {v['ci95_linearised'][1]:.4g})"
+                          for n, v in rec["profiled"].items()) + ".",
               f"Time: compile {r['timing_s']['compile']:.1f} s, run {r['timing_s']['run']:.1f} s; by stage: "
               + ", ".join(f"{k} {v:.1f} s" for k, v in st.items() if v > 0) + "."]
     out = ROOT / "benchmarks" / "results"

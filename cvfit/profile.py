@@ -18,10 +18,10 @@ is set to the linearised interval's end, then to the points of a grid of
 (continuation; :func:`cvfit.fit.profile_point_fit`); the side stops once ``d`` exceeds
 :data:`PROFILE_STOP`, a fit fails, or the bound is reached. Where ``d`` crosses the threshold
 between two points, up to :data:`PROFILE_REFINE` more fits refine the crossing by the secant
-rule on the signed root ``sqrt(d)`` (linear in the unknown for a linear model) -- bisection where
-the secant root falls within 10 % of an inner end far below the threshold -- until a point's rise is within
-:data:`PROFILE_CROSS_TOL` of the threshold; that point, else the last bracket's secant root (or
-its middle), is the interval's end. The two sides run at once on a 2-core CPU.
+rule on the signed root ``sqrt(d)`` (linear in the unknown for a linear model) -- bisection
+where the secant root falls within 10 % of an inner end far below the threshold (a cliff) --
+until a point's rise is within :data:`PROFILE_CROSS_TOL` of the threshold; the interval's end
+is the last bracket's secant root (its middle at a cliff). The two sides run at once on a 2-core CPU.
 
 **A lower minimum.** A profile point whose cost is below the estimate's by more than
 :data:`PROFILE_GAIN` (relative) is a better fit the others-held coordinate scan could not see
