@@ -99,6 +99,9 @@ def test_fixed_noisy_inputs_widen_the_intervals_as_analytic():
     cov = sigma**2 * P + G @ np.diag(sw**2) @ G.T
     np.testing.assert_allclose(u.sd, np.sqrt(np.diag(cov)), rtol=1e-10)
     assert np.all(u.sd > u0.sd) and "propagated" in u.noise_model
+    # the inputs' part alone, which widens a profile interval (cvfit.profile holds them too)
+    np.testing.assert_allclose(u.sd_inputs, np.sqrt(np.diag(G @ np.diag(sw**2) @ G.T)), rtol=1e-8)
+    np.testing.assert_allclose(u0.sd_inputs, 0.0)
 
 
 def test_goodness_of_fit_against_the_closed_form_survival_function():
