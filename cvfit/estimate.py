@@ -1006,7 +1006,8 @@ def _profiled_row(row: dict, pf, lower: float, upper: float, sd_inputs: float) -
     """Put profile ``pf``'s interval into an output row: ``ci95`` becomes it (each side widened in
     quadrature by the part of the linearised SD due to the measured inputs held in the fit,
     ``sd_inputs``, and clipped to the bounds), ``ci95_linearised`` keeps the other, ``profile``
-    the points; a side that reaches its bound is flagged."""
+    the points; the width flag is the profile interval's, and a side that reaches its bound is
+    flagged."""
     from . import profile as P
 
     est = row["estimate"]
@@ -1019,6 +1020,11 @@ def _profiled_row(row: dict, pf, lower: float, upper: float, sd_inputs: float) -
     row["interval"] = "profile"
     row["profile"] = pf.to_json(P.PROFILE_DELTA)
     row["bound_active"] = bool(not pf.lower.crossed or not pf.upper.crossed)
+    # the width flag is the reported interval's: the linearised one's is replaced
+    row["flags"] = [f for f in row["flags"] if not f.startswith("95 % interval half-width")]
+    reach = max(est - row["ci95"][0], row["ci95"][1] - est)
+    if est != 0 and reach > uncertainty.REL_WIDTH * abs(est):
+        row["flags"] = row["flags"] + [f"95 % profile interval reaches {100 * reach / abs(est):.0f} % from the estimate"]
     for s, side in (("lower", pf.lower), ("upper", pf.upper)):
         if not side.crossed:
             row["flags"] = row["flags"] + [f"profile: the data do not bound it from {'below' if s == 'lower' else 'above'} "

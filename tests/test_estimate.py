@@ -1003,3 +1003,25 @@ def test_a_profile_takes_the_fit_out_of_a_local_minimum(capsys):
     err = " ".join(capsys.readouterr().err.split())
     assert "profile of C_AS: at 0.09327 the cost is 829.2" in err and "adopted" in err
     assert "profile-likelihood intervals" in err and " p " in err
+
+
+def test_a_profiled_row_carries_the_profile_interval_and_its_width_flag():
+    """_profiled_row on a made-up profile: the linearised width flag (its interval ±58 %) gives
+    way to the profile's (±13 %: none), correlation flags stay, the inputs' SD widens each
+    crossed side in quadrature, and a side left at its bound is flagged and bound-active."""
+    from cvfit import profile as P
+
+    side = lambda end, crossed: P.Side([end], [4.0 if crossed else 0.1], end, crossed, False, 1, 10, None)  # noqa: E731
+    row = {"estimate": 12.9, "ci95": [5.46, 20.36], "flags": ["95 % interval half-width 58 % of the estimate",
+                                                             "correlated with V_la0 (+1.000)"]}
+    pf = P.Profile("P_PVN", side(11.6, True), side(13.8, True), 1.0)
+    E._profiled_row(row, pf, 0.0, 40.0, sd_inputs=0.5)
+    w = (U.Z95 * 0.5) ** 2
+    np.testing.assert_allclose(row["ci95"], [12.9 - np.sqrt(1.3**2 + w), 12.9 + np.sqrt(0.9**2 + w)])
+    assert row["flags"] == ["correlated with V_la0 (+1.000)"] and not row["identifiable"]
+    assert row["interval"] == "profile" and row["ci95_linearised"] == [5.46, 20.36] and not row["bound_active"]
+    row = {"estimate": 2.0, "ci95": [1.0, 9.86], "flags": ["95 % interval half-width 394 % of the estimate"]}
+    E._profiled_row(row, P.Profile("V_lv0", side(1.0, False), side(9.9, True), 1.0), 1.0, 20.0, sd_inputs=0.0)
+    assert row["ci95"] == [1.0, 9.9] and row["bound_active"]
+    assert row["flags"][0] == "95 % profile interval reaches 395 % from the estimate"
+    assert "profile: the data do not bound it from below" in row["flags"][1] and len(row["flags"]) == 2
