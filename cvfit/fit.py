@@ -355,9 +355,10 @@ def _lm(pr, z0, progress):
 
 
 #: A profile point's fit (:mod:`cvfit.profile`) stops once its cost has not fallen by
-#: STATIONARY relative in this many Levenberg-Marquardt steps. Warm-started from the previous
-#: point, LM's own test took 33-39 steps on aortic stenosis D3 seed 34, the cost within 0.01
-#: of its end after 2-10 of them (the profile needs it to ~0.1 against its 3.84 threshold).
+#: STATIONARY relative in this many Levenberg-Marquardt steps. On aortic stenosis D3 seed 34
+#: (four points, each from the estimate), LM's own test took 33-39 steps, the cost within 0.01
+#: of its end after 2-11 of them; this stop took 8-17 model solves, within 0.05 of LM's end
+#: (benchmarks/results/profile_point_steps.md; the profile needs ~0.1 against its 3.84).
 PROFILE_STATIONARY_STEPS = 5
 
 
