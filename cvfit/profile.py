@@ -27,8 +27,9 @@ is the last bracket's secant root (its middle at a cliff). The two sides run at 
 :data:`PROFILE_GAIN` (relative) is a better fit the others-held coordinate scan could not see
 (the unknown and the others must move together): on aortic stenosis D3 seed 34 (lm from
 `mid`, noise weights) the fit ended with C_AS at 0.0129 (truth 0.08) and cost 842.36, and the
-profile reached 830.10 at C_AS = 0.097. The estimate then refits every unknown from that point
-and profiles again (:data:`PROFILE_ROUNDS`).
+profile reached 829.2 at C_AS = 0.093, the refit from there 829.08 (C_AS 0.0916;
+``tests/test_estimate.py``). The estimate then refits every unknown from that point and
+profiles again (:data:`PROFILE_ROUNDS`).
 
 A held unknown is given equal lower and upper bounds, so that ``theta_i = v`` whatever its
 scaled value: the profile's fits have the estimate's shapes and run its compiled programs.
@@ -48,9 +49,8 @@ import numpy as np
 PROFILE_DELTA = 3.841458820694124
 #: Grid of each unknown's bounds the profile steps through beyond the linearised interval.
 PROFILE_POINTS = 16
-#: A side stops once the profile has risen this far above the estimate's cost (about 4
-#: standard errors in the signed root): beyond it a second minimum would be behind a barrier
-#: higher than any the stored fits showed (aortic stenosis D3 seed 34: 4.8).
+#: A side stops once the profile has risen this far above the estimate's cost (4 standard
+#: errors in the signed root): a second minimum behind a higher barrier is not looked for.
 PROFILE_STOP = 16.0
 #: Fits that refine each crossing of the threshold: the secant rule on the signed root, or
 #: bisection where the bracket is far from a line (on healthy D2 seed 0, P_PVN's profile
