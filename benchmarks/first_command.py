@@ -54,7 +54,7 @@ def main() -> None:
                    profile=None if not r.get("profile") else {k: r["profile"].get(k) for k in
                                                                 ("profiled", "rounds", "fits", "seconds")},
                    profiled={x["name"]: {"estimate": x["estimate"], "ci95": x["ci95"],
-                                         "ci95_linearised": x["ci95_linearised"]}
+                                         "ci95_linearised": x["ci95_linearised"], "points": x["profile"]["points"]}
                              for x in r["parameters"] if x.get("interval") == "profile"},
                    timing_s=r["timing_s"], elastances=r["elastances"],
                    ape={n: rows[n].get("ape_percent") for n in ("E_lv_s", "E_lv_d")})
