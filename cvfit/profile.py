@@ -54,7 +54,8 @@ PROFILE_POINTS = 16
 PROFILE_STOP = 16.0
 #: Fits that refine each crossing of the threshold: the secant rule on the signed root, or
 #: bisection where the bracket is far from a line (on healthy D2 seed 0, P_PVN's profile
-#: rises from 0.2 to 3,575 between 13.6 and 16.0 mmHg: a valve that opens); they stop once a
+#: rises from 0.56 at 13.65 to 3,098 at 14.67 mmHg, benchmarks/results/first_command.json: a
+#: cliff); they stop once a
 #: point's rise is within PROFILE_CROSS_TOL of the threshold (1.3 % of the half-width of a
 #: linear model's interval).
 PROFILE_REFINE = 3
