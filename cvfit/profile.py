@@ -155,13 +155,20 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
         vals, rises, zs = [theta], [0.0], [z]
         fits = solves = 0
         better = None
-        zw = z
-        for v in seq:
+
+        def probe(v, zw):
+            """One profile point: fitted from ``zw``, recorded, kept if it is a lower minimum."""
+            nonlocal fits, solves, better
             d, zv, n = fit_at(v, zw)
             fits, solves = fits + 1, solves + n
             vals.append(v), rises.append(d), zs.append(zv)
             if np.isfinite(d) and d < -gain and (better is None or d < better[1] - cost):
                 better = (v, cost + d, zv)
+            return d, zv
+
+        zw = z
+        for v in seq:
+            d, zv = probe(v, zw)
             if not np.isfinite(d) or d > PROFILE_STOP:
                 break
             zw = zv
@@ -197,11 +204,7 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
         near = any(np.isfinite(d) and abs(d - threshold) <= PROFILE_CROSS_TOL for d in (da, db))
         for _ in range(0 if near else PROFILE_REFINE):
             vc = at(fraction(last=False))
-            dc, zc, n = fit_at(vc, za)
-            fits, solves = fits + 1, solves + n
-            vals.append(vc), rises.append(dc), zs.append(zc)
-            if np.isfinite(dc) and dc < -gain and (better is None or dc < better[1] - cost):
-                better = (vc, cost + dc, zc)
+            dc, zc = probe(vc, za)
             if np.isfinite(dc) and dc <= threshold:
                 va, da, za = vc, dc, zc
             else:
