@@ -36,7 +36,11 @@ which stay in the store. Every fit is keyed by its P_SAT(0) rule too (``--initia
 stored before it held P_SAT(0), ``measured``), and a section compares the two seed for seed; and by
 its residual weights (``--weights``: ``noise``, the default, or ``range``, the study's eq. 20; fits
 stored before the option existed count as ``range``), with a seed-for-seed section too; ``--weights
-range`` writes ``paper_tables_weights-range.*``. The only typed numbers are the study's.
+range`` writes ``paper_tables_weights-range.*``. Under noise weights fits are keyed by their profile
+rule too (``--profile``: ``wide``, the default, as ``cvfit estimate``'s; fits stored before the option
+existed count as ``none``, which ``--profile none`` tabulates in ``paper_tables_profile-none.*``),
+with a seed-for-seed section; the coverage counts use a row's profile interval where it has one.
+The only typed numbers are the study's.
 """
 
 from __future__ import annotations
@@ -134,7 +138,8 @@ def run_cell(task: dict) -> dict:
     pp = task.get("p_pat", "estimated")
     r = E.run_estimate(pat, params, method, start=task["start"], seed=0, starts=starts, flows=task["flows"],
                        volumes=vol, p_pat=pp, keep=keep, valve_check=task.get("valve_check", "report"),
-                       scan=task.get("scan", 0), p_sat=psat_rule(task), weights=weights_rule(task))
+                       scan=task.get("scan", 0), p_sat=psat_rule(task), weights=weights_rule(task),
+                       profile=profile_rule(task))
     wall = time.perf_counter() - t
     names = r["estimated"]
     n_res = r["n_residuals"]
@@ -159,6 +164,11 @@ def run_cell(task: dict) -> dict:
                                                              - rows[n]["truth"]) / abs(rows[n]["truth"])
                                                for n, z in zip(names, sc["scaled_before"])}}
     rep_ = vc["repair"]
+    pf = r["profile"]
+    prof_sum = None if not pf or not pf.get("rounds") else {
+        "profiled": pf["profiled"], "fits": pf["fits"], "seconds": pf["seconds"], "final": pf["final"],
+        "lower_minima": [x["lower_minimum"] for x in pf["rounds"] if x["lower_minimum"]],
+        "cost_before": pf["rounds"][0]["cost"]}
     return {**task, "estimate": {n: rows[n]["estimate"] for n in names},
             "valve_t0": {"misfit_sd": {c["valve"]: c["misfit_sd"] for c in vc["at_t0"]},
                          "misfit_sd_before_repair": None if rep_ is None else {c["valve"]: c["misfit_sd"] for c in rep_["checks_before"]},
@@ -175,6 +185,10 @@ def run_cell(task: dict) -> dict:
             "stopped_by": [ph["stopped_by"] for ph in r["phases"]],
             "history_mse": [c / n_res for c in r["cost_history"]] if seed in (0, None) else None,
             "scan_summary": scan_sum,
+            "profile_summary": prof_sum,
+            "truth": {n: rows[n]["truth"] for n in names},
+            "ci95": {n: rows[n]["ci95"] for n in names},
+            "interval": {n: rows[n]["interval"] for n in names},
             "goodness_of_fit": r["goodness_of_fit"],
             "rescue": None if r["rescue"] is None else {k: r["rescue"][k] for k in ("trigger", "attempts", "adopted")},
             "commit": task["commit"]}
@@ -206,7 +220,7 @@ def covered(r: dict, a) -> bool:
     """Whether stored fit ``r`` was run under the rules the tables of this invocation cover."""
     return (same_rules(r, a) and lbfgs_rule(r) == current_lbfgs_rule(r["method"])
             and valve_rule(r) in (None, a.valve_check) and scan_rule(r) == a.scan and psat_rule(r) == a.initial_p_sat
-            and weights_rule(r) == a.weights and rescue_unchanged(r))
+            and weights_rule(r) == a.weights and rescue_unchanged(r) and profile_rule(r) == profile_rule(vars(a)))
 
 
 def rescue_unchanged(r: dict) -> bool:
@@ -264,6 +278,12 @@ def scan_rule(t: dict) -> int:
     return t.get("scan", 0)
 
 
+def profile_rule(t: dict) -> str:
+    """The profile rule fit ``t`` ran (or runs) under (``cvfit estimate --profile``); fits stored
+    before it existed had none; under range weights every rule profiles nothing (``none``)."""
+    return "none" if weights_rule(t) != "noise" else t.get("profile", "none")
+
+
 def same_rules(r: dict, a) -> bool:
     """Whether ``r`` ran from this invocation's start and initial-state rules (any L-BFGS limit)."""
     return (r["start"] == a.start and r["flows"] == a.initial_flows and r.get("volumes", "measured") == a.initial_volumes
@@ -311,13 +331,14 @@ def fallback(recs: list, superseded: list, a) -> list:
     for r in superseded:
         if cell(r) in have or lbfgs_rule(r) == LBFGS_RULES[0] or (a.valve_check != "repair" and valve_rule(r) == "repair"):
             continue
-        rules = (lbfgs_rule(r), valve_rule(r), scan_rule(r), psat_rule(r), weights_rule(r))
+        rules = (lbfgs_rule(r), valve_rule(r), scan_rule(r), psat_rule(r), weights_rule(r), profile_rule(r))
         cands.setdefault(cell(r), {}).setdefault(rules, []).append(r)
     out = []
     for c, groups in cands.items():
         def close(rules):
             return ((rules[0] == current_lbfgs_rule(c[2])) + (rules[1] in (None, a.valve_check)) + (rules[2] == a.scan)
-                    + (rules[3] == a.initial_p_sat) + (rules[4] == a.weights), len(groups[rules]))
+                    + (rules[3] == a.initial_p_sat) + (rules[4] == a.weights) + (rules[5] == profile_rule(vars(a))),
+                    len(groups[rules]))
         out += [dict(r, no_repair=True) for r in groups[max(groups, key=close)]]
     return out
 
@@ -331,8 +352,12 @@ def workers(r: dict) -> int:
 
 
 def _covers(r: dict, p: str) -> bool:
-    """Whether fit ``r``'s 95 % interval of ``p`` (estimate ± 1.96 SD) holds the truth; no interval
+    """Whether fit ``r``'s 95 % interval of ``p`` holds the truth: its profile interval where it has
+    one (``cvfit estimate --profile``), else the linearised one (estimate ± 1.96 SD); no interval
     (an unidentifiable direction) counts as not holding it."""
+    if r.get("interval", {}).get(p) == "profile":
+        lo, hi = r["ci95"][p]
+        return lo <= r["truth"][p] <= hi
     sd = r["sd_rel"][p]
     return sd is not None and r["ape"][p] <= 1.96 * sd
 
@@ -347,7 +372,7 @@ def _lbfgs_stop(r: dict) -> str:
 def key(t: dict) -> tuple:
     return (t["case"], t["dataset"], t["method"], t["subset"], t["start"], t["flows"], t.get("volumes", "measured"),
             t.get("p_pat", "estimated"), t["seed"], lbfgs_rule(t), valve_rule(t), scan_rule(t), psat_rule(t),
-            weights_rule(t))
+            weights_rule(t), profile_rule(t))
 
 
 # ---- tables ---------------------------------------------------------------------------------------
@@ -755,6 +780,53 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                      f"{_ms([r['mape_table4'] for r in rs])} |")
         L.append("")
 
+    # the profile intervals (cvfit estimate --profile) against the fits stored before them, seed for
+    # seed, every other rule current on both sides
+    ppairs = pair_up(current, lambda r: (profile_rule(r) == profile_rule(vars(a)) or weights_rule(r) != "noise"
+                                          or lbfgs_rule(r) != current_lbfgs_rule(r["method"])
+                                          or valve_rule(r) not in (None, a.valve_check) or scan_rule(r) != a.scan
+                                          or psat_rule(r) != a.initial_p_sat or weights_rule(r) != a.weights),
+                     lambda r: {"lim": (lbfgs_rule, lbfgs_rule(r)), "valve": (valve_rule, valve_rule(r)),
+                                "scan": (scan_rule, a.scan), "psat": (psat_rule, a.initial_p_sat),
+                                "w": (weights_rule, a.weights), "prof": (profile_rule, profile_rule(vars(a)))},
+                     profile_rule)
+    if ppairs:
+        L += ["## Profile-likelihood intervals (`cvfit estimate --profile`), seed for seed", "",
+              "The same files and every other rule: fits stored before the profiles existed (`none`) and the same fits "
+              "with them (docs/model.md 32d: each unknown whose linearised 95 % interval is wider than ±50 % of its "
+              "estimate or reaches a bound gets a profile-likelihood interval; a profile point below the estimate's cost "
+              "moves the estimate there). `moved` = fits whose estimate a profile moved (a lower minimum), with the "
+              "cost relative to the truth's before → after; intervals: the share of the table-4 rows' 95 % intervals "
+              "that hold the truth (pooled; the lowest row), profile intervals where a row has one; `C_AS` its APE "
+              "(median; worst) and coverage, the unknown whose minima the profiles found below the truth's cost "
+              "(`benchmarks/results/profile_effect.md`).", "",
+              "| case | dataset | method | profile | seeds | moved | cost / truth's of the moved (median) | MAPE | "
+              "C_AS APE median; worst | intervals holding the truth: pooled; lowest row | C_AS | profiled (fits with any; "
+              "the most often) | profile fits, s a fit (mean) | wall s (fits at once) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for (c, d, m, r_old, r_new), ps in ppairs.items():
+            moved = [(x, y) for x, y in ps
+                     if any(m_["adopted"] for m_ in (y.get("profile_summary") or {}).get("lower_minima", []))]
+            for side, (rule, rs) in enumerate(((r_old, [p[0] for p in ps]), (r_new, [p[1] for p in ps]))):
+                cov = {p: np.mean([_covers(r, p) for r in rs]) for p in TABLE4_ROWS}
+                low = min(cov, key=cov.get)
+                ca = [r["ape"]["C_AS"] for r in rs]
+                ratio = "-" if not moved else f"{np.median([p[side]['cost'] / p[side]['cost_truth'] for p in moved]):.4f}"
+                summ = [r.get("profile_summary") for r in rs]
+                names = [n for x in summ if x for n in x["profiled"]]
+                prof = ("-" if not side else
+                        f"{sum(bool(x and x['profiled']) for x in summ)}/{len(rs)}; "
+                        + (max(set(names), key=names.count) if names else "-"))
+                cost_s = ("-" if not side else
+                          f"{np.mean([x['fits'] if x else 0 for x in summ]):.0f}, "
+                          f"{np.mean([x['seconds'] if x else 0.0 for x in summ]):.1f}")
+                L.append(f"| {c} | {d} | {m} | {rule} | {len(rs)} | {len(moved) if side else '-'} | {ratio} | "
+                         f"{_ms([r['mape_table4'] for r in rs])} | {np.median(ca):.2f}; {max(ca):.2f} | "
+                         f"{100 * np.mean(list(cov.values())):.0f} %; {low} {100 * cov[low]:.0f} % | "
+                         f"{100 * cov['C_AS']:.0f} % | {prof} | {cost_s} | "
+                         f"{np.mean([r['wall_s'] for r in rs]):.1f} ({'/'.join(map(str, sorted({workers(r) for r in rs})))}) |")
+        L.append("")
+
     # how often each unknown's interval holds the truth, per dataset, pooled over the cases
     old = [r for r in superseded if r["seed"] is not None and r["subset"] == "paper"]
 
@@ -763,7 +835,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
             [f"valve check {valve_rule(r)}"] if valve_rule(r) not in (None, a.valve_check) else []) + (
             [f"scan {scan_rule(r) or 'none'}"] if scan_rule(r) != a.scan else []) + (
             [f"P_SAT(0) {psat_rule(r)}"] if psat_rule(r) != a.initial_p_sat else []) + (
-            [f"weights {weights_rule(r)}"] if weights_rule(r) != a.weights else [])
+            [f"weights {weights_rule(r)}"] if weights_rule(r) != a.weights else []) + (
+            [f"profile {profile_rule(r)}"] if profile_rule(r) != profile_rule(vars(a)) else [])
         return f"{r['method']} ({', '.join(parts)})"
 
     L += ["## How often the 95 % intervals hold the truth", ""]
@@ -910,6 +983,9 @@ def main() -> None:
                     "fits stored before the option existed count as 0)")
     ap.add_argument("--valve-check", default="repair", help="cvfit estimate --valve-check (repair or report; fits "
                     "stored before the option existed count as report)")
+    ap.add_argument("--profile", default="wide", help="cvfit estimate --profile (wide, all, none or names; fits "
+                    "stored before the option existed count as `none`; range weights profile nothing); under noise "
+                    "weights any rule but wide writes ..._profile-<rule>.md")
     ap.add_argument("--noise-free", action="store_true", help="also one noise-free fit per cell")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--fresh", action="store_true", help="ignore fits stored by earlier runs")
@@ -931,7 +1007,7 @@ def main() -> None:
         tasks.append({"case": case, "dataset": ds, "method": m, "subset": subset, "start": a.start, "seed": seed,
                       "flows": a.initial_flows, "volumes": a.initial_volumes, "p_pat": a.initial_p_pat,
                       "p_sat": a.initial_p_sat, "weights": a.weights, "commit": commit, "command": cmd, "workers": a.workers, "valve_check": a.valve_check,
-                      "scan": a.scan,
+                      "scan": a.scan, "profile": a.profile,
                       **({} if current_lbfgs_rule(m) is None else {"lbfgs_max": F.LBFGS_MAX, "lbfgs_polish": "lm"})})
 
     if a.quick:
@@ -993,7 +1069,8 @@ def main() -> None:
             + ("" if a.valve_check == "repair" else f"_valve-{a.valve_check}")
             + ("" if a.scan == 16 else f"_scan-{a.scan}")
             + ("" if a.initial_p_sat == "estimated" else f"_p-sat-{a.initial_p_sat}")
-            + ("" if a.weights == "noise" else f"_weights-{a.weights}"))
+            + ("" if a.weights == "noise" else f"_weights-{a.weights}")
+            + ("" if a.weights == "range" or a.profile == "wide" else f"_profile-{a.profile}"))
     pngs = history_plots(recs, stem, a.weights)
     md += "\nMSE histories (seed 0): " + ", ".join(f"`{p}`" for p in pngs) + "\n" if pngs else ""
     (OUT / f"{stem}.md").write_text(md)
