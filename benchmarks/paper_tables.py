@@ -430,9 +430,10 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
          f"percentage error (eq. 30), every fit from start `{a.start}`, arterial flows at t = 0 "
          f"`{a.initial_flows}`, chamber volumes at t = 0 `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`, "
          f"P_SAT(0) = P_AS(0) `{a.initial_p_sat}`, residual weights `{a.weights}` (docs/model.md 23a), "
-         f"t = 0 valve check `{a.valve_check}`, coordinate scan `{a.scan or 'none'}`, adam-lbfgs with its "
+         f"t = 0 valve check `{a.valve_check}`, coordinate scan `{a.scan or 'none'}`, profile intervals "
+         f"`{profile_rule(vars(a))}` (docs/model.md 32d; fits stored before `--profile` count as `none`), adam-lbfgs with its "
          f"Levenberg–Marquardt polish (docs/model.md 22d, 22e, 22f, 26c; `{NO_REPAIR}` = a cell not yet rerun under "
-         "these rules: its fits were stored before the check, the scan, the polish or the P_SAT(0) rule existed and "
+         "these rules: its fits were stored before the check, the scan, the polish, the P_SAT(0) rule or the profiles existed and "
          "ran without them; fits stored before `--weights` count as `range`; with the scan, since 27880e4, an "
          "unknown left at a bound is released (docs/model.md 22g) and the check, scan and release run up to three "
          "times (22d); since 1e73632 the truth's and the scan's costs are plain solves at 1/100 of the fit's "
@@ -523,7 +524,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         L += ["", "Each stage's compile and run time (`cvfit estimate`'s `timing_s.by_stage`): `fit` is the method's "
               "own phases, the refit stages are those of the valve check (22d), the coordinate scan (22e) and the "
               "release from a bound (22g), `scan solves` the scan's plain solves, `at the estimate` the sensitivity "
-              "solve of the intervals; `other` is the rest of the wall time (the problem's set-up, the valve checks).",
+              "solve of the intervals, `profiles` the profile-likelihood intervals' fits and `profile refit` the refits "
+              "from a lower minimum they found (32d); `other` is the rest of the wall time (the problem's set-up, the valve checks).",
               ""]
 
     # evidence
@@ -782,7 +784,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
 
     # the profile intervals (cvfit estimate --profile) against the fits stored before them, seed for
     # seed, every other rule current on both sides
-    ppairs = pair_up(current, lambda r: (profile_rule(r) == profile_rule(vars(a)) or weights_rule(r) != "noise"
+    ppairs = pair_up(current, lambda r: (profile_rule(r) != "none" or profile_rule(vars(a)) == "none"
+                                          or weights_rule(r) != "noise"
                                           or lbfgs_rule(r) != current_lbfgs_rule(r["method"])
                                           or valve_rule(r) not in (None, a.valve_check) or scan_rule(r) != a.scan
                                           or psat_rule(r) != a.initial_p_sat or weights_rule(r) != a.weights),
@@ -836,7 +839,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
             [f"scan {scan_rule(r) or 'none'}"] if scan_rule(r) != a.scan else []) + (
             [f"P_SAT(0) {psat_rule(r)}"] if psat_rule(r) != a.initial_p_sat else []) + (
             [f"weights {weights_rule(r)}"] if weights_rule(r) != a.weights else []) + (
-            [f"profile {profile_rule(r)}"] if profile_rule(r) != profile_rule(vars(a)) else [])
+            [f"profile {profile_rule(r)}"] if weights_rule(r) == "noise" and profile_rule(r) != profile_rule(vars(a)) else [])
         return f"{r['method']} ({', '.join(parts)})"
 
     L += ["## How often the 95 % intervals hold the truth", ""]
