@@ -803,11 +803,14 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "that hold the truth (pooled; the lowest row), profile intervals where a row has one; `C_AS` its APE "
               "(median; worst) and coverage, the unknown whose minima the profiles found below the truth's cost "
               "(`benchmarks/results/profile_effect.md`).", "",
-              "| case | dataset | method | profile | seeds | moved | cost / truth's of the moved (median) | MAPE | "
+              "`same before` = fits whose cost before the profiles is the stored fit's to the last digit.", "",
+              "| case | dataset | method | profile | seeds | same before | moved | cost / truth's of the moved (median) | MAPE | "
               "C_AS APE median; worst | intervals holding the truth: pooled; lowest row | C_AS | profiled (fits with any; "
               "the most often) | profile fits, s a fit (mean) | wall s (fits at once) |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for (c, d, m, r_old, r_new), ps in ppairs.items():
+            same_before = sum(bool(y.get("profile_summary")) and y["profile_summary"]["cost_before"] == x["cost"]
+                              for x, y in ps)
             moved = [(x, y) for x, y in ps
                      if any(m_["adopted"] for m_ in (y.get("profile_summary") or {}).get("lower_minima", []))]
             for side, (rule, rs) in enumerate(((r_old, [p[0] for p in ps]), (r_new, [p[1] for p in ps]))):
@@ -823,7 +826,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                 cost_s = ("-" if not side else
                           f"{np.mean([x['fits'] if x else 0 for x in summ]):.0f}, "
                           f"{np.mean([x['seconds'] if x else 0.0 for x in summ]):.1f}")
-                L.append(f"| {c} | {d} | {m} | {rule} | {len(rs)} | {len(moved) if side else '-'} | {ratio} | "
+                L.append(f"| {c} | {d} | {m} | {rule} | {len(rs)} | {same_before if side else '-'} | "
+                         f"{len(moved) if side else '-'} | {ratio} | "
                          f"{_ms([r['mape_table4'] for r in rs])} | {np.median(ca):.2f}; {max(ca):.2f} | "
                          f"{100 * np.mean(list(cov.values())):.0f} %; {low} {100 * cov[low]:.0f} % | "
                          f"{100 * cov['C_AS']:.0f} % | {prof} | {cost_s} | "
