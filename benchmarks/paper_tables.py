@@ -785,7 +785,6 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     # the profile intervals (cvfit estimate --profile) against the fits stored before them, seed for
     # seed, every other rule current on both sides
     ppairs = pair_up(current, lambda r: (profile_rule(r) != "none" or profile_rule(vars(a)) == "none"
-                                          or weights_rule(r) != "noise"
                                           or lbfgs_rule(r) != current_lbfgs_rule(r["method"])
                                           or valve_rule(r) not in (None, a.valve_check) or scan_rule(r) != a.scan
                                           or psat_rule(r) != a.initial_p_sat or weights_rule(r) != a.weights),
