@@ -965,7 +965,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true",
-                    help="one seed; adam-lbfgs and lm on D2 and D3 of every case; adam on healthy D2 (12 fits)")
+                    help="seed 0; adam-lbfgs and lm on D2 and D3 of every case (12 fits)")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--datasets", default=",".join(DATASETS))
@@ -1021,7 +1021,6 @@ def main() -> None:
             for d in ("D2", "D3"):
                 for m in ("adam-lbfgs", "lm"):
                     add(c, d, m, "paper", 0)
-        add("healthy", "D2", "adam", "paper", 0)
     else:
         for c in a.cases.split(","):
             for d in a.datasets.split(","):
