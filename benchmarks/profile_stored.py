@@ -57,7 +57,8 @@ def inward_fit(i: int, inward: float):
 
 def near_bounds(zlim: float) -> None:
     """Print, per (case, dataset, method), how many stored noise-weighted `--profile wide` fits
-    have a table-4 parameter within ``zlim`` (scaled) of a bound, and which parameters."""
+    have one of eq. 28's twelve parameters within ``zlim`` (scaled) of a bound at the estimate
+    (the initial pressures and volumes are not counted), and which parameters."""
     from collections import Counter
 
     from cvfit import registry as reg
@@ -101,8 +102,8 @@ def main() -> None:
                          "lower cost kept (0: cvfit's profile; writes ..._inward-<z>.md)")
     ap.add_argument("--near-bounds", type=float, default=None, metavar="Z",
                     help="only count, per (case, dataset, method), the stored noise-weighted `--profile wide` fits "
-                         "with a table-4 parameter within Z (scaled) of a bound (those whose profiles --inward Z "
-                         "could change) and print them")
+                         "with one of eq. 28's twelve parameters within Z (scaled) of a bound at the estimate "
+                         "(where --inward Z acts first) and print them")
     a = ap.parse_args()
     if a.near_bounds is not None:
         near_bounds(a.near_bounds)
