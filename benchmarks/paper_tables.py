@@ -1,6 +1,6 @@
 """The study's protocol end to end: tables 4 and 5, elastance errors, run times, MSE histories.
 
-    python benchmarks/paper_tables.py --quick          # one seed, fewer cells: a few minutes
+    python benchmarks/paper_tables.py --quick          # seed 0, 12 fits: ~12 min on 2 cores
     python benchmarks/paper_tables.py                  # the full protocol (hours on 2 cores)
     python benchmarks/paper_tables.py --seeds 3 --methods adam-lbfgs,lm --workers 2
 
@@ -821,7 +821,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                 names = [n for x in summ if x for n in x["profiled"]]
                 prof = ("-" if not side else
                         f"{sum(bool(x and x['profiled']) for x in summ)}/{len(rs)}; "
-                        + (max(set(names), key=names.count) if names else "-"))
+                        + (max(dict.fromkeys(names), key=names.count) if names else "-"))  # ties: the first seen
                 cost_s = ("-" if not side else
                           f"{np.mean([x['fits'] if x else 0 for x in summ]):.0f}, "
                           f"{np.mean([x['seconds'] if x else 0.0 for x in summ]):.1f}")
@@ -960,9 +960,9 @@ def history_plots(recs: list[dict], stem: str, weights: str) -> list[str]:
     return made
 
 
-def main() -> None:
-    from cvfit import fit as F
-
+def parser() -> argparse.ArgumentParser:
+    """The command line; ``parser().parse_args([])`` is the current rules, the ones the tables
+    cover by default (other benchmarks select stored fits with it and :func:`covered`)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true",
                     help="seed 0; adam-lbfgs and lm on D2 and D3 of every case (12 fits)")
@@ -1000,7 +1000,13 @@ def main() -> None:
                     help="recompute the cost at the truth of the stored fits these tables cover with "
                          "cvfit.estimate.truth_cost (jitted, as the fits' costs are; fits stored before it have an "
                          "un-jitted one), then go on")
-    a = ap.parse_args()
+    return ap
+
+
+def main() -> None:
+    from cvfit import fit as F
+
+    a = parser().parse_args()
 
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()

@@ -3,7 +3,7 @@
     python benchmarks/profile_stored.py --case healthy --dataset D1 --method adam-lbfgs --seeds 5,6,9 --unknowns C_SAT
 
 For each seed, the fit stored in ``benchmarks/results/paper_tables.cells.jsonl`` under the current
-rules (noise weights, `--profile wide`, the other options ``paper_tables.py``'s defaults) is
+rules (``paper_tables.py``'s defaults: noise weights, `--profile wide`, …; its ``covered``) is
 rebuilt from its estimate (its cost recomputed and printed beside the stored one), its
 linearised intervals are computed again (:func:`cvfit.estimate.at_estimate`), and each named
 unknown is profiled as ``cvfit estimate --profile NAME`` would profile it
@@ -23,13 +23,19 @@ import json
 import os
 import platform
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import paper_tables as PT  # noqa: E402
+
 STORE = ROOT / "benchmarks" / "results" / "paper_tables.cells.jsonl"
+#: The current rules (paper_tables.py's defaults): the stored fits this script profiles.
+RULES = PT.parser().parse_args([])
 
 
 def inward_fit(i: int, inward: float):
@@ -67,7 +73,7 @@ def near_bounds(zlim: float) -> None:
     near, total, names = Counter(), Counter(), Counter()
     for line in STORE.read_text().splitlines():
         r = json.loads(line)
-        if r.get("profile") != "wide" or r.get("weights") != "noise" or r.get("subset") != "paper":
+        if r.get("subset") != "paper" or r.get("seed") is None or not PT.covered(r, RULES):
             continue
         k = (r["case"], r["dataset"], r["method"])
         total[k] += 1
@@ -116,9 +122,7 @@ def main() -> None:
     for line in STORE.read_text().splitlines():
         r = json.loads(line)
         if (r["case"], r["dataset"], r["method"], r.get("subset")) == (a.case, a.dataset, a.method, "paper") \
-                and r.get("weights") == "noise" and r.get("profile") == "wide" and r.get("start") == "mid" \
-                and r.get("volumes") == "estimated" and r.get("p_pat") == "tied" and r.get("p_sat") == "estimated" \
-                and r.get("seed") in seeds:
+                and r.get("seed") in seeds and PT.covered(r, RULES):
             stored[r["seed"]] = r
     missing = [s for s in seeds if s not in stored]
     if missing:
@@ -137,8 +141,8 @@ def main() -> None:
     for s in seeds:
         r = stored[s]
         pat = synthesize(load_case(a.case), a.dataset, s, noise=True)
-        pr, ic = E.build_problem(pat, params, flows=r["flows"], volumes="estimated", p_pat="tied",
-                                 p_sat="estimated", weights="noise")
+        pr, ic = E.build_problem(pat, params, flows=RULES.initial_flows, volumes=RULES.initial_volumes,
+                                 p_pat=RULES.initial_p_pat, p_sat=RULES.initial_p_sat, weights=RULES.weights)
         names = E.unknown_names(params, pr)
         lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
         theta = np.array([r["estimate"][n] for n in names])

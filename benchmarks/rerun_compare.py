@@ -2,7 +2,8 @@
 
     python benchmarks/rerun_compare.py [--base 56a39ef] [--method adam-lbfgs] [--datasets D2,D3]
 
-For the fits of the current rules (noise weights, start `mid`, the paper subset, noise seeds)
+For the fits of the twelfth round's rules (noise weights, start `mid`, the paper subset, noise
+seeds; no profile intervals, which came later, b78ee70: so its figures stay reproducible)
 in ``benchmarks/results/paper_tables.cells.jsonl`` and in that file at git revision ``--base``:
 the largest relative change of the cost, how many changed by more than 1e-6 and 1e-4, the
 releases, scan refits and repairs after the scan the current fits made, the mean MAPE per cell
@@ -26,7 +27,7 @@ import paper_tables as P  # noqa: E402
 STORE = "benchmarks/results/paper_tables.cells.jsonl"
 RULES = argparse.Namespace(start="mid", initial_flows="quasi-steady", initial_volumes="estimated",
                            initial_p_pat="tied", initial_p_sat="estimated", weights="noise", scan=16,
-                           valve_check="repair")
+                           valve_check="repair", profile="none")
 
 
 def fits(text: str, method: str, datasets: list[str]) -> dict:
