@@ -38,29 +38,6 @@ STORE = ROOT / "benchmarks" / "results" / "paper_tables.cells.jsonl"
 RULES = PT.parser().parse_args([])
 
 
-def inward_fit(i: int, inward: float):
-    """A profile point's fit (``fit_point`` of :func:`cvfit.profile.profile_unknown`) that also
-    starts with the unknowns other than ``i`` that lie within ``inward`` (scaled) of a bound moved
-    to ``inward`` from it, and keeps the lower cost: on the logit scale the fits use, an unknown
-    at a bound hardly moves (dz/du = z (1 - z)), so a profile point cannot take it off."""
-    from cvfit import fit as F
-
-    def fit_point(pr_held, z0):
-        z0 = np.asarray(z0, dtype=float)
-        zf, c, n = F.profile_point_fit(pr_held, z0)
-        near = np.minimum(z0, 1 - z0) < inward
-        near[i] = False
-        if near.any():
-            z1 = np.where(near, np.clip(z0, inward, 1 - inward), z0)
-            zg, cg, m = F.profile_point_fit(pr_held, z1)
-            n += m
-            if cg < c:
-                zf, c = zg, cg
-        return zf, c, n
-
-    return fit_point
-
-
 def near_bounds(zlim: float) -> None:
     """Print, per (case, dataset, method), how many stored noise-weighted `--profile wide` fits
     have one of eq. 28's twelve parameters within ``zlim`` (scaled) of a bound at the estimate
@@ -102,10 +79,10 @@ def main() -> None:
     ap.add_argument("--method", default="adam-lbfgs")
     ap.add_argument("--seeds", default="5,6,9", help="comma-separated")
     ap.add_argument("--unknowns", default="C_SAT", help="comma-separated names")
-    ap.add_argument("--inward", type=float, default=0.0,
-                    help="a trial rule, not cvfit's: each profile point whose start has another unknown within this "
-                         "(scaled) of a bound is also fitted from that start with such unknowns moved to it, the "
-                         "lower cost kept (0: cvfit's profile; writes ..._inward-<z>.md)")
+    ap.add_argument("--inward", type=float, default=None,
+                    help="cvfit.profile.PROFILE_INWARD for these profiles (default: cvfit's, 0.02; 0: each profile "
+                         "point fitted from its start only, cvfit's profile before the changelog's seventeenth "
+                         "round; another value writes ..._inward-<z>.md)")
     ap.add_argument("--near-bounds", type=float, default=None, metavar="Z",
                     help="only count, per (case, dataset, method), the stored noise-weighted `--profile wide` fits "
                          "with one of eq. 28's twelve parameters within Z (scaled) of a bound at the estimate "
@@ -114,6 +91,7 @@ def main() -> None:
     if a.near_bounds is not None:
         near_bounds(a.near_bounds)
         return
+    inward = P.PROFILE_INWARD if a.inward is None else a.inward
     seeds = [int(s) for s in a.seeds.split(",")]
     unknowns = a.unknowns.split(",")
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
@@ -130,7 +108,7 @@ def main() -> None:
     params = list(reg.PAPER_SUBSET)
     L = [f"# Profiles at stored fits: {a.case} {a.dataset} {a.method}", "",
          f"Command: `python benchmarks/profile_stored.py --case {a.case} --dataset {a.dataset} --method {a.method} "
-         f"--seeds {a.seeds} --unknowns {a.unknowns}{f' --inward {a.inward:g}' if a.inward else ''}` · commit {commit} · {platform.machine()} {os.cpu_count()} "
+         f"--seeds {a.seeds} --unknowns {a.unknowns}{'' if a.inward is None else f' --inward {a.inward:g}'}` · commit {commit} · {platform.machine()} {os.cpu_count()} "
          "cores. Method: the script's docstring (each stored estimate rebuilt, the named unknowns profiled as "
          "`cvfit estimate --profile NAME` would, no refit).", "",
          "| seed | unknown | stored cost | rebuilt cost | estimate | truth | linearised 95 % | holds | profile 95 % | "
@@ -154,7 +132,7 @@ def main() -> None:
             i = names.index(u)
             t = time.perf_counter()
             pf = P.profile_unknown(pr, z, c, i, (unc.ci_low[i], unc.ci_high[i]), u,
-                                   fit_point=None if not a.inward else inward_fit(i, a.inward))
+                                   inward=inward)
             dt = time.perf_counter() - t
             tv = float(r["truth"][u])
             lin = (float(unc.ci_low[i]), float(unc.ci_high[i]))
@@ -177,7 +155,7 @@ def main() -> None:
                           + ("" if better is None else f"; a point below the estimate's cost at {better[0]:.4g}"))
     L += ["", "Profile points, value (rise of the cost above the estimate's; an interval ends where the rise "
           f"crosses {P.PROFILE_DELTA:.3f}):", "", *points, "", f"Wall time {time.perf_counter() - t_all:.0f} s."]
-    tag = f"_inward-{a.inward:g}" if a.inward else ""
+    tag = "" if inward == P.PROFILE_INWARD else f"_inward-{inward:g}"
     out = ROOT / "benchmarks" / "results" / f"profile_stored_{a.case}_{a.dataset}_{a.method}{tag}.md"
     out.write_text("\n".join(L) + "\n")
     print(f"wrote {out.relative_to(ROOT)}")

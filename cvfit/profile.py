@@ -31,6 +31,17 @@ profile reached 829.2 at C_AS = 0.093, the refit from there 829.08 (C_AS 0.0916;
 ``tests/test_estimate.py``). The estimate then refits every unknown from that point and
 profiles again (:data:`PROFILE_ROUNDS`).
 
+**Unknowns at a bound** (:data:`PROFILE_INWARD`). The fits run on ``u = logit(z)``, where
+``dz/du = z (1 - z)``: an unknown the estimate left at a bound hardly moves in a profile
+point's fit, so where the held unknown would take it off the bound, continuation from the
+estimate cannot follow and the profile rises too soon (too narrow an interval). On healthy D1
+seed 6 (adam-lbfgs, noise weights; C_AS, R_AS and R_PAT at a bound) C_SAT's profile interval
+was (1.644, 1.748) without the rule, missing the truth 1.6, and (1.044, 1.748) with it
+(``benchmarks/results/profile_stored_healthy_D1_adam-lbfgs*.md``). So each point whose start
+has an unknown other than the held one within :data:`PROFILE_INWARD` (scaled) of a bound is
+fitted twice -- from the start, and from the start with those unknowns moved to
+:data:`PROFILE_INWARD` from their bound -- and the lower cost is kept (:func:`inward_start`).
+
 A held unknown is given equal lower and upper bounds, so that ``theta_i = v`` whatever its
 scaled value: the profile's fits have the estimate's shapes and run its compiled programs.
 """
@@ -65,6 +76,9 @@ PROFILE_CROSS_TOL = 0.1
 PROFILE_GAIN = 1e-3
 #: Profiles traced again after a lower minimum was adopted, at most.
 PROFILE_ROUNDS = 2
+#: A profile point whose start has an unknown (other than the held one) within this of a bound
+#: (scaled) is also fitted from that start with such unknowns moved to it (module docstring).
+PROFILE_INWARD = 0.02
 #: ``cvfit estimate --profile``: ``wide`` (default) profiles every unknown whose linearised
 #: interval is wider than +-50 % of it or reaches a bound; ``all``, ``none``, or a list of names.
 PROFILE_RULES = ("wide", "all", "none")
@@ -117,6 +131,15 @@ def held(pr, i: int, value: float):
     return dataclasses.replace(pr, lower=pr.lower.at[i].set(value), upper=pr.upper.at[i].set(value))
 
 
+def inward_start(z0, i: int, inward: float = PROFILE_INWARD):
+    """``z0`` with every unknown but ``i`` that lies within ``inward`` (scaled) of a bound moved to
+    ``inward`` from it; None where there is none (or ``inward`` is 0)."""
+    z0 = np.asarray(z0, dtype=float)
+    near = np.minimum(z0, 1 - z0) < inward
+    near[i] = False
+    return np.where(near, np.clip(z0, inward, 1 - inward), z0) if near.any() else None
+
+
 def _coord(v, positive: bool):
     return np.log(v) if positive else v
 
@@ -126,12 +149,14 @@ def _uncoord(x, positive: bool):
 
 
 def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
-                    batch: str = "parallel", threshold: float = PROFILE_DELTA, fit_point=None) -> Profile:
+                    batch: str = "parallel", threshold: float = PROFILE_DELTA, fit_point=None,
+                    inward: float = PROFILE_INWARD) -> Profile:
     """The profile of unknown ``i`` of problem ``pr`` (bounds as built, not held) at the scaled
     estimate ``z`` of cost ``cost``; ``linear_interval`` (lo, hi): the linearised 95 % interval,
     where each side's first point goes. ``fit_point(pr_held, z0) -> (z, cost, model solves)``
-    fits the others with unknown ``i`` held (default :func:`cvfit.fit.profile_point_fit`). See
-    the module docstring."""
+    fits the others with unknown ``i`` held (default :func:`cvfit.fit.profile_point_fit`);
+    ``inward``: :data:`PROFILE_INWARD` (0: each point fitted from its start only). See the
+    module docstring."""
     from . import fit as F
 
     fit_point = F.profile_point_fit if fit_point is None else fit_point
@@ -144,7 +169,14 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
     gain = PROFILE_GAIN * cost
 
     def fit_at(v, zw):
-        zv, c, n = fit_point(held(pr, i, v), zw)
+        ph = held(pr, i, v)
+        zv, c, n = fit_point(ph, zw)
+        zi = inward_start(zw, i, inward) if inward > 0 else None
+        if zi is not None:  # an unknown near a bound: also from a start that has it off the bound
+            zg, cg, m = fit_point(ph, zi)
+            n += m
+            if cg < c or not np.isfinite(c):
+                zv, c = zg, cg
         return (c - cost if np.isfinite(c) else float("inf")), zv, n
 
     def side(sign: int) -> Side:

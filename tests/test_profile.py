@@ -192,3 +192,56 @@ def test_a_cliff_is_bracketed_by_bisection():
     grid = np.geomspace(0.5, 5.0, P.PROFILE_POINTS)
     spacing = grid[grid > 1.6][0] - grid[grid < 1.6][-1]
     assert pf.upper.crossed and abs(pf.upper.end - 1.6015) < spacing / 6, (pf.upper.end, pf.upper.values, pf.upper.rises)
+
+
+def sticky_fit(residual, stuck=1e-6):
+    """A ``fit_point`` that minimises over the others exactly within their bounds (scipy, tight),
+    except that an unknown whose start lies within ``stuck`` (scaled) of a bound stays where it
+    starts: what a fit on ``u = logit(z)`` does there (dz/du = z (1 - z))."""
+    from scipy.optimize import least_squares
+
+    def fit_point(box, z0):
+        z0 = np.asarray(z0, dtype=float)
+        lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+        free = (hi > lo) & ~(np.minimum(z0, 1 - z0) < stuck)
+        theta0 = lo + z0 * (hi - lo)
+
+        def r(x):
+            th = theta0.copy()
+            th[free] = x
+            return residual(th)
+
+        sol = least_squares(r, theta0[free], bounds=(lo[free], hi[free]), xtol=1e-14, ftol=1e-14, gtol=1e-14)
+        z = z0.copy()
+        z[free] = (sol.x - lo[free]) / (hi[free] - lo[free])
+        return z, float(np.sum(r(sol.x) ** 2)), 1
+
+    return fit_point
+
+
+def test_an_unknown_at_its_bound_is_taken_off_it_by_the_inward_start():
+    """r = ((a - 1) / 0.1, (b - 5 (a - 1)) / 0.1), b in [0, 10]: at the estimate (a, b) = (1, 0)
+    b sits at its lower bound. Above a = 1 the profile of a lets b follow, b = 5 (a - 1), so the
+    profile is ((a - 1) / 0.1)^2 and the upper end 1 + 0.1 sqrt(3.8415) = 1.196. A fit that
+    cannot move b off its bound (:func:`sticky_fit`) gives 26 times that rise and an end at
+    1.038 (too narrow); the inward start (PROFILE_INWARD) finds the true profile. Below a = 1,
+    b stays at its bound either way: the profile is 26 ((a - 1) / 0.1)^2 there."""
+    res = lambda th: np.array([(th[0] - 1) / 0.1, (th[1] - 5 * (th[0] - 1)) / 0.1])  # noqa: E731
+    box = Box(jnp.array([0.2, 0.0]), jnp.array([3.0, 10.0]))
+    z = np.array([(1 - 0.2) / 2.8, 0.0])
+    lin = (0.96, 1.04)
+    h = 0.1 * np.sqrt(P.PROFILE_DELTA)
+    off = P.profile_unknown(box, z, 0.0, 0, lin, fit_point=sticky_fit(res), batch="sequential", inward=0.0)
+    assert abs(off.upper.end - (1 + h / np.sqrt(26))) < 1e-3 * h, off.upper
+    on = P.profile_unknown(box, z, 0.0, 0, lin, fit_point=sticky_fit(res), batch="sequential")
+    assert abs(on.upper.end - (1 + h)) < 1e-3 * h, on.upper
+    for pf in (off, on):
+        assert abs(pf.lower.end - (1 - h / np.sqrt(26))) < 1e-3 * h, pf.lower
+    assert on.upper.solves > on.upper.fits  # the points near the bound were fitted twice
+
+
+def test_the_inward_start_moves_only_the_others_near_a_bound():
+    z = np.array([0.0, 0.01, 0.5, 0.995, 1.0])
+    assert np.allclose(P.inward_start(z, 0), [0.0, 0.02, 0.5, 0.98, 0.98])
+    assert P.inward_start(np.array([0.0, 0.5]), 0) is None
+    assert P.inward_start(z, 0, inward=0.0) is None
