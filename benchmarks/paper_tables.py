@@ -139,7 +139,7 @@ def run_cell(task: dict) -> dict:
     r = E.run_estimate(pat, params, method, start=task["start"], seed=0, starts=starts, flows=task["flows"],
                        volumes=vol, p_pat=pp, keep=keep, valve_check=task.get("valve_check", "report"),
                        scan=task.get("scan", 0), p_sat=psat_rule(task), weights=weights_rule(task),
-                       profile=profile_rule(task))
+                       profile="none" if profile_rule(task) == "none" else task["profile"])
     wall = time.perf_counter() - t
     names = r["estimated"]
     n_res = r["n_residuals"]
@@ -194,6 +194,75 @@ def run_cell(task: dict) -> dict:
             "commit": task["commit"]}
 
 
+def reprofile_cell(task: dict) -> dict:
+    """``task`` (the current rules) from its stored fit ``task["stored"]``, the same but for an
+    older profile rule (``--reprofile``): the stored estimate rebuilt (its scaled point from the
+    stored parameters), its linearised intervals computed again (:func:`cvfit.estimate.at_estimate`)
+    and its profile stage run again under ``task``'s rule (:func:`cvfit.estimate.profiles`, as
+    ``cvfit estimate`` runs it after the fit). That is what :func:`run_cell` gives where the fit
+    before the profiles reproduces the stored one (the stages before the profiles are
+    deterministic: ``--quick --fresh`` from a clean clone reproduced all 12 stored costs to the
+    last digit, CHANGELOG sixteenth round), so the stored fit must have had no profile lower
+    minimum and no rescue; where the new profiles find a lower minimum the whole fit is rerun
+    (:func:`run_cell`). ``wall_s`` becomes the stored one less its profiles' seconds plus the new
+    ones'; ``reprofile`` says when, how and at what cost."""
+    from cvfit import estimate as E
+    from cvfit import registry as reg
+    from cvfit.schema import load_case
+    from cvfit.synth import synthesize
+    import jax.numpy as jnp
+
+    r = task["stored"]
+    task = {k: v for k, v in task.items() if k != "stored"}
+    t_all = time.perf_counter()
+    method = parse_method(r["method"])[0]
+    params = list(reg.PAPER_SUBSET) if r["subset"] == "paper" else list(E.default_parameters())
+    pat = synthesize(load_case(r["case"]), r["dataset"], r["seed"], noise=r["seed"] is not None)
+    pr, ic = E.build_problem(pat, params, flows=r["flows"], volumes=r.get("volumes", "measured"),
+                             p_pat=r.get("p_pat", "estimated"), p_sat=psat_rule(r), weights=weights_rule(r))
+    names = list(E.unknown_names(params, pr))
+    lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
+    theta = np.array([r["estimate"][n] for n in names])
+    z = (theta - lo) / (hi - lo)
+    rebuilt = float(E.cost(jnp.asarray(z), pr))
+    ys, unc = E.at_estimate(pat, pr, names, theta, z, ic)
+    rule = E.check_profile_rule(task["profile"], names, pr.weights)
+    prof = E.profiles(pat, pr, names, z, r["cost"], ys, unc, ic, rule, method)
+    if prof["moved"]:
+        out = run_cell(task)
+        out["reprofile"] = {"full_rerun": "the new profiles found a lower minimum", "commit": task["commit"]}
+        return out
+    ci95, interval = {}, {}
+    for i, n in enumerate(names):
+        row = {"estimate": float(theta[i]), "ci95": [float(unc.ci_low[i]), float(unc.ci_high[i])], "flags": []}
+        if n in prof["final"]:
+            E._profiled_row(row, prof["final"][n], lo[i], hi[i], unc.sd_inputs[i])
+        ci95[n], interval[n] = row["ci95"], row.get("interval", "linearised")
+    pf = prof["record"]
+    old_s = (r.get("profile_summary") or {}).get("seconds", 0.0)
+    new_s = pf["seconds"] if pf else 0.0
+    prof_sum = None if not pf or not pf.get("rounds") else {
+        "profiled": pf["profiled"], "fits": pf["fits"], "seconds": pf["seconds"], "final": pf["final"],
+        "lower_minima": [x["lower_minimum"] for x in pf["rounds"] if x["lower_minimum"]],
+        "cost_before": pf["rounds"][0]["cost"]}
+    stages = dict(r.get("time_by_stage_s") or {}, profiles=new_s)
+    return {**r, **{k: task[k] for k in ("profile", "profile_inward")}, "ci95": ci95, "interval": interval,
+            "profile_summary": prof_sum, "wall_s": r["wall_s"] - old_s + new_s, "time_by_stage_s": stages,
+            "reprofile": {"commit": task["commit"], "command": task["command"], "workers": task["workers"],
+                          "fit_commit": r["commit"], "rule_before": profile_rule(r),
+                          "profile_s_before": old_s, "profile_s": new_s, "wall_s": time.perf_counter() - t_all,
+                          "cost_rebuilt": rebuilt}}
+
+
+def reprofilable(r: dict) -> bool:
+    """Whether stored fit ``r`` can be brought under a new profile rule by :func:`reprofile_cell`:
+    profiled under an older rule (not ``none``), no lower minimum adopted from its profiles, no
+    rescue attempt."""
+    ps = r.get("profile_summary") or {}
+    return (profile_rule(r) != "none" and not any(x["adopted"] for x in ps.get("lower_minima", []))
+            and not (r.get("rescue") or {}).get("attempts"))
+
+
 def refresh_truth_costs(done: dict, commit: str) -> None:
     """Recompute ``cost_truth`` of every stored fit in place (``cost_truth_commit`` says when):
     the same file, unknowns and rules as the fit, no fit."""
@@ -220,7 +289,7 @@ def covered(r: dict, a) -> bool:
     """Whether stored fit ``r`` was run under the rules the tables of this invocation cover."""
     return (same_rules(r, a) and lbfgs_rule(r) == current_lbfgs_rule(r["method"])
             and valve_rule(r) in (None, a.valve_check) and scan_rule(r) == a.scan and psat_rule(r) == a.initial_p_sat
-            and weights_rule(r) == a.weights and rescue_unchanged(r) and profile_rule(r) == profile_rule(vars(a)))
+            and weights_rule(r) == a.weights and rescue_unchanged(r) and profile_rule(r) == current_profile_rule(a))
 
 
 def rescue_unchanged(r: dict) -> bool:
@@ -280,8 +349,21 @@ def scan_rule(t: dict) -> int:
 
 def profile_rule(t: dict) -> str:
     """The profile rule fit ``t`` ran (or runs) under (``cvfit estimate --profile``); fits stored
-    before it existed had none; under range weights every rule profiles nothing (``none``)."""
-    return "none" if weights_rule(t) != "noise" else t.get("profile", "none")
+    before it existed had none; under range weights every rule profiles nothing (``none``). Since
+    the changelog's seventeenth round a profile point whose start has an unknown near a bound is
+    also fitted from a start with it moved inward (``cvfit.profile.PROFILE_INWARD``, stored as
+    ``profile_inward``): ``wide, inward 0.02``; fits stored before it have the plain rule."""
+    if weights_rule(t) != "noise" or t.get("profile", "none") == "none":
+        return "none"
+    z = t.get("profile_inward")
+    return t["profile"] if z is None else f"{t['profile']}, inward {z:g}"
+
+
+def current_profile_rule(a) -> str:
+    """The profile rule of this invocation's fits (:func:`profile_rule`)."""
+    from cvfit.profile import PROFILE_INWARD
+
+    return profile_rule({"weights": a.weights, "profile": a.profile, "profile_inward": PROFILE_INWARD})
 
 
 def same_rules(r: dict, a) -> bool:
@@ -337,7 +419,7 @@ def fallback(recs: list, superseded: list, a) -> list:
     for c, groups in cands.items():
         def close(rules):
             return ((rules[0] == current_lbfgs_rule(c[2])) + (rules[1] in (None, a.valve_check)) + (rules[2] == a.scan)
-                    + (rules[3] == a.initial_p_sat) + (rules[4] == a.weights) + (rules[5] == profile_rule(vars(a))),
+                    + (rules[3] == a.initial_p_sat) + (rules[4] == a.weights) + (rules[5] == current_profile_rule(a)),
                     len(groups[rules]))
         out += [dict(r, no_repair=True) for r in groups[max(groups, key=close)]]
     return out
@@ -418,7 +500,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
             return STUDY_MAPE.get((case, ds, sm))
         return STUDY_T4.get(what, {}).get((ds, sm)) if case == "healthy" else None
 
-    cmds = list(dict.fromkeys(r["command"] for r in recs))
+    cmds = list(dict.fromkeys([r["command"] for r in recs]
+                              + [r["reprofile"]["command"] for r in recs if r.get("reprofile", {}).get("command")]))
     L = ["# The study's tables 4 and 5, reproduced", "",
          "Commands (each stored fit names the one that ran it; the tables cover all of them): "
          + "; ".join(f"`{c}`" for c in cmds) + f" · commit{'s' if len(commits) > 1 else ''} {', '.join(commits)} · "
@@ -431,7 +514,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
          f"`{a.initial_flows}`, chamber volumes at t = 0 `{a.initial_volumes}`, P_PAT(0) `{a.initial_p_pat}`, "
          f"P_SAT(0) = P_AS(0) `{a.initial_p_sat}`, residual weights `{a.weights}` (docs/model.md 23a), "
          f"t = 0 valve check `{a.valve_check}`, coordinate scan `{a.scan or 'none'}`, profile intervals "
-         f"`{profile_rule(vars(a))}` (docs/model.md 32d; fits stored before `--profile` count as `none`), adam-lbfgs with its "
+         f"`{current_profile_rule(a)}` (docs/model.md 32d; fits stored before `--profile` count as `none`), adam-lbfgs with its "
          f"Levenberg–Marquardt polish (docs/model.md 22d, 22e, 22f, 26c; `{NO_REPAIR}` = a cell not yet rerun under "
          "these rules: its fits were stored before the check, the scan, the polish, the P_SAT(0) rule or the profiles existed and "
          "ran without them; fits stored before `--weights` count as `range`; with the scan, since 27880e4, an "
@@ -784,13 +867,13 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
 
     # the profile intervals (cvfit estimate --profile) against the fits stored before them, seed for
     # seed, every other rule current on both sides
-    ppairs = pair_up(current, lambda r: (profile_rule(r) != "none" or profile_rule(vars(a)) == "none"
+    ppairs = pair_up(current, lambda r: (profile_rule(r) == current_profile_rule(a) or current_profile_rule(a) == "none"
                                           or lbfgs_rule(r) != current_lbfgs_rule(r["method"])
                                           or valve_rule(r) not in (None, a.valve_check) or scan_rule(r) != a.scan
                                           or psat_rule(r) != a.initial_p_sat or weights_rule(r) != a.weights),
                      lambda r: {"lim": (lbfgs_rule, lbfgs_rule(r)), "valve": (valve_rule, valve_rule(r)),
                                 "scan": (scan_rule, a.scan), "psat": (psat_rule, a.initial_p_sat),
-                                "w": (weights_rule, a.weights), "prof": (profile_rule, profile_rule(vars(a)))},
+                                "w": (weights_rule, a.weights), "prof": (profile_rule, current_profile_rule(a))},
                      profile_rule)
     if ppairs:
         L += ["## Profile-likelihood intervals (`cvfit estimate --profile`), seed for seed", "",
@@ -842,7 +925,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
             [f"scan {scan_rule(r) or 'none'}"] if scan_rule(r) != a.scan else []) + (
             [f"P_SAT(0) {psat_rule(r)}"] if psat_rule(r) != a.initial_p_sat else []) + (
             [f"weights {weights_rule(r)}"] if weights_rule(r) != a.weights else []) + (
-            [f"profile {profile_rule(r)}"] if weights_rule(r) == "noise" and profile_rule(r) != profile_rule(vars(a)) else [])
+            [f"profile {profile_rule(r)}"] if weights_rule(r) == "noise" and profile_rule(r) != current_profile_rule(a) else [])
         return f"{r['method']} ({', '.join(parts)})"
 
     L += ["## How often the 95 % intervals hold the truth", ""]
@@ -996,6 +1079,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--fresh", action="store_true", help="ignore fits stored by earlier runs")
     ap.add_argument("--tables-only", action="store_true", help="write the tables from the stored fits, run nothing")
+    ap.add_argument("--reprofile", action="store_true",
+                    help="a fit to run that is stored under an older profile rule, every other rule current, and "
+                         "whose profiles found no lower minimum, gets only its profile stage run again at its stored "
+                         "estimate (reprofile_cell); the others run in full")
     ap.add_argument("--refresh-truth-costs", action="store_true",
                     help="recompute the cost at the truth of the stored fits these tables cover with "
                          "cvfit.estimate.truth_cost (jitted, as the fits' costs are; fits stored before it have an "
@@ -1005,6 +1092,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main() -> None:
     from cvfit import fit as F
+    from cvfit import profile as P
 
     a = parser().parse_args()
 
@@ -1019,7 +1107,7 @@ def main() -> None:
         tasks.append({"case": case, "dataset": ds, "method": m, "subset": subset, "start": a.start, "seed": seed,
                       "flows": a.initial_flows, "volumes": a.initial_volumes, "p_pat": a.initial_p_pat,
                       "p_sat": a.initial_p_sat, "weights": a.weights, "commit": commit, "command": cmd, "workers": a.workers, "valve_check": a.valve_check,
-                      "scan": a.scan, "profile": a.profile,
+                      "scan": a.scan, "profile": a.profile, "profile_inward": P.PROFILE_INWARD,
                       **({} if current_lbfgs_rule(m) is None else {"lbfgs_max": F.LBFGS_MAX, "lbfgs_polish": "lm"})})
 
     if a.quick:
@@ -1050,11 +1138,15 @@ def main() -> None:
     todo = [] if a.tables_only else [t for t in tasks if key(t) not in done]
     cost = {"fd-adam": 6, "adam": 2}
     todo.sort(key=lambda t: -cost.get(parse_method(t["method"])[0], 1) * parse_method(t["method"])[2])
+    if a.reprofile:  # the stored fit of the same key but the profile rule
+        older = {key(r)[:-1]: r for r in done.values() if reprofilable(r)}
+        todo = [dict(t, stored=older[key(t)[:-1]]) if key(t)[:-1] in older else t for t in todo]
+        print(f"{sum('stored' in t for t in todo)} of them from a stored fit, their profiles only", flush=True)
     print(f"{len(tasks)} fits, {len(tasks) - len(todo)} stored, {len(todo)} to run on {a.workers} worker(s)", flush=True)
     t0 = time.perf_counter()
     if todo:
         with ProcessPoolExecutor(a.workers, mp_context=get_context("spawn"), initializer=_worker_init) as ex:
-            futs = {ex.submit(run_cell, t): t for t in todo}
+            futs = {ex.submit(reprofile_cell if "stored" in t else run_cell, t): t for t in todo}
             for i, f in enumerate(as_completed(futs), 1):
                 t = futs[f]
                 try:
@@ -1073,7 +1165,7 @@ def main() -> None:
     recs = [r for r in done.values() if covered(r, a)]
     superseded = [r for r in done.values() if same_rules(r, a) and not covered(r, a)]
     recs += fallback(recs, superseded, a)
-    commits = sorted({r["commit"] for r in recs})
+    commits = sorted({r["commit"] for r in recs} | {r["reprofile"]["commit"] for r in recs if r.get("reprofile")})
     md, res = tables(recs, a, commits, wall, superseded)
     stem = ("paper_tables" + ("" if a.initial_volumes == "estimated" else f"_volumes-{a.initial_volumes}")
             + ("" if a.initial_p_pat == "tied" else f"_p-pat-{a.initial_p_pat}")

@@ -150,15 +150,16 @@ def _uncoord(x, positive: bool):
 
 def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
                     batch: str = "parallel", threshold: float = PROFILE_DELTA, fit_point=None,
-                    inward: float = PROFILE_INWARD) -> Profile:
+                    inward: float | None = None) -> Profile:
     """The profile of unknown ``i`` of problem ``pr`` (bounds as built, not held) at the scaled
     estimate ``z`` of cost ``cost``; ``linear_interval`` (lo, hi): the linearised 95 % interval,
     where each side's first point goes. ``fit_point(pr_held, z0) -> (z, cost, model solves)``
     fits the others with unknown ``i`` held (default :func:`cvfit.fit.profile_point_fit`);
-    ``inward``: :data:`PROFILE_INWARD` (0: each point fitted from its start only). See the
-    module docstring."""
+    ``inward``: default :data:`PROFILE_INWARD` (0: each point fitted from its start only). See
+    the module docstring."""
     from . import fit as F
 
+    inward = PROFILE_INWARD if inward is None else inward
     fit_point = F.profile_point_fit if fit_point is None else fit_point
 
     lo_b, hi_b = float(pr.lower[i]), float(pr.upper[i])
