@@ -877,15 +877,18 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                      profile_rule)
     if ppairs:
         L += ["## Profile-likelihood intervals (`cvfit estimate --profile`), seed for seed", "",
-              "The same files and every other rule: fits stored before the profiles existed (`none`) and the same fits "
-              "with them (docs/model.md 32d: each unknown whose linearised 95 % interval is wider than ±50 % of its "
-              "estimate or reaches a bound gets a profile-likelihood interval; a profile point below the estimate's cost "
-              "moves the estimate there). `moved` = fits whose estimate a profile moved (a lower minimum), with the "
+              "The same files and every other rule: fits stored under an older profile rule -- `none`, before the "
+              "profiles existed; `wide`, before a profile point near a bound was also fitted from an inward start "
+              "(the changelog's seventeenth round) -- and the same fits under the current one (docs/model.md 32d: each "
+              "unknown whose linearised 95 % interval is wider than ±50 % of its estimate or reaches a bound gets a "
+              "profile-likelihood interval; a profile point below the estimate's cost moves the estimate there). Fits "
+              "brought from `wide` by `--reprofile` had only their profiles run again, at the stored estimate. `moved` = fits whose estimate a profile moved (a lower minimum), with the "
               "cost relative to the truth's before → after; intervals: the share of the table-4 rows' 95 % intervals "
               "that hold the truth (pooled; the lowest row), profile intervals where a row has one; `C_AS` its APE "
               "(median; worst) and coverage, the unknown whose minima the profiles found below the truth's cost "
               "(`benchmarks/results/profile_effect.md`).", "",
-              "`same before` = fits whose cost before the profiles is the stored fit's to the last digit.", "",
+              "`same before` = fits whose cost before the profiles is the stored fit's to the last digit (a reprofiled "
+              "fit's is, by construction).", "",
               "| case | dataset | method | profile | seeds | same before | moved | cost / truth's of the moved (median) | MAPE | "
               "C_AS APE median; worst | intervals holding the truth: pooled; lowest row | C_AS | profiled (fits with any; "
               "the most often) | profile fits, s a fit (mean) | wall s (fits at once) |",
