@@ -56,8 +56,8 @@ def main() -> None:
     worst = 0.0
     t0 = time.perf_counter()
     for r in sorted(stored, key=lambda r: r["seed"]):
-        task = {"profile": "wide", "profile_inward": 0.0, "commit": commit, "command": "reprofile_check",
-                "workers": 1, "stored": r}
+        task = dict(r, profile="wide", profile_inward=0.0, commit=commit, command="reprofile_check", workers=1,
+                    stored=r)  # a full task too: a profile that found a lower minimum reruns the fit
         n = PT.reprofile_cell(task)
         prof = [p for p in r["ci95"] if r["interval"][p] == "profile"]
         again = [p for p in n["ci95"] if n["interval"][p] == "profile"]
