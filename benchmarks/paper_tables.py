@@ -225,7 +225,7 @@ def reprofile_cell(task: dict) -> dict:
     theta = np.array([r["estimate"][n] for n in names])
     z = (theta - lo) / (hi - lo)
     # a plain solve at the fit's tolerance: it differs from the stored (sensitivity-solve) cost
-    # by up to ~1e-3 relative (cvfit.estimate.PLAIN_TOL_FACTOR); a check of the rebuilt point only
+    # by up to ~1e-2 relative (cvfit.estimate.PLAIN_TOL_FACTOR); a check of the rebuilt point only
     rebuilt = float(E.cost(jnp.asarray(z), pr))
     ys, unc = E.at_estimate(pat, pr, names, theta, z, ic)
     rule = E.check_profile_rule(task["profile"], names, pr.weights)
