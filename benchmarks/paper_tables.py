@@ -123,6 +123,33 @@ def parse_method(spec: str) -> tuple[str, int, int]:
     return m, starts, int(k) if k else starts
 
 
+def profile_summary(pf: dict | None) -> dict | None:
+    """What a stored fit keeps of ``cvfit estimate``'s JSON ``profile`` record (None: nothing profiled)."""
+    return None if not pf or not pf.get("rounds") else {
+        "profiled": pf["profiled"], "fits": pf["fits"], "seconds": pf["seconds"], "final": pf["final"],
+        "lower_minima": [x["lower_minimum"] for x in pf["rounds"] if x["lower_minimum"]],
+        "cost_before": pf["rounds"][0]["cost"]}
+
+
+def problem_of(r: dict, pats: dict | None = None):
+    """(patient, unknowns' parameters, Problem, InitialState) of stored fit ``r``: its file
+    synthesised again and its problem built under its rules; ``pats`` caches the files."""
+    from cvfit import estimate as E
+    from cvfit import registry as reg
+    from cvfit.schema import load_case
+    from cvfit.synth import synthesize
+
+    params = list(reg.PAPER_SUBSET) if r["subset"] == "paper" else list(E.default_parameters())
+    seed = r["seed"]
+    f = (r["case"], r["dataset"], seed)
+    pats = {} if pats is None else pats
+    if f not in pats:
+        pats[f] = synthesize(load_case(r["case"]), r["dataset"], seed, noise=seed is not None)
+    pr, ic = E.build_problem(pats[f], params, flows=r["flows"], volumes=r.get("volumes", "measured"),
+                             p_pat=r.get("p_pat", "estimated"), p_sat=psat_rule(r), weights=weights_rule(r))
+    return pats[f], params, pr, ic
+
+
 def run_cell(task: dict) -> dict:
     from cvfit import estimate as E
     from cvfit import registry as reg
@@ -164,11 +191,7 @@ def run_cell(task: dict) -> dict:
                                                              - rows[n]["truth"]) / abs(rows[n]["truth"])
                                                for n, z in zip(names, sc["scaled_before"])}}
     rep_ = vc["repair"]
-    pf = r["profile"]
-    prof_sum = None if not pf or not pf.get("rounds") else {
-        "profiled": pf["profiled"], "fits": pf["fits"], "seconds": pf["seconds"], "final": pf["final"],
-        "lower_minima": [x["lower_minimum"] for x in pf["rounds"] if x["lower_minimum"]],
-        "cost_before": pf["rounds"][0]["cost"]}
+    prof_sum = profile_summary(r["profile"])
     return {**task, "estimate": {n: rows[n]["estimate"] for n in names},
             "valve_t0": {"misfit_sd": {c["valve"]: c["misfit_sd"] for c in vc["at_t0"]},
                          "misfit_sd_before_repair": None if rep_ is None else {c["valve"]: c["misfit_sd"] for c in rep_["checks_before"]},
@@ -206,20 +229,15 @@ def reprofile_cell(task: dict) -> dict:
     minimum and no rescue; where the new profiles find a lower minimum the whole fit is rerun
     (:func:`run_cell`). ``wall_s`` becomes the stored one less its profiles' seconds plus the new
     ones'; ``reprofile`` says when, how and at what cost."""
-    from cvfit import estimate as E
-    from cvfit import registry as reg
-    from cvfit.schema import load_case
-    from cvfit.synth import synthesize
     import jax.numpy as jnp
+
+    from cvfit import estimate as E
 
     r = task["stored"]
     task = {k: v for k, v in task.items() if k != "stored"}
     t_all = time.perf_counter()
     method = parse_method(r["method"])[0]
-    params = list(reg.PAPER_SUBSET) if r["subset"] == "paper" else list(E.default_parameters())
-    pat = synthesize(load_case(r["case"]), r["dataset"], r["seed"], noise=r["seed"] is not None)
-    pr, ic = E.build_problem(pat, params, flows=r["flows"], volumes=r.get("volumes", "measured"),
-                             p_pat=r.get("p_pat", "estimated"), p_sat=psat_rule(r), weights=weights_rule(r))
+    pat, params, pr, ic = problem_of(r)
     names = list(E.unknown_names(params, pr))
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
     theta = np.array([r["estimate"][n] for n in names])
@@ -243,10 +261,7 @@ def reprofile_cell(task: dict) -> dict:
     pf = prof["record"]
     old_s = (r.get("profile_summary") or {}).get("seconds", 0.0)
     new_s = pf["seconds"] if pf else 0.0
-    prof_sum = None if not pf or not pf.get("rounds") else {
-        "profiled": pf["profiled"], "fits": pf["fits"], "seconds": pf["seconds"], "final": pf["final"],
-        "lower_minima": [x["lower_minimum"] for x in pf["rounds"] if x["lower_minimum"]],
-        "cost_before": pf["rounds"][0]["cost"]}
+    prof_sum = profile_summary(pf)
     stages = dict(r.get("time_by_stage_s") or {}, profiles=new_s)
     return {**r, **{k: task[k] for k in ("profile", "profile_inward")}, "ci95": ci95, "interval": interval,
             "profile_summary": prof_sum, "wall_s": r["wall_s"] - old_s + new_s, "time_by_stage_s": stages,
@@ -269,20 +284,10 @@ def refresh_truth_costs(done: dict, commit: str) -> None:
     """Recompute ``cost_truth`` of every stored fit in place (``cost_truth_commit`` says when):
     the same file, unknowns and rules as the fit, no fit."""
     from cvfit import estimate as E
-    from cvfit import registry as reg
-    from cvfit.schema import load_case
-    from cvfit.synth import synthesize
 
     pats = {}
     for i, r in enumerate(done.values()):
-        params = list(reg.PAPER_SUBSET) if r["subset"] == "paper" else list(E.default_parameters())
-        seed = r["seed"]
-        f = (r["case"], r["dataset"], seed)
-        if f not in pats:
-            pats[f] = synthesize(load_case(r["case"]), r["dataset"], seed, noise=seed is not None)
-        pat = pats[f]
-        pr, _ = E.build_problem(pat, params, flows=r["flows"], volumes=r.get("volumes", "measured"),
-                                p_pat=r.get("p_pat", "estimated"), p_sat=psat_rule(r), weights=weights_rule(r))
+        pat, params, pr, _ = problem_of(r, pats)
         old, r["cost_truth"], r["cost_truth_commit"] = r["cost_truth"], E.truth_cost(pat, pr, params), commit
         print(f"[{i + 1}/{len(done)}] {key(r)}: cost at truth {old:.6g} -> {r['cost_truth']:.6g}", flush=True)
 

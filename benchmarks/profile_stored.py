@@ -102,9 +102,6 @@ def main() -> None:
 
     from cvfit import estimate as E
     from cvfit import profile as P
-    from cvfit import registry as reg
-    from cvfit.schema import load_case
-    from cvfit.synth import synthesize
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--case", default="healthy")
@@ -141,7 +138,6 @@ def main() -> None:
     missing = [s for s in seeds if s not in stored]
     if missing:
         raise SystemExit(f"no stored fit under the current rules for seeds {missing} of {a.case} {a.dataset} {a.method}")
-    params = list(reg.PAPER_SUBSET)
     L = [f"# Profiles at stored fits: {a.case} {a.dataset} {a.method}", "",
          f"Command: `python benchmarks/profile_stored.py --case {a.case} --dataset {a.dataset} --method {a.method} "
          f"--seeds {a.seeds} --unknowns {a.unknowns}{'' if a.inward is None else f' --inward {a.inward:g}'}{' --gate' if a.gate else ''}` · commit {commit} · {platform.machine()} {os.cpu_count()} "
@@ -154,9 +150,7 @@ def main() -> None:
     t_all = time.perf_counter()
     for s in seeds:
         r = stored[s]
-        pat = synthesize(load_case(a.case), a.dataset, s, noise=True)
-        pr, ic = E.build_problem(pat, params, flows=RULES.initial_flows, volumes=RULES.initial_volumes,
-                                 p_pat=RULES.initial_p_pat, p_sat=RULES.initial_p_sat, weights=RULES.weights)
+        pat, params, pr, ic = PT.problem_of(r)
         names = E.unknown_names(params, pr)
         lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
         theta = np.array([r["estimate"][n] for n in names])
