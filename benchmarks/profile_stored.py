@@ -38,39 +38,6 @@ STORE = ROOT / "benchmarks" / "results" / "paper_tables.cells.jsonl"
 RULES = PT.parser().parse_args([])
 
 
-def gated_fit(i: int, inward: float):
-    """A trial ``fit_point`` (``--gate``), not cvfit's: a profile point is fitted from its start,
-    and from the inward start (:func:`cvfit.profile.inward_start`) only where the first fit ends
-    with an unknown within ``inward`` of a bound whose cost gradient points off it (d cost / d z
-    < 0 at a lower bound, > 0 at an upper: the bound does not hold it there, the logit scale
-    does); the lower cost kept. One sensitivity solve (the Jacobian) instead of a second fit
-    where every such unknown is held by its bound."""
-    from cvfit import estimate as E
-    from cvfit import fit as F
-    from cvfit import profile as P
-
-    def fit_point(pr_held, z0):
-        zf, c, n = F.profile_point_fit(pr_held, z0)
-        zf = np.asarray(zf, dtype=float)
-        near = np.minimum(zf, 1 - zf) < inward
-        near[i] = False
-        if not near.any():
-            return zf, c, n
-        r, J = E.residuals_and_jacobian(zf, pr_held)
-        g = 2 * np.asarray(J).T @ np.asarray(r)
-        n += 1
-        off = near & (((zf < 0.5) & (g < 0)) | ((zf > 0.5) & (g > 0)))
-        if off.any():
-            zi = P.inward_start(zf, i, inward)
-            zg, cg, m = F.profile_point_fit(pr_held, zi)
-            n += m
-            if cg < c:
-                zf, c = np.asarray(zg, dtype=float), cg
-        return zf, c, n
-
-    return fit_point
-
-
 def near_bounds(zlim: float) -> None:
     """Print, per (case, dataset, method), how many stored noise-weighted `--profile wide` fits
     have one of eq. 28's twelve parameters within ``zlim`` (scaled) of a bound at the estimate
@@ -113,9 +80,6 @@ def main() -> None:
                     help="cvfit.profile.PROFILE_INWARD for these profiles (default: cvfit's, 0.02; 0: each profile "
                          "point fitted from its start only, cvfit's profile before the changelog's seventeenth "
                          "round; another value writes ..._inward-<z>.md)")
-    ap.add_argument("--gate", action="store_true",
-                    help="a trial rule, not cvfit's: the inward start only where the first fit ends with an unknown "
-                         "near a bound whose cost gradient points off it (gated_fit); writes ..._gate.md")
     ap.add_argument("--near-bounds", type=float, default=None, metavar="Z",
                     help="only count, per (case, dataset, method), the stored noise-weighted `--profile wide` fits "
                          "with one of eq. 28's twelve parameters within Z (scaled) of a bound at the estimate "
@@ -140,7 +104,7 @@ def main() -> None:
         raise SystemExit(f"no stored fit under the current rules for seeds {missing} of {a.case} {a.dataset} {a.method}")
     L = [f"# Profiles at stored fits: {a.case} {a.dataset} {a.method}", "",
          f"Command: `python benchmarks/profile_stored.py --case {a.case} --dataset {a.dataset} --method {a.method} "
-         f"--seeds {a.seeds} --unknowns {a.unknowns}{'' if a.inward is None else f' --inward {a.inward:g}'}{' --gate' if a.gate else ''}` · commit {commit} · {platform.machine()} {os.cpu_count()} "
+         f"--seeds {a.seeds} --unknowns {a.unknowns}{'' if a.inward is None else f' --inward {a.inward:g}'}` · commit {commit} · {platform.machine()} {os.cpu_count()} "
          "cores. Method: the script's docstring (each stored estimate rebuilt, the named unknowns profiled as "
          "`cvfit estimate --profile NAME` would, no refit).", "",
          "| seed | unknown | stored cost | rebuilt cost | estimate | truth | linearised 95 % | holds | profile 95 % | "
@@ -162,8 +126,7 @@ def main() -> None:
             i = names.index(u)
             t = time.perf_counter()
             pf = P.profile_unknown(pr, z, c, i, (unc.ci_low[i], unc.ci_high[i]), u,
-                                   inward=0.0 if a.gate else inward,
-                                   fit_point=gated_fit(i, inward) if a.gate else None)
+                                   inward=inward)
             dt = time.perf_counter() - t
             tv = float(r["truth"][u])
             lin = (float(unc.ci_low[i]), float(unc.ci_high[i]))
@@ -186,7 +149,7 @@ def main() -> None:
                           + ("" if better is None else f"; a point below the estimate's cost at {better[0]:.4g}"))
     L += ["", "Profile points, value (rise of the cost above the estimate's; an interval ends where the rise "
           f"crosses {P.PROFILE_DELTA:.3f}):", "", *points, "", f"Wall time {time.perf_counter() - t_all:.0f} s."]
-    tag = ("" if inward == P.PROFILE_INWARD else f"_inward-{inward:g}") + ("_gate" if a.gate else "")
+    tag = "" if inward == P.PROFILE_INWARD else f"_inward-{inward:g}"
     out = ROOT / "benchmarks" / "results" / f"profile_stored_{a.case}_{a.dataset}_{a.method}{tag}.md"
     out.write_text("\n".join(L) + "\n")
     print(f"wrote {out.relative_to(ROOT)}")

@@ -24,7 +24,7 @@ import numpy as np
 import optax
 import optimistix as optx
 
-from .estimate import Z_EPS, Problem, cost, n_residuals, residuals
+from .estimate import Z_EPS, Problem, cost, n_residuals, residuals, residuals_and_jacobian
 
 METHODS = ("adam-lbfgs", "adam", "fd-adam", "lm")
 #: A fit with estimated initial volumes in two stages: (what runs with them held, what goes on
@@ -370,6 +370,19 @@ def profile_point_fit(pr: Problem, z0):
                                     None, LM_MAX, stationary_steps=PROFILE_STATIONARY_STEPS)
     c = float(np.asarray(hist[-1])[0]) if hist else float("inf")
     return Z[0], c, int(ph.evaluations[0])
+
+
+@jax.jit
+def _cost_gradient(z, pr: Problem):
+    r, J = residuals_and_jacobian(z, pr)
+    return 2 * J.T @ r
+
+
+def profile_point_gradient(pr: Problem, z):
+    """``d cost / d z = 2 J^T r`` at ``z`` (one sensitivity solve; zero where it failed): the
+    gate of a profile point's inward start (:func:`cvfit.profile.off_bound`). Returns
+    (gradient, model solves)."""
+    return np.asarray(_cost_gradient(jnp.asarray(z, dtype=float), pr)), 1
 
 
 def fit(pr: Problem, Z0, method: str, progress: Progress | None = None) -> FitResult:

@@ -37,10 +37,14 @@ point's fit, so where the held unknown would take it off the bound, continuation
 estimate cannot follow and the profile rises too soon (too narrow an interval). On healthy D1
 seed 6 (adam-lbfgs, noise weights; C_AS, R_AS and R_PAT at a bound) C_SAT's profile interval
 was (1.644, 1.748) without the rule, missing the truth 1.6, and (1.044, 1.748) with it
-(``benchmarks/results/profile_stored_healthy_D1_adam-lbfgs*.md``). So each point whose start
-has an unknown other than the held one within :data:`PROFILE_INWARD` (scaled) of a bound is
-fitted twice -- from the start, and from the start with those unknowns moved to
-:data:`PROFILE_INWARD` from their bound -- and the lower cost is kept (:func:`inward_start`).
+(``benchmarks/results/profile_stored_healthy_D1_adam-lbfgs*.md``). So where a point's fit
+ends with an unknown other than the held one within :data:`PROFILE_INWARD` (scaled) of a bound
+*and the cost's gradient there points off that bound* (``d cost / d z < 0`` at a lower bound,
+``> 0`` at an upper: the bound does not hold it, the logit scale does; :func:`off_bound`), the
+point is fitted again from that end with the unknowns near a bound moved to
+:data:`PROFILE_INWARD` from it (:func:`inward_start`), and the lower cost is kept. The gate
+costs one sensitivity solve (:func:`cvfit.fit.profile_point_gradient`) where an unknown is
+held by its bound -- its gradient points into it -- instead of a second fit.
 
 A held unknown is given equal lower and upper bounds, so that ``theta_i = v`` whatever its
 scaled value: the profile's fits have the estimate's shapes and run its compiled programs.
@@ -76,8 +80,9 @@ PROFILE_CROSS_TOL = 0.1
 PROFILE_GAIN = 1e-3
 #: Profiles traced again after a lower minimum was adopted, at most.
 PROFILE_ROUNDS = 2
-#: A profile point whose start has an unknown (other than the held one) within this of a bound
-#: (scaled) is also fitted from that start with such unknowns moved to it (module docstring).
+#: A profile point whose fit ends with an unknown (other than the held one) within this of a
+#: bound (scaled), its cost gradient pointing off the bound, is fitted again from there with
+#: such unknowns moved to it (module docstring).
 PROFILE_INWARD = 0.02
 #: ``cvfit estimate --profile``: ``wide`` (default) profiles every unknown whose linearised
 #: interval is wider than +-50 % of it or reaches a bound; ``all``, ``none``, or a list of names.
@@ -140,6 +145,15 @@ def inward_start(z0, i: int, inward: float = PROFILE_INWARD):
     return np.where(near, np.clip(z0, inward, 1 - inward), z0) if near.any() else None
 
 
+def off_bound(z, g, i: int, inward: float = PROFILE_INWARD):
+    """Which unknowns but ``i`` lie within ``inward`` (scaled) of a bound with the cost gradient
+    ``g = d cost / d z`` pointing off it (< 0 at a lower bound, > 0 at an upper)."""
+    z, g = np.asarray(z, dtype=float), np.asarray(g, dtype=float)
+    near = np.minimum(z, 1 - z) < inward
+    near[i] = False
+    return near & (((z < 0.5) & (g < 0)) | ((z > 0.5) & (g > 0)))
+
+
 def _coord(v, positive: bool):
     return np.log(v) if positive else v
 
@@ -150,17 +164,19 @@ def _uncoord(x, positive: bool):
 
 def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
                     batch: str = "parallel", threshold: float = PROFILE_DELTA, fit_point=None,
-                    inward: float | None = None) -> Profile:
+                    inward: float | None = None, gradient=None) -> Profile:
     """The profile of unknown ``i`` of problem ``pr`` (bounds as built, not held) at the scaled
     estimate ``z`` of cost ``cost``; ``linear_interval`` (lo, hi): the linearised 95 % interval,
     where each side's first point goes. ``fit_point(pr_held, z0) -> (z, cost, model solves)``
     fits the others with unknown ``i`` held (default :func:`cvfit.fit.profile_point_fit`);
-    ``inward``: default :data:`PROFILE_INWARD` (0: each point fitted from its start only). See
-    the module docstring."""
+    ``gradient(pr_held, z) -> (d cost / d z, model solves)`` gates the second fit (default
+    :func:`cvfit.fit.profile_point_gradient`); ``inward``: default :data:`PROFILE_INWARD` (0:
+    each point fitted once). See the module docstring."""
     from . import fit as F
 
     inward = PROFILE_INWARD if inward is None else inward
     fit_point = F.profile_point_fit if fit_point is None else fit_point
+    gradient = F.profile_point_gradient if gradient is None else gradient
 
     lo_b, hi_b = float(pr.lower[i]), float(pr.upper[i])
     z = np.asarray(z, dtype=float)
@@ -172,12 +188,22 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
     def fit_at(v, zw):
         ph = held(pr, i, v)
         zv, c, n = fit_point(ph, zw)
-        zi = inward_start(zw, i, inward) if inward > 0 else None
-        if zi is not None:  # an unknown near a bound: also from a start that has it off the bound
+        zv = np.asarray(zv, dtype=float)
+        zi = None
+        if inward > 0 and np.isfinite(c):
+            zi = inward_start(zv, i, inward)
+            if zi is not None:  # an unknown ended near a bound: is it held there by the bound?
+                g, m = gradient(ph, zv)
+                n += m
+                if not off_bound(zv, g, i, inward).any():
+                    zi = None
+        elif inward > 0:  # the fit failed: once more from a start with the unknowns off their bounds
+            zi = inward_start(zw, i, inward)
+        if zi is not None:
             zg, cg, m = fit_point(ph, zi)
             n += m
             if cg < c or not np.isfinite(c):
-                zv, c = zg, cg
+                zv, c = np.asarray(zg, dtype=float), cg
         return (c - cost if np.isfinite(c) else float("inf")), zv, n
 
     def side(sign: int) -> Side:

@@ -11,6 +11,8 @@ import pytest
 
 from cvfit import profile as P
 
+from .conftest import central_difference
+
 
 class Box(eqx.Module):
     """What cvfit.profile needs of a problem: the bounds of the unknowns."""
@@ -219,25 +221,51 @@ def sticky_fit(residual, stuck=1e-6):
     return fit_point
 
 
+def fd_gradient(residual, h=1e-7, solves=100):
+    """A ``gradient`` for a residual function of theta: d cost / d z by central differences,
+    counted as ``solves`` model solves (a fit counts 1: the counts tell which ran)."""
+
+    def gradient(box, z):
+        lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+        cost = lambda zz: float(np.sum(residual(lo + zz * (hi - lo)) ** 2))  # noqa: E731
+        e = np.eye(len(z))
+        return np.array([central_difference(lambda s: cost(np.asarray(z) + s * e[j]), h) for j in range(len(z))]), solves
+
+    return gradient
+
+
 def test_an_unknown_at_its_bound_is_taken_off_it_by_the_inward_start():
     """r = ((a - 1) / 0.1, (b - 5 (a - 1)) / 0.1), b in [0, 10]: at the estimate (a, b) = (1, 0)
     b sits at its lower bound. Above a = 1 the profile of a lets b follow, b = 5 (a - 1), so the
     profile is ((a - 1) / 0.1)^2 and the upper end 1 + 0.1 sqrt(3.8415) = 1.196. A fit that
     cannot move b off its bound (:func:`sticky_fit`) gives 26 times that rise and an end at
     1.038 (too narrow); the inward start (PROFILE_INWARD) finds the true profile. Below a = 1,
-    b stays at its bound either way: the profile is 26 ((a - 1) / 0.1)^2 there."""
+    b stays at its bound either way: the profile is 26 ((a - 1) / 0.1)^2 there, and since the
+    cost's gradient in b points into the bound (:func:`cvfit.profile.off_bound`), no point
+    below a = 1 is fitted twice."""
     res = lambda th: np.array([(th[0] - 1) / 0.1, (th[1] - 5 * (th[0] - 1)) / 0.1])  # noqa: E731
     box = Box(jnp.array([0.2, 0.0]), jnp.array([3.0, 10.0]))
     z = np.array([(1 - 0.2) / 2.8, 0.0])
     lin = (0.96, 1.04)
     h = 0.1 * np.sqrt(P.PROFILE_DELTA)
-    off = P.profile_unknown(box, z, 0.0, 0, lin, fit_point=sticky_fit(res), batch="sequential", inward=0.0)
+    kw = dict(fit_point=sticky_fit(res), gradient=fd_gradient(res), batch="sequential")
+    off = P.profile_unknown(box, z, 0.0, 0, lin, inward=0.0, **kw)
     assert abs(off.upper.end - (1 + h / np.sqrt(26))) < 1e-3 * h, off.upper
-    on = P.profile_unknown(box, z, 0.0, 0, lin, fit_point=sticky_fit(res), batch="sequential")
+    on = P.profile_unknown(box, z, 0.0, 0, lin, **kw)
     assert abs(on.upper.end - (1 + h)) < 1e-3 * h, on.upper
     for pf in (off, on):
         assert abs(pf.lower.end - (1 - h / np.sqrt(26))) < 1e-3 * h, pf.lower
-    assert on.upper.solves > on.upper.fits  # the points near the bound were fitted twice
+    # one gradient and one second fit, at the first point: from there on b is off its bound
+    assert on.upper.solves == on.upper.fits + 100 + 1
+    assert on.lower.solves == 101 * on.lower.fits  # fit and gradient at each point, never a second fit
+    assert off.lower.solves == off.lower.fits and off.upper.solves == off.upper.fits
+
+
+def test_off_bound_names_the_unknowns_the_gradient_takes_off_their_bounds():
+    z = np.array([0.0, 0.01, 0.5, 0.995, 1.0, 0.001])
+    g = np.array([-1.0, -1.0, -1.0, 1.0, -1.0, 2.0])
+    assert list(P.off_bound(z, g, 0)) == [False, True, False, True, False, False]
+    assert not P.off_bound(z, g, 1, inward=0.0).any()
 
 
 def test_the_inward_start_moves_only_the_others_near_a_bound():
