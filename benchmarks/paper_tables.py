@@ -263,7 +263,7 @@ def reprofile_cell(task: dict) -> dict:
     new_s = pf["seconds"] if pf else 0.0
     prof_sum = profile_summary(pf)
     stages = dict(r.get("time_by_stage_s") or {}, profiles=new_s)
-    return {**r, **{k: task[k] for k in ("profile", "profile_inward")}, "ci95": ci95, "interval": interval,
+    return {**r, **{k: task.get(k) for k in ("profile", "profile_inward", "profile_gate")}, "ci95": ci95, "interval": interval,
             "profile_summary": prof_sum, "wall_s": r["wall_s"] - old_s + new_s, "time_by_stage_s": stages,
             "reprofile": {"commit": task["commit"], "command": task["command"], "workers": task["workers"],
                           "fit_commit": r["commit"], "rule_before": profile_rule(r),
@@ -354,23 +354,31 @@ def scan_rule(t: dict) -> int:
     return t.get("scan", 0)
 
 
+#: How cvfit.profile gates a profile point's inward start (stored as ``profile_gate``): since the
+#: changelog's eighteenth round, only where the point's fit ends with an unknown near a bound
+#: whose cost gradient points off it (``cvfit.profile.off_bound``).
+PROFILE_GATE = "gradient"
+
+
 def profile_rule(t: dict) -> str:
     """The profile rule fit ``t`` ran (or runs) under (``cvfit estimate --profile``); fits stored
     before it existed had none; under range weights every rule profiles nothing (``none``). Since
     the changelog's seventeenth round a profile point whose start has an unknown near a bound is
     also fitted from a start with it moved inward (``cvfit.profile.PROFILE_INWARD``, stored as
-    ``profile_inward``): ``wide, inward 0.02``; fits stored before it have the plain rule."""
+    ``profile_inward``): ``wide, inward 0.02``; fits stored before it have the plain rule. Since
+    the eighteenth, that second fit is gated (:data:`PROFILE_GATE`): ``wide, inward 0.02 gradient``."""
     if weights_rule(t) != "noise" or t.get("profile", "none") == "none":
         return "none"
-    z = t.get("profile_inward")
-    return t["profile"] if z is None else f"{t['profile']}, inward {z:g}"
+    z, g = t.get("profile_inward"), t.get("profile_gate")
+    return t["profile"] if z is None else f"{t['profile']}, inward {z:g}" + ("" if g is None else f" {g}")
 
 
 def current_profile_rule(a) -> str:
     """The profile rule of this invocation's fits (:func:`profile_rule`)."""
     from cvfit.profile import PROFILE_INWARD
 
-    return profile_rule({"weights": a.weights, "profile": a.profile, "profile_inward": PROFILE_INWARD})
+    return profile_rule({"weights": a.weights, "profile": a.profile, "profile_inward": PROFILE_INWARD,
+                         "profile_gate": PROFILE_GATE})
 
 
 def same_rules(r: dict, a) -> bool:
@@ -886,10 +894,11 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         L += ["## Profile-likelihood intervals (`cvfit estimate --profile`), seed for seed", "",
               "The same files and every other rule: fits stored under an older profile rule -- `none`, before the "
               "profiles existed; `wide`, before a profile point near a bound was also fitted from an inward start "
-              "(the changelog's seventeenth round) -- and the same fits under the current one (docs/model.md 32d: each "
+              "(the changelog's seventeenth round); `wide, inward 0.02`, before that second fit was made only where the "
+              "cost's gradient at the first fit's end points off the bound (`gradient`, the eighteenth) -- and the same fits under the current one (docs/model.md 32d: each "
               "unknown whose linearised 95 % interval is wider than ±50 % of its estimate or reaches a bound gets a "
               "profile-likelihood interval; a profile point below the estimate's cost moves the estimate there). Fits "
-              "brought from `wide` by `--reprofile` had only their profiles run again, at the stored estimate. `moved` = fits whose estimate a profile moved (a lower minimum), with the "
+              "brought from an older profile rule by `--reprofile` had only their profiles run again, at the stored estimate. `moved` = fits whose estimate a profile moved (a lower minimum), with the "
               "cost relative to the truth's before → after; intervals: the share of the table-4 rows' 95 % intervals "
               "that hold the truth (pooled; the lowest row), profile intervals where a row has one; `C_AS` its APE "
               "(median; worst) and coverage, the unknown whose minima the profiles found below the truth's cost "
@@ -1118,6 +1127,7 @@ def main() -> None:
                       "flows": a.initial_flows, "volumes": a.initial_volumes, "p_pat": a.initial_p_pat,
                       "p_sat": a.initial_p_sat, "weights": a.weights, "commit": commit, "command": cmd, "workers": a.workers, "valve_check": a.valve_check,
                       "scan": a.scan, "profile": a.profile, "profile_inward": P.PROFILE_INWARD,
+                      "profile_gate": PROFILE_GATE,
                       **({} if current_lbfgs_rule(m) is None else {"lbfgs_max": F.LBFGS_MAX, "lbfgs_polish": "lm"})})
 
     if a.quick:
