@@ -966,8 +966,9 @@ def test_a_profile_takes_the_fit_out_of_a_local_minimum(capsys):
     that misses the truth. C_AS's profile (its interval is wide) falls to 829.2 at 0.093: the
     estimate refits from there (829.08, C_AS 0.0916). The profiled interval of R_AS is checked
     against the cost itself: held at the interval's crossed end, the refit of the others (from
-    the estimate, and from it with unknowns near a bound moved inward, as the profile's points
-    are fitted) rises 3.84 above the minimum."""
+    the estimate, and from it with unknowns near a bound moved inward: the lower of the two,
+    whether or not the profile's gradient gate asked for the second) rises 3.84 above the
+    minimum."""
     from cvfit import profile as P
     from cvfit.report import print_estimate
 
@@ -993,7 +994,7 @@ def test_a_profile_takes_the_fit_out_of_a_local_minimum(capsys):
         for side, j in (("lower", 0), ("upper", 1)):
             if row["profile"][f"{side}_crossed"]:
                 v = row["profile"]["ci95"][j]
-                starts = [z] + [zi for zi in [P.inward_start(z, i)] if zi is not None]  # as the profile fits
+                starts = [z] + [zi for zi in [P.inward_start(z, i)] if zi is not None]  # both, ungated
                 c = min(F.profile_point_fit(P.held(pr, i, v), z0)[1] for z0 in starts)
                 assert abs(c - r["cost"] - P.PROFILE_DELTA) < 0.3, (row["name"], side, v, c - r["cost"])
                 checked += 1
