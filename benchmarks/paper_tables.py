@@ -127,6 +127,7 @@ def profile_summary(pf: dict | None) -> dict | None:
     """What a stored fit keeps of ``cvfit estimate``'s JSON ``profile`` record (None: nothing profiled)."""
     return None if not pf or not pf.get("rounds") else {
         "profiled": pf["profiled"], "fits": pf["fits"], "seconds": pf["seconds"], "final": pf["final"],
+        **{k: pf[k] for k in ("gates", "inward_fits") if k in pf},
         "lower_minima": [x["lower_minimum"] for x in pf["rounds"] if x["lower_minimum"]],
         "cost_before": pf["rounds"][0]["cost"]}
 
@@ -907,7 +908,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "fit's is, by construction).", "",
               "| case | dataset | method | profile | seeds | same before | moved | cost / truth's of the moved (median) | MAPE | "
               "C_AS APE median; worst | intervals holding the truth: pooled; lowest row | C_AS | profiled (fits with any; "
-              "the most often) | profile fits, s a fit (mean) | wall s (fits at once) |",
+              "the most often) | profile fits (refitted from the inward start; gradient gates), s a fit (mean) | wall s (fits at once) |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for (c, d, m, r_old, r_new), ps in ppairs.items():
             same_before = sum(bool(y.get("profile_summary")) and y["profile_summary"]["cost_before"] == x["cost"]
@@ -921,12 +922,16 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                 ratio = "-" if not moved else f"{np.median([p[side]['cost'] / p[side]['cost_truth'] for p in moved]):.4f}"
                 summ = [r.get("profile_summary") for r in rs]
                 names = [n for x in summ if x for n in x["profiled"]]
-                prof = ("-" if not side else
+                shown = rule != "none" and any(summ)  # an older profiled rule's profiles too
+                prof = ("-" if not shown else
                         f"{sum(bool(x and x['profiled']) for x in summ)}/{len(rs)}; "
                         + (max(dict.fromkeys(names), key=names.count) if names else "-"))  # ties: the first seen
-                cost_s = ("-" if not side else
-                          f"{np.mean([x['fits'] if x else 0 for x in summ]):.0f}, "
-                          f"{np.mean([x['seconds'] if x else 0.0 for x in summ]):.1f}")
+                counted = shown and all("inward_fits" in x for x in summ if x)  # since the eighteenth round
+                cost_s = ("-" if not shown else
+                          f"{np.mean([x['fits'] if x else 0 for x in summ]):.0f}"
+                          + (f" ({np.mean([x['inward_fits'] if x else 0 for x in summ]):.1f}; "
+                             f"{np.mean([x['gates'] if x else 0 for x in summ]):.1f})" if counted else "")
+                          + f", {np.mean([x['seconds'] if x else 0.0 for x in summ]):.1f}")
                 L.append(f"| {c} | {d} | {m} | {rule} | {len(rs)} | {same_before if side else '-'} | "
                          f"{len(moved) if side else '-'} | {ratio} | "
                          f"{_ms([r['mape_table4'] for r in rs])} | {np.median(ca):.2f}; {max(ca):.2f} | "

@@ -952,7 +952,7 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
             out["record"] = {"rule": rule, "profiled": [], "skipped": "range weights: the cost is no chi-square"}
         return out
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
-    rounds, solves, fits = [], 0, 0
+    rounds, solves, fits, gates, inward_fits = [], 0, 0, 0, 0
     for rnd in range(P.PROFILE_ROUNDS + 1):
         theta = lo + z * (hi - lo)
         wide = ~np.isfinite(unc.sd) | (uncertainty.Z95 * unc.sd > uncertainty.REL_WIDTH * np.abs(theta))
@@ -964,6 +964,8 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
             out["profile_s"] += pf.seconds
             solves += pf.lower.solves + pf.upper.solves
             fits += pf.lower.fits + pf.upper.fits
+            gates += pf.lower.gates + pf.upper.gates
+            inward_fits += pf.lower.inward_fits + pf.upper.inward_fits
             if pf.better is not None:
                 better = (i, pf.better)
                 break  # the others are profiled from the lower minimum
@@ -994,7 +996,7 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
     out["record"] = {
         "rule": rule if isinstance(rule, str) else ",".join(rule), "threshold": P.PROFILE_DELTA,
         "profiled": list(out["final"]), "rounds": rounds, "fits": fits, "model_solves": solves,
-        "seconds": out["profile_s"],
+        "gates": gates, "inward_fits": inward_fits, "seconds": out["profile_s"],
         "final": final,
         "note": None if final else ("the last round's profile found a lower minimum: the estimate moved there and "
                                     "its intervals are the linearised ones"),

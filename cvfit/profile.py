@@ -100,6 +100,8 @@ class Side(NamedTuple):
     fits: int
     solves: int
     better: tuple | None  # (value, cost, z) of a point below the estimate's cost by PROFILE_GAIN
+    gates: int = 0  # gradient gates evaluated (PROFILE_INWARD: a fit ended near a bound)
+    inward_fits: int = 0  # points fitted a second time, from the inward start
 
 
 class Profile(NamedTuple):
@@ -127,6 +129,8 @@ class Profile(NamedTuple):
             "points": [[float(v), None if not np.isfinite(d) else float(d)] for v, d in pts],
             "fits": self.lower.fits + self.upper.fits,
             "model_solves": self.lower.solves + self.upper.solves,
+            "gates": self.lower.gates + self.upper.gates,
+            "inward_fits": self.lower.inward_fits + self.upper.inward_fits,
             "seconds": self.seconds,
         }
 
@@ -186,15 +190,16 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
     gain = PROFILE_GAIN * cost
 
     def fit_at(v, zw):
+        """(rise, z, model solves, gates evaluated, second fits) of the point ``theta_i = v``."""
         ph = held(pr, i, v)
         zv, c, n = fit_point(ph, zw)
         zv = np.asarray(zv, dtype=float)
-        zi = None
+        zi, gates = None, 0
         if inward > 0 and np.isfinite(c):
             zi = inward_start(zv, i, inward)
             if zi is not None:  # an unknown ended near a bound: is it held there by the bound?
                 g, m = gradient(ph, zv)
-                n += m
+                n, gates = n + m, 1
                 if not off_bound(zv, g, i, inward).any():
                     zi = None
         elif inward > 0:  # the fit failed: once more from a start with the unknowns off their bounds
@@ -204,7 +209,7 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
             n += m
             if cg < c or not np.isfinite(c):
                 zv, c = np.asarray(zg, dtype=float), cg
-        return (c - cost if np.isfinite(c) else float("inf")), zv, n
+        return (c - cost if np.isfinite(c) else float("inf")), zv, n, gates, int(zi is not None)
 
     def side(sign: int) -> Side:
         first = float(np.clip(linear_interval[0] if sign < 0 else linear_interval[1], lo_b, hi_b))
@@ -212,14 +217,14 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
         seq = sorted({v for v in [first, *map(float, grid)] if sign * (v - theta) > 1e-9 * abs(theta)},
                      key=lambda v: sign * (v - theta))
         vals, rises, zs = [theta], [0.0], [z]
-        fits = solves = 0
+        fits = solves = gates = second = 0
         better = None
 
         def probe(v, zw):
             """One profile point: fitted from ``zw``, recorded, kept if it is a lower minimum."""
-            nonlocal fits, solves, better
-            d, zv, n = fit_at(v, zw)
-            fits, solves = fits + 1, solves + n
+            nonlocal fits, solves, gates, second, better
+            d, zv, n, ng, n2 = fit_at(v, zw)
+            fits, solves, gates, second = fits + 1, solves + n, gates + ng, second + n2
             vals.append(v), rises.append(d), zs.append(zv)
             if np.isfinite(d) and d < -gain and (better is None or d < better[1] - cost):
                 better = (v, cost + d, zv)
@@ -236,7 +241,8 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
         jo = inside[-1]
         dip = any(not (np.isfinite(d) and d <= threshold) for d in rises[:jo])
         if jo == len(rises) - 1:  # below the threshold up to the bound (the grid's last point)
-            return Side(vals[1:], rises[1:], lo_b if sign < 0 else hi_b, False, dip, fits, solves, better)
+            return Side(vals[1:], rises[1:], lo_b if sign < 0 else hi_b, False, dip, fits, solves, better, gates,
+                        second)
         a, b = jo, jo + 1
         va, da, za = vals[a], rises[a], zs[a]
         vb, db = vals[b], rises[b]
@@ -273,7 +279,7 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
         end = at(fraction(last=True))
         order = np.argsort([sign * (v - theta) for v in vals[1:]])
         return Side([vals[1:][j] for j in order], [rises[1:][j] for j in order], float(end), True, dip, fits,
-                    solves, better)
+                    solves, better, gates, second)
 
     t0 = time.perf_counter()
     if batch == "sequential":

@@ -259,6 +259,8 @@ def test_an_unknown_at_its_bound_is_taken_off_it_by_the_inward_start():
     assert on.upper.solves == on.upper.fits + 100 + 1
     assert on.lower.solves == 101 * on.lower.fits  # fit and gradient at each point, never a second fit
     assert off.lower.solves == off.lower.fits and off.upper.solves == off.upper.fits
+    assert (on.lower.gates, on.lower.inward_fits, on.upper.gates, on.upper.inward_fits) == (on.lower.fits, 0, 1, 1)
+    assert on.to_json()["gates"] == on.lower.fits + 1 and on.to_json()["inward_fits"] == 1
 
 
 def test_off_bound_names_the_unknowns_the_gradient_takes_off_their_bounds():
