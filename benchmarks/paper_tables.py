@@ -905,16 +905,22 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "(median; worst) and coverage, the unknown whose minima the profiles found below the truth's cost "
               "(`benchmarks/results/profile_effect.md`).", "",
               "`same before` = fits whose cost before the profiles is the stored fit's to the last digit (a reprofiled "
-              "fit's is, by construction).", "",
+              "fit's is, by construction). `ends moved` = 95 % interval ends (every unknown's) of the fits no profile "
+              "moved that differ from the older rule's fit's by more than 1 % (relative), and the largest difference.", "",
               "| case | dataset | method | profile | seeds | same before | moved | cost / truth's of the moved (median) | MAPE | "
-              "C_AS APE median; worst | intervals holding the truth: pooled; lowest row | C_AS | profiled (fits with any; "
-              "the most often) | profile fits (refitted from the inward start; gradient gates), s a fit (mean) | wall s (fits at once) |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "C_AS APE median; worst | intervals holding the truth: pooled; lowest row | C_AS | ends moved > 1 %; largest | "
+              "profiled (fits with any; the most often) | profile fits (refitted from the inward start; gradient gates), "
+              "s a fit (mean) | wall s (fits at once) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for (c, d, m, r_old, r_new), ps in ppairs.items():
             same_before = sum(bool(y.get("profile_summary")) and y["profile_summary"]["cost_before"] == x["cost"]
                               for x, y in ps)
             moved = [(x, y) for x, y in ps
                      if any(m_["adopted"] for m_ in (y.get("profile_summary") or {}).get("lower_minima", []))]
+            rel = [abs(y["ci95"][n][j] - x["ci95"][n][j]) / max(abs(x["ci95"][n][j]), 1e-300)
+                   for x, y in ps if not any(x is p[0] for p in moved) for n in x.get("ci95", {}) if n in y.get("ci95", {})
+                   for j in (0, 1)]
+            ends = f"{sum(e > 0.01 for e in rel)}; {max(rel):.1e}" if rel else "-"
             for side, (rule, rs) in enumerate(((r_old, [p[0] for p in ps]), (r_new, [p[1] for p in ps]))):
                 cov = {p: np.mean([_covers(r, p) for r in rs]) for p in TABLE4_ROWS}
                 low = min(cov, key=cov.get)
@@ -936,7 +942,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                          f"{len(moved) if side else '-'} | {ratio} | "
                          f"{_ms([r['mape_table4'] for r in rs])} | {np.median(ca):.2f}; {max(ca):.2f} | "
                          f"{100 * np.mean(list(cov.values())):.0f} %; {low} {100 * cov[low]:.0f} % | "
-                         f"{100 * cov['C_AS']:.0f} % | {prof} | {cost_s} | "
+                         f"{100 * cov['C_AS']:.0f} % | {ends if side else '-'} | {prof} | {cost_s} | "
                          f"{np.mean([r['wall_s'] for r in rs]):.1f} ({'/'.join(map(str, sorted({workers(r) for r in rs})))}) |")
         L.append("")
 
