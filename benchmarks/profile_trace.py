@@ -69,7 +69,7 @@ def main() -> None:
     firsts = set()  # (thread, value): a point's first fit; the gate's second fit is not traced
 
     def near(zz):
-        return [j for j in range(len(zz)) if j != i and min(zz[j], 1 - zz[j]) < P.PROFILE_INWARD]
+        return list(np.flatnonzero(P.near_bound(np.asarray(zz, dtype=float), i)))
 
     def fit_point(ph, z0):
         zf, c, n = F.profile_point_fit(ph, z0)

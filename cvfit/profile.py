@@ -140,12 +140,18 @@ def held(pr, i: int, value: float):
     return dataclasses.replace(pr, lower=pr.lower.at[i].set(value), upper=pr.upper.at[i].set(value))
 
 
+def near_bound(z, i: int, inward: float = PROFILE_INWARD):
+    """Which unknowns but ``i`` lie within ``inward`` (scaled) of a bound."""
+    near = np.minimum(z, 1 - z) < inward
+    near[i] = False
+    return near
+
+
 def inward_start(z0, i: int, inward: float = PROFILE_INWARD):
     """``z0`` with every unknown but ``i`` that lies within ``inward`` (scaled) of a bound moved to
     ``inward`` from it; None where there is none (or ``inward`` is 0)."""
     z0 = np.asarray(z0, dtype=float)
-    near = np.minimum(z0, 1 - z0) < inward
-    near[i] = False
+    near = near_bound(z0, i, inward)
     return np.where(near, np.clip(z0, inward, 1 - inward), z0) if near.any() else None
 
 
@@ -153,9 +159,7 @@ def off_bound(z, g, i: int, inward: float = PROFILE_INWARD):
     """Which unknowns but ``i`` lie within ``inward`` (scaled) of a bound with the cost gradient
     ``g = d cost / d z`` pointing off it (< 0 at a lower bound, > 0 at an upper)."""
     z, g = np.asarray(z, dtype=float), np.asarray(g, dtype=float)
-    near = np.minimum(z, 1 - z) < inward
-    near[i] = False
-    return near & (((z < 0.5) & (g < 0)) | ((z > 0.5) & (g > 0)))
+    return near_bound(z, i, inward) & (((z < 0.5) & (g < 0)) | ((z > 0.5) & (g > 0)))
 
 
 def _coord(v, positive: bool):
