@@ -45,7 +45,7 @@ def main() -> None:
     stored = [r for r in map(json.loads, STORE.read_text().splitlines())
               if (r["case"], r["dataset"], r["method"], r["subset"]) == (a.case, a.dataset, a.method, "paper")
               and r["seed"] is not None and r["seed"] < a.seeds and PT.profile_rule(r) == "wide" and PT.reprofilable(r)
-              and PT.covered(dict(r, profile_inward=P.PROFILE_INWARD, profile_gate=PT.PROFILE_GATE), rules)]  # but for the inward rule
+              and PT.covered(dict(r, profile_inward=P.PROFILE_INWARD, profile_gate=PT.PROFILE_GATE), rules)]  # but for the profile rule
     P.PROFILE_INWARD = 0.0  # the stored fits' rule
     L = [f"# `--reprofile` against the full run's profiles: {a.case} {a.dataset} {a.method}", "",
          f"Command: `python benchmarks/reprofile_check.py --case {a.case} --dataset {a.dataset} --method {a.method} "

@@ -44,7 +44,9 @@ ends with an unknown other than the held one within :data:`PROFILE_INWARD` (scal
 point is fitted again from that end with the unknowns near a bound moved to
 :data:`PROFILE_INWARD` from it (:func:`inward_start`), and the lower cost is kept. The gate
 costs one sensitivity solve (:func:`cvfit.fit.profile_point_gradient`) where an unknown is
-held by its bound -- its gradient points into it -- instead of a second fit.
+held by its bound -- its gradient points into it -- instead of a second fit. Where a point's
+first fit fails (no finite cost), it is fitted once more from its start with the unknowns near
+a bound moved inward, if there are any, ungated (there is no end to take a gradient at).
 
 A held unknown is given equal lower and upper bounds, so that ``theta_i = v`` whatever its
 scaled value: the profile's fits have the estimate's shapes and run its compiled programs.
