@@ -275,3 +275,43 @@ def test_the_inward_start_moves_only_the_others_near_a_bound():
     assert np.allclose(P.inward_start(z, 0), [0.0, 0.02, 0.5, 0.98, 0.98])
     assert P.inward_start(np.array([0.0, 0.5]), 0) is None
     assert P.inward_start(z, 0, inward=0.0) is None
+
+
+def test_a_failed_fit_is_fitted_again_from_the_inward_start():
+    """The problem of the test above with a fit that fails (an infinite cost) wherever it starts
+    with a free unknown within 1e-6 (scaled) of a bound -- b at its lower bound at the estimate
+    and below a = 1. A failed fit has no end to take a gradient at: its point is fitted once
+    more from its start moved inward (:func:`cvfit.profile.inward_start`), ungated, and that
+    fit's end is kept. So the profile is the true one (upper end 1.196, lower 1 - 0.196 / sqrt(26)),
+    every point below a = 1 costs two fits and no gradient, and above it only the first point
+    (whose start has b at the bound) does."""
+    res = lambda th: np.array([(th[0] - 1) / 0.1, (th[1] - 5 * (th[0] - 1)) / 0.1])  # noqa: E731
+    sticky = sticky_fit(res)
+
+    def fit_point(box, z0):
+        lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+        z0 = np.asarray(z0, dtype=float)
+        if ((hi > lo) & (np.minimum(z0, 1 - z0) < 1e-6)).any():
+            return z0, float("inf"), 1
+        return sticky(box, z0)
+
+    def no_gradient(box, z):
+        raise AssertionError("a failed fit's point took a gradient")
+
+    box = Box(jnp.array([0.2, 0.0]), jnp.array([3.0, 10.0]))
+    z = np.array([(1 - 0.2) / 2.8, 0.0])
+    h = 0.1 * np.sqrt(P.PROFILE_DELTA)
+    pf = P.profile_unknown(box, z, 0.0, 0, (0.96, 1.04), fit_point=fit_point, gradient=no_gradient,
+                           batch="sequential")
+    assert all(np.isfinite(pf.lower.rises)) and all(np.isfinite(pf.upper.rises))
+    assert abs(pf.upper.end - (1 + h)) < 1e-3 * h, pf.upper
+    assert abs(pf.lower.end - (1 - h / np.sqrt(26))) < 1e-3 * h, pf.lower
+    assert (pf.lower.gates, pf.upper.gates) == (0, 0)
+    assert pf.lower.inward_fits == pf.lower.fits and pf.lower.solves == 2 * pf.lower.fits
+    assert pf.upper.inward_fits == 1 and pf.upper.solves == pf.upper.fits + 1
+    # without the inward start every fit fails: each side ends between the estimate and its first
+    # point (the linearised end), far inside the true interval
+    off = P.profile_unknown(box, z, 0.0, 0, (0.96, 1.04), fit_point=fit_point, gradient=no_gradient,
+                            batch="sequential", inward=0.0)
+    assert not any(np.isfinite(off.lower.rises)) and not any(np.isfinite(off.upper.rises))
+    assert 0.96 < off.lower.end < 1 < off.upper.end < 1.04
