@@ -72,7 +72,9 @@ def main() -> None:
         return list(np.flatnonzero(P.near_bound(np.asarray(zz, dtype=float), i)))
 
     def fit_point(ph, z0):
+        t0 = time.perf_counter()
         zf, c, n = F.profile_point_fit(ph, z0)
+        t_fit = time.perf_counter() - t0
         v = float(ph.lower[i])
         key = (threading.get_ident(), v)
         with lock:
@@ -81,13 +83,16 @@ def main() -> None:
         if not first:
             return zf, c, n
         zf = np.asarray(zf, dtype=float)
+        t0 = time.perf_counter()
         g, _ = F.profile_point_gradient(ph, zf)
+        t_grad = time.perf_counter() - t0
         zi = P.inward_start(np.asarray(z0, dtype=float), i)
         alt = None if zi is None else F.profile_point_fit(ph, zi)[1] - cost
         end = ", ".join(f"{names[j]} z {zf[j]:.4f}, g {g[j]:+.3g}" for j in near(zf)) or "-"
         gate = "second fit" if P.off_bound(zf, g, i).any() else ("held by the bound" if near(zf) else "-")
         with lock:
-            rows.append((v, c - cost, ", ".join(names[j] for j in near(np.asarray(z0))) or "-", end, gate, alt))
+            rows.append((v, c - cost, ", ".join(names[j] for j in near(np.asarray(z0))) or "-", end, gate, alt,
+                         t_fit, n, t_grad))
         return zf, c, n
 
     t = time.perf_counter()
@@ -101,11 +106,18 @@ def main() -> None:
          f"({pf.interval[0]:.4g}, {pf.interval[1]:.4g}), lower side {'crossed' if pf.lower.crossed else 'to the bound'}, "
          f"upper {'crossed' if pf.upper.crossed else 'to the bound'}; {pf.lower.fits + pf.upper.fits} points, "
          f"{pf.lower.gates + pf.upper.gates} gates, {pf.lower.inward_fits + pf.upper.inward_fits} second fits, "
-         f"{dt:.0f} s (tracing included).", "",
+         f"{dt:.0f} s (tracing included). The first fit's seconds and model solves and the gate's gradient's "
+         "seconds (one sensitivity solve, compiled at the first point) are wall times with the two sides "
+         f"traced at once on {os.cpu_count()} cores: over the points after the first, the gradient took "
+         f"{np.median([x[8] for x in rows[2:]]) if len(rows) > 2 else float('nan'):.2f} s (median) against "
+         f"{np.median([x[6] / x[7] for x in rows[2:]]) if len(rows) > 2 else float('nan'):.2f} s a model "
+         "solve in the fits.", "",
          "| value | rise (first fit) | near a bound at the start | near a bound at the end: z, d cost / d z | gate | "
-         "rise from the inward start (ungated rule) |", "|---|---|---|---|---|---|"]
-    for v, d, s0, end, gate, alt in sorted(rows):
-        L.append(f"| {v:.4g} | {d:+.3f} | {s0} | {end} | {gate} | {'-' if alt is None else f'{alt:+.3f}'} |")
+         "rise from the inward start (ungated rule) | first fit s (solves) | gradient s |",
+         "|---|---|---|---|---|---|---|---|"]
+    for v, d, s0, end, gate, alt, t_fit, n, t_grad in sorted(rows):
+        L.append(f"| {v:.4g} | {d:+.3f} | {s0} | {end} | {gate} | {'-' if alt is None else f'{alt:+.3f}'} | "
+                 f"{t_fit:.1f} ({n}) | {t_grad:.2f} |")
     out = ROOT / "benchmarks" / "results" / f"profile_trace_{a.case}_{a.dataset}_{a.method}_seed{a.seed}_{a.unknown}.md"
     out.write_text("\n".join(L) + "\n")
     print("\n".join(L))
