@@ -687,6 +687,30 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                      f"{'-' if s is None else f'{s:g}'} |")
         L.append("")
 
+    # D1 (pressures only): which unknowns carry each case's MAPE
+    d1 = [(c, sel(case=c, dataset="D1", method="adam-lbfgs", subset="paper")) for c in cases]
+    d1 = [(c, rs) for c, rs in d1 if rs]
+    if d1:
+        L += ["### D1 adam-lbfgs: each parameter's APE and its share of the MAPE", "",
+              "Mean APE over the seeds; share = that mean over the sum of the table-4 rows' means (the MAPE "
+              "times 15); predicted = the median over the seeds of 0.674 × the fit's own relative SD.", "",
+              "| parameter | " + " | ".join(f"{c} mean APE | share % | predicted APE" for c, _ in d1) + " |",
+              "|---|" + "---|---|---|" * len(d1)]
+        means = {c: {p: float(np.mean([r["ape"][p] for r in rs])) for p in TABLE4_ROWS} for c, rs in d1}
+        for p in TABLE4_ROWS:
+            cols = []
+            for c, rs in d1:
+                sds = [r["sd_rel"][p] for r in rs if r["sd_rel"][p] is not None]
+                cols.append(f"{means[c][p]:.2f} | {100 * means[c][p] / sum(means[c].values()):.1f} | "
+                            f"{_fmt(0.674 * np.median(sds) if sds else None)}")
+            L.append(f"| {p} | " + " | ".join(cols) + " |")
+        top = []
+        for c, rs in d1:
+            big = sorted(TABLE4_ROWS, key=lambda p: -means[c][p])[:3]
+            top.append(f"{c} ({len(rs)} seeds): {', '.join(big)} carry "
+                       f"{100 * sum(means[c][p] for p in big) / sum(means[c].values()):.1f} %")
+        L += ["", "The three largest shares: " + "; ".join(top) + ".", ""]
+
     # cvfit's own subset beside the study's
     if "default" in subsets:
         L += ["## cvfit's own subset (`default`, 21 unknowns) beside eq. 28 (`paper`, 16)", "",
