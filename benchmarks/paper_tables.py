@@ -993,7 +993,12 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
             continue
         names = [n for n in groups[0][1][0]["sd_rel"] if all(n in r["sd_rel"] for _, rs in groups for r in rs)]
         L += [f"### {d}, every case (%)", "",
-              "Methods with 10 or more fits. `calibrated` = the range a calibrated 95 % interval reads over that many fits.", "",
+              "Methods with 10 or more fits. `calibrated` = the range a calibrated 95 % interval reads over that many "
+              "independent fits. The cases are not independent: `cvfit synth` draws a seed's noise from "
+              "`default_rng(seed)` whatever the case, so the three cases' files of one seed share their standardised "
+              "noise, and a seed that misses in one case tends to miss in the others (the lists below the tables: a "
+              "current-rules row below the range, its misses). Over 30 fits of 10 seeds the range is nearer that of "
+              "10 fits (81–100).", "",
               "| method | fits | calibrated | " + " | ".join(names) + " |", "|---" * (len(names) + 3) + "|"]
         for g, rs in groups:
             n_fits = len(rs)
@@ -1001,6 +1006,26 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
             L.append(f"| {g} | {n_fits} | {100 * max(0, 0.95 - half):.0f}–{100 * min(1, 0.95 + half):.0f} | "
                      + " | ".join(f"{100 * np.mean([_covers(r, n) for r in rs]):.0f}" for n in names) + " |")
         L.append("")
+        # the current rules' rows below the calibrated range: which fits miss, and with what interval
+        for g, rs in groups:
+            if g not in methods:
+                continue
+            low = 0.95 - 1.96 * np.sqrt(0.95 * 0.05 / len(rs))
+            for n in names:
+                miss = [r for r in rs if not _covers(r, n)]
+                if 1 - len(miss) / len(rs) >= low - 1e-9:
+                    continue
+                def half(r):  # in % of the truth: what _covers compares the APE with
+                    if r.get("interval", {}).get(n) == "profile":
+                        lo, hi = r["ci95"][n]
+                        return f"profile, {100 * (hi - lo) / 2 / abs(r['truth'][n]):.1f}"
+                    sd = r["sd_rel"][n]
+                    return "linearised, " + ("none" if sd is None else f"{1.96 * sd:.1f}")
+                L.append(f"- {g} {n}, {len(rs) - len(miss)} of {len(rs)} (below the calibrated range): the misses "
+                         "(case seed: interval, its half-width (1.96 SD where linearised) and the APE, in % of the "
+                         "truth): " + "; ".join(f"{r['case']} {r['seed']}: {half(r)}, {r['ape'][n]:.1f}"
+                                                for r in miss) + ".")
+                L.append("")
 
     # adam-lbfgs against lm on the same files: one minimum or two
     both = [(x, y) for x in sel(method="adam-lbfgs", subset="paper") if "estimate" in x
