@@ -997,13 +997,17 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "independent fits. The cases are not independent: `cvfit synth` draws a seed's noise from "
               "`default_rng(seed)` whatever the case, so the three cases' files of one seed share their standardised "
               "noise, and a seed that misses in one case tends to miss in the others (the lists below the tables: a "
-              "current-rules row below the range, its misses). Over 30 fits of 10 seeds the range is nearer that of "
-              "10 fits (81–100).", "",
-              "| method | fits | calibrated | " + " | ".join(names) + " |", "|---" * (len(names) + 3) + "|"]
-        for g, rs in groups:
-            n_fits = len(rs)
+              "current-rules row below the range, its misses), so a row's spread is nearer the range over as many "
+              "fits as it has seeds (`over its seeds`).", "",
+              "| method | fits | calibrated | seeds | over its seeds | " + " | ".join(names) + " |",
+              "|---" * (len(names) + 5) + "|"]
+
+        def calibrated(n_fits):
             half = 1.96 * np.sqrt(0.95 * 0.05 / n_fits)
-            L.append(f"| {g} | {n_fits} | {100 * max(0, 0.95 - half):.0f}–{100 * min(1, 0.95 + half):.0f} | "
+            return f"{100 * max(0, 0.95 - half):.0f}–{100 * min(1, 0.95 + half):.0f}"
+        for g, rs in groups:
+            n_seeds = len({r["seed"] for r in rs})
+            L.append(f"| {g} | {len(rs)} | {calibrated(len(rs))} | {n_seeds} | {calibrated(n_seeds)} | "
                      + " | ".join(f"{100 * np.mean([_covers(r, n) for r in rs]):.0f}" for n in names) + " |")
         L.append("")
         # the current rules' rows below the calibrated range: which fits miss, and with what interval
