@@ -486,6 +486,18 @@ def _ms(vals):
     return f"{np.mean(v):.2f}" if len(v) == 1 else f"{np.mean(v):.2f} ± {np.std(v):.2f}"
 
 
+def _median_sd(rs, p):
+    """The median over fits ``rs`` of unknown ``p``'s relative SD (%; fits without one left out)."""
+    sds = [r["sd_rel"][p] for r in rs if r["sd_rel"][p] is not None]
+    return float(np.median(sds)) if sds else None
+
+
+def _calibrated(n: int) -> tuple[float, float]:
+    """The range (fractions) a calibrated 95 % interval's coverage reads over ``n`` independent fits."""
+    half = 1.96 * np.sqrt(0.95 * 0.05 / n)
+    return max(0.0, 0.95 - half), min(1.0, 0.95 + half)
+
+
 def tables(recs: list[dict], a, commits: list[str], wall_total: float, superseded: list[dict] = ()) -> tuple[str, dict]:
     noisy = [r for r in recs if r["seed"] is not None]
     clean = [r for r in recs if r["seed"] is None]
@@ -680,10 +692,10 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "| parameter | median APE | median predicted APE (0.674 × SD) | median relative SD | study APE |",
               "|---|---|---|---|---|"]
         for p in TABLE4_ROWS:
-            sds = [r["sd_rel"][p] for r in rs if r["sd_rel"][p] is not None]
+            sd = _median_sd(rs, p)
             s = study(c, d, "adam-lbfgs", p)
             L.append(f"| {p} | {np.median([r['ape'][p] for r in rs]):.2f} | "
-                     f"{_fmt(0.674 * np.median(sds) if sds else None)} | {_fmt(np.median(sds) if sds else None)} | "
+                     f"{_fmt(None if sd is None else 0.674 * sd)} | {_fmt(sd)} | "
                      f"{'-' if s is None else f'{s:g}'} |")
         L.append("")
 
@@ -697,18 +709,19 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "| parameter | " + " | ".join(f"{c} mean APE | share % | predicted APE" for c, _ in d1) + " |",
               "|---|" + "---|---|---|" * len(d1)]
         means = {c: {p: float(np.mean([r["ape"][p] for r in rs])) for p in TABLE4_ROWS} for c, rs in d1}
+        total = {c: sum(m.values()) for c, m in means.items()}
         for p in TABLE4_ROWS:
             cols = []
             for c, rs in d1:
-                sds = [r["sd_rel"][p] for r in rs if r["sd_rel"][p] is not None]
-                cols.append(f"{means[c][p]:.2f} | {100 * means[c][p] / sum(means[c].values()):.1f} | "
-                            f"{_fmt(0.674 * np.median(sds) if sds else None)}")
+                sd = _median_sd(rs, p)
+                cols.append(f"{means[c][p]:.2f} | {100 * means[c][p] / total[c]:.1f} | "
+                            f"{_fmt(None if sd is None else 0.674 * sd)}")
             L.append(f"| {p} | " + " | ".join(cols) + " |")
         top = []
         for c, rs in d1:
             big = sorted(TABLE4_ROWS, key=lambda p: -means[c][p])[:3]
             top.append(f"{c} ({len(rs)} seeds): {', '.join(big)} carry "
-                       f"{100 * sum(means[c][p] for p in big) / sum(means[c].values()):.1f} %")
+                       f"{100 * sum(means[c][p] for p in big) / total[c]:.1f} %")
         L += ["", "The three largest shares: " + "; ".join(top) + ".", ""]
 
     # cvfit's own subset beside the study's
@@ -1003,8 +1016,15 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "|---" * (len(names) + 5) + "|"]
 
         def calibrated(n_fits):
-            half = 1.96 * np.sqrt(0.95 * 0.05 / n_fits)
-            return f"{100 * max(0, 0.95 - half):.0f}–{100 * min(1, 0.95 + half):.0f}"
+            lo, hi = _calibrated(n_fits)
+            return f"{100 * lo:.0f}–{100 * hi:.0f}"
+
+        def half(r, n):  # in % of the truth: what _covers compares the APE with
+            if r.get("interval", {}).get(n) == "profile":
+                lo, hi = r["ci95"][n]
+                return f"profile, {100 * (hi - lo) / 2 / abs(r['truth'][n]):.1f}"
+            sd = r["sd_rel"][n]
+            return "linearised, " + ("none" if sd is None else f"{1.96 * sd:.1f}")
         for g, rs in groups:
             n_seeds = len({r["seed"] for r in rs})
             L.append(f"| {g} | {len(rs)} | {calibrated(len(rs))} | {n_seeds} | {calibrated(n_seeds)} | "
@@ -1014,20 +1034,14 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         for g, rs in groups:
             if g not in methods:
                 continue
-            low = 0.95 - 1.96 * np.sqrt(0.95 * 0.05 / len(rs))
+            low = _calibrated(len(rs))[0]
             for n in names:
                 miss = [r for r in rs if not _covers(r, n)]
                 if 1 - len(miss) / len(rs) >= low - 1e-9:
                     continue
-                def half(r):  # in % of the truth: what _covers compares the APE with
-                    if r.get("interval", {}).get(n) == "profile":
-                        lo, hi = r["ci95"][n]
-                        return f"profile, {100 * (hi - lo) / 2 / abs(r['truth'][n]):.1f}"
-                    sd = r["sd_rel"][n]
-                    return "linearised, " + ("none" if sd is None else f"{1.96 * sd:.1f}")
                 L.append(f"- {g} {n}, {len(rs) - len(miss)} of {len(rs)} (below the calibrated range): the misses "
                          "(case seed: interval, its half-width (1.96 SD where linearised) and the APE, in % of the "
-                         "truth): " + "; ".join(f"{r['case']} {r['seed']}: {half(r)}, {r['ape'][n]:.1f}"
+                         "truth): " + "; ".join(f"{r['case']} {r['seed']}: {half(r, n)}, {r['ape'][n]:.1f}"
                                                 for r in miss) + ".")
                 L.append("")
 
