@@ -121,7 +121,7 @@ def tables(rows: list[dict], methods: list[str]) -> list[str]:
           "| unknown | misses | rise on the truth's side < 3.841 | that rise: range | (method, case, seed) |",
           "|---|---|---|---|---|"]
     miss = [x for x in rows if not x["holds"]]
-    for u in sorted({x["unknown"] for x in miss}, key=lambda u: -sum(x["unknown"] == u for x in miss)):
+    for u in sorted({x["unknown"] for x in miss}, key=lambda u: (-sum(x["unknown"] == u for x in miss), u)):
         mu = [x for x in miss if x["unknown"] == u]
         tw = [_toward(x) for x in mu if _toward(x) is not None]
         L.append(f"| {u} | {len(mu)} | {sum(t < LOW[0] for t in tw)} | "
