@@ -58,6 +58,7 @@ def rises(r: dict, pats: dict) -> list[dict]:
 
     from cvfit import estimate as E
     from cvfit import registry as reg
+    from cvfit import solve
     from cvfit import uncertainty as U
 
     pat, params, pr, ic = PT.problem_of(r, pats)
@@ -67,6 +68,7 @@ def rises(r: dict, pats: dict) -> list[dict]:
     z = (theta - lo) / (hi - lo)
     c0 = float(E._COST(jnp.asarray(z), pr))
     _, res, J, _, result = jax.jit(E.jacobians_at)(jnp.asarray(z), pr, jnp.zeros((0, len(reg.STATES))))
+    solve.check(result, f"sensitivity solve at the stored {r['case']} {r['method']} seed {r['seed']} estimate")
     stated, channel_of = E.residual_channels(pat, pr)
     sigma2, _ = U.noise_variances(np.asarray(res), channel_of, len(names), stated)
     C, unresolved = U.covariance(np.asarray(J), sigma2)
@@ -76,7 +78,7 @@ def rises(r: dict, pats: dict) -> list[dict]:
             continue
         step = U.Z95 * C[:, i] / np.sqrt(C[i, i])
         row = {"case": r["case"], "seed": r["seed"], "method": r["method"], "unknown": n,
-               "holds": r["ci95"][n][0] <= r["truth"][n] <= r["ci95"][n][1],
+               "holds": PT._covers(r, n),  # the paper tables' coverage, the same test
                "side": "low" if r["truth"][n] < r["ci95"][n][0] else "high" if r["truth"][n] > r["ci95"][n][1] else "-"}
         row["clipped"] = False
         for s, key in ((-1, "low"), (1, "high")):
