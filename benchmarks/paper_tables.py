@@ -918,6 +918,38 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                      f"{_ms([r['mape_table4'] for r in rs])} |")
         L.append("")
 
+    # the goodness-of-fit rescue (cvfit estimate --rescue-starts): which fits failed the test, and
+    # what the rescue's fits gave them
+    rescued = [(c, d, m, rs) for c, d, m, rs0 in paper_cells()
+               if (rs := [r for r in rs0 if "rescue" in r and not r.get("no_repair")])]
+    if rescued:
+        L += ["## The goodness-of-fit rescue (`cvfit estimate --rescue-starts`)", "",
+              "Each fit of the current rules that stores its rescue record (docs/model.md 32c): `failed` = fits whose "
+              "chi-square test failed (p < `cvfit.uncertainty.GOF_P_LIMIT`), so the rescue fitted again from screened "
+              "starts; `rescue fits: passed / above the truth's cost / all`; `adopted` = fits where a rescue fit's "
+              "cost was lower and was kept, `> 0.1 %` = of them, those lowered by more than 0.1 %; `cost / truth's` "
+              "(median over the failed fits) before the rescue → after; `passed after` = fits whose reported estimate passes the test; `share of wall` = the rescue fits' seconds "
+              "over the fit's wall time (median).", "",
+              "| case | dataset | method | fits | failed | rescue fits: passed / above truth / all | adopted (> 0.1 %) | "
+              "cost / truth's: before → after | passed after | share of wall |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+        for c, d, m, rs in rescued:
+            fl = [r for r in rs if r["rescue"] and r["rescue"]["attempts"]]
+            att = [(x, r) for r in fl for x in r["rescue"]["attempts"]]
+            if not fl:
+                L.append(f"| {c} | {d} | {m} | {len(rs)} | 0 | - | - | - | "
+                         f"{sum(bool((r.get('goodness_of_fit') or {}).get('passed')) for r in rs)} | - |")
+                continue
+            low = [r for r in fl if r["cost"] < r["rescue"]["trigger"]["cost"] * (1 - 1e-3)]
+            passed = sum(bool((r.get("goodness_of_fit") or {}).get("passed")) for r in rs)
+            L.append(f"| {c} | {d} | {m} | {len(rs)} | {len(fl)} | {sum(x['passed'] for x, _ in att)} / "
+                     f"{sum(x['cost'] > r['cost_truth'] for x, r in att)} / {len(att)} | "
+                     f"{sum(bool(r['rescue']['adopted']) for r in fl)} ({len(low)}) | "
+                     f"{np.median([r['rescue']['trigger']['cost'] / r['cost_truth'] for r in fl]):.3f} → "
+                     f"{np.median([r['cost'] / r['cost_truth'] for r in fl]):.3f} | {passed} | "
+                     f"{np.median([sum(x['seconds'] for x in r['rescue']['attempts']) / r['wall_s'] for r in fl]):.2f} |")
+        L.append("")
+
     # the profile intervals (cvfit estimate --profile) against the fits stored before them, seed for
     # seed, every other rule current on both sides
     ppairs = pair_up(current, lambda r: (profile_rule(r) == current_profile_rule(a) or current_profile_rule(a) == "none"
