@@ -933,15 +933,17 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "| case | dataset | method | fits | failed | rescue fits: passed / above truth / all | adopted (> 0.1 %) | "
               "cost / truth's: before → after | passed after | share of wall |",
               "|---|---|---|---|---|---|---|---|---|---|"]
+        lowered = []
         for c, d, m, rs in rescued:
             fl = [r for r in rs if r["rescue"] and r["rescue"]["attempts"]]
             att = [(x, r) for r in fl for x in r["rescue"]["attempts"]]
+            passed = sum(bool((r.get("goodness_of_fit") or {}).get("passed")) for r in rs)
             if not fl:
-                L.append(f"| {c} | {d} | {m} | {len(rs)} | 0 | - | - | - | "
-                         f"{sum(bool((r.get('goodness_of_fit') or {}).get('passed')) for r in rs)} | - |")
+                L.append(f"| {c} | {d} | {m} | {len(rs)} | 0 | - | - | - | {passed} | - |")
                 continue
             low = [r for r in fl if r["cost"] < r["rescue"]["trigger"]["cost"] * (1 - 1e-3)]
-            passed = sum(bool((r.get("goodness_of_fit") or {}).get("passed")) for r in rs)
+            lowered += [f"{c} {d} {m} seed {r['seed']} {r['rescue']['trigger']['cost'] / r['cost_truth']:.3f} → "
+                        f"{r['cost'] / r['cost_truth']:.3f}" for r in low]
             L.append(f"| {c} | {d} | {m} | {len(rs)} | {len(fl)} | {sum(x['passed'] for x, _ in att)} / "
                      f"{sum(x['cost'] > r['cost_truth'] for x, r in att)} / {len(att)} | "
                      f"{sum(bool(r['rescue']['adopted']) for r in fl)} ({len(low)}) | "
@@ -949,6 +951,9 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                      f"{np.median([r['cost'] / r['cost_truth'] for r in fl]):.3f} | {passed} | "
                      f"{np.median([sum(x['seconds'] for x in r['rescue']['attempts']) / r['wall_s'] for r in fl]):.2f} |")
         L.append("")
+        if lowered:
+            L += ["The fits whose rescue lowered the cost by more than 0.1 % (cost / truth's, before → after): "
+                  + "; ".join(lowered) + ".", ""]
 
     # the profile intervals (cvfit estimate --profile) against the fits stored before them, seed for
     # seed, every other rule current on both sides
