@@ -636,7 +636,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "own phases, the refit stages are those of the valve check (22d), the coordinate scan (22e) and the "
               "release from a bound (22g), `scan solves` the scan's plain solves, `at the estimate` the sensitivity "
               "solve of the intervals, `profiles` the profile-likelihood intervals' fits and `profile refit` the refits "
-              "from a lower minimum they found (32d); `other` is the rest of the wall time (the problem's set-up, the valve checks).",
+              "from a lower minimum they found (32d); `other` is the rest of the wall time (the problem's set-up, the valve checks); with several starts (`m/N`, `m/NkK`) the screen and the fit count each start's seconds, the starts running at once in threads (`cvfit.estimate.stage_times`), so there `other` is negative.",
               ""]
 
     # evidence
@@ -954,6 +954,51 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         if lowered:
             L += ["The fits whose rescue lowered the cost by more than 0.1 % (cost / truth's, before → after): "
                   + "; ".join(lowered) + ".", ""]
+
+    # several starts (m/N, m/NkK) against the single start of the same method, seed for seed, both
+    # under the current rules
+    multi = []
+    for c, d, m, rs in paper_cells():
+        base, starts, _ = parse_method(m)
+        if starts == 1 or any(r.get("no_repair") for r in rs):
+            continue
+        one = {r["seed"]: r for r in sel(case=c, dataset=d, method=base, subset="paper") if not r.get("no_repair")}
+        ps = [(one[r["seed"]], r) for r in rs if r["seed"] in one]
+        if ps:
+            multi.append((c, d, m, base, ps))
+    if multi:
+        tol = 1 + 1e-6
+        L += ["## Several starts against one, seed for seed", "",
+              "Each current-rules fit with several starts (`m/N`, `m/NkK`: `cvfit estimate --starts N --keep K`) beside "
+              "the single-start fit of the same method on the same file, every other rule the same (the valve check, "
+              "the scan, the release, the rescue and the profiles run after the best kept start's fit either way). "
+              "`lower / same / higher` = the several starts' cost below the single start's by more than 0.01 %, within "
+              "0.01 %, above it by more; costs relative to the truth's; `at the best` = the kept starts that reached the "
+              "best one's minimum (`multistart.reached_best_minimum`, mean over seeds).", "",
+              "| case | dataset | method | against | seeds | cost lower / same / higher | cost / truth's (median): one → "
+              "several | fits at or below the truth's cost: one → several | MAPE: one → several | E_lv_s / E_lv_d "
+              "median APE: one → several | kept starts at the best (of K) | wall s: one → several (fits at once) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        moved = []
+        for c, d, m, base, ps in multi:
+            rel = [s["cost"] / o["cost"] - 1 for o, s in ps]
+            moved += [f"{c} {d} {m} seed {s['seed']}: cost {100 * x:+.2f} % ({o['cost'] / o['cost_truth']:.4f} → "
+                      f"{s['cost'] / s['cost_truth']:.4f} the truth's), MAPE {o['mape_table4']:.2f} → {s['mape_table4']:.2f}"
+                      for (o, s), x in zip(ps, rel) if abs(x) > 1e-4]
+            sides = [[p[0] for p in ps], [p[1] for p in ps]]
+            el = [" / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d")) for rs in sides]
+            L.append(f"| {c} | {d} | {m} | {base} | {len(ps)} | {sum(x < -1e-4 for x in rel)} / "
+                     f"{sum(abs(x) <= 1e-4 for x in rel)} / {sum(x > 1e-4 for x in rel)} | "
+                     + " → ".join(f"{np.median([r['cost'] / r['cost_truth'] for r in rs]):.4f}" for rs in sides) + " | "
+                     + " → ".join(f"{sum(r['cost'] <= r['cost_truth'] * tol for r in rs)}/{len(rs)}" for rs in sides)
+                     + f" | {_ms([r['mape_table4'] for r in sides[0]])} → {_ms([r['mape_table4'] for r in sides[1]])} | "
+                     f"{el[0]} → {el[1]} | {np.mean([r['reached_best'] for r in sides[1]]):.1f} "
+                     f"(of {parse_method(m)[2]}) | "
+                     + " → ".join(f"{np.mean([r['wall_s'] for r in rs]):.1f}" for rs in sides)
+                     + f" ({'/'.join(map(str, sorted({workers(r) for r in sides[0] + sides[1]})))}) |")
+        L.append("")
+        if moved:
+            L += ["The fits whose several starts moved the cost by more than 0.01 %: " + "; ".join(moved) + ".", ""]
 
     # the profile intervals (cvfit estimate --profile) against the fits stored before them, seed for
     # seed, every other rule current on both sides
