@@ -492,6 +492,17 @@ def _median_sd(rs, p):
     return float(np.median(sds)) if sds else None
 
 
+def _below_truth(r: dict, cost: float | None = None) -> bool:
+    """Whether fit ``r``'s cost (or ``cost``, one it had before a later stage) is at or below the
+    cost at the truth (to 1e-6 relative): the optimiser found a point the data prefer."""
+    return (r["cost"] if cost is None else cost) <= r["cost_truth"] * (1 + 1e-6)
+
+
+def _elv_medians(rs) -> str:
+    """``E_lv_s / E_lv_d`` median APE over fits ``rs`` (``-`` for none)."""
+    return " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d")) if rs else "-"
+
+
 def _calibrated(n: int) -> tuple[float, float]:
     """The range (fractions) a calibrated 95 % interval's coverage reads over ``n`` independent fits."""
     half = 1.96 * np.sqrt(0.95 * 0.05 / n)
@@ -651,7 +662,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
           "| case | dataset | method | cost ≤ truth | MSE fit | MSE truth | MAPE | seeds ≤ study | predicted MAPE | noise-free MAPE | noise-free MSE | verdict |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for c, d, m, rs in paper_cells():
-        below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
+        below = sum(map(_below_truth, rs))
         mape = float(np.mean([r["mape_table4"] for r in rs]))
         pred = float(np.median([np.mean([0.674 * (r["sd_rel"][p] if r["sd_rel"][p] is not None else np.inf)
                                          for p in TABLE4_ROWS]) for r in rs]))
@@ -740,7 +751,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                     rp = [r for r in rp if r["seed"] in {x["seed"] for x in rd}]  # the same seeds on both sides
 
                     def el(rs):
-                        return " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d")) if rs else "-"
+                        return _elv_medians(rs)
                     L.append(f"| {c} | {d} | {m} | {_ms([r['mape_all'] for r in rp])} | {_ms([r['mape_all'] for r in rd])} | "
                              f"{el(rp)} | {el(rd)} |")
         L.append("")
@@ -784,8 +795,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                 its = [r["iterations"] for r in rs]
                 test = sum(_lbfgs_stop(r).startswith(("converged", "stalled")) for r in rs)
                 ratio = np.median([r["cost"] / r["cost_truth"] for r in rs])
-                below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
-                el = " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d"))
+                below = sum(map(_below_truth, rs))
+                el = _elv_medians(rs)
                 cov = {p: np.mean([_covers(r, p) for r in rs]) for p in TABLE4_ROWS}
                 low = min(cov, key=cov.get)
                 L.append(f"| {c} | {d} | {m} | {lim} | {len(rs)} | {np.mean(its):.0f}; {max(its)} | {test}/{len(rs)} | "
@@ -815,8 +826,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                 vt = [r.get("valve_t0") for r in rs]
                 fixed = "-" if any(v is None for v in vt) else (
                     f"{sum(v['repaired'] is not None for v in vt)} ({sum(bool(v['repair_adopted']) for v in vt)})")
-                below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
-                el = " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d"))
+                below = sum(map(_below_truth, rs))
+                el = _elv_medians(rs)
                 L.append(f"| {c} | {d} | {m} | {rule} | {len(rs)} | {fixed} | {np.median([r['cost'] / r['cost_truth'] for r in rs]):.4f} | "
                          f"{below}/{len(rs)} | {_ms([r['mape_table4'] for r in rs])} | {el} | "
                          + " / ".join(f"{100 * np.mean([_covers(r, p) for r in rs]):.0f}" for p in rh) + " | "
@@ -843,8 +854,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         for (c, d, m, r_old, r_new), ps in spairs.items():
             for side, (rule, rs) in enumerate(((r_old, [p[0] for p in ps]), (r_new, [p[1] for p in ps]))):
                 ct = [r["cost_truth"] for r in rs]
-                below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
-                el = " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d"))
+                below = sum(map(_below_truth, rs))
+                el = _elv_medians(rs)
                 lower = sum((p[side]["mape_table4"] < p[1 - side]["mape_table4"]) for p in ps)
                 L.append(f"| {c} | {d} | {m} | {rule} | {len(rs)} | {np.median(ct):.4g}; {max(ct):.4g} | "
                          f"{np.median([r['cost'] / r['cost_truth'] for r in rs]):.4f} | {below}/{len(rs)} | "
@@ -872,8 +883,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for (c, d, m, r_old, r_new), ps in wpairs.items():
             for side, (rule, rs) in enumerate(((r_old, [p[0] for p in ps]), (r_new, [p[1] for p in ps]))):
-                below = sum(r["cost"] <= r["cost_truth"] * (1 + 1e-6) for r in rs)
-                el = " / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d"))
+                below = sum(map(_below_truth, rs))
+                el = _elv_medians(rs)
                 lower = sum((p[side]["mape_table4"] < p[1 - side]["mape_table4"]) for p in ps)
                 cov = {p: np.mean([_covers(r, p) for r in rs]) for p in TABLE4_ROWS}
                 low = min(cov, key=cov.get)
@@ -909,12 +920,11 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                   else r["mape_table4"] for r, x in zip(rs, ss)]
             ratio = ("-" if not ad else f"{np.median([x['cost_before'] / r['cost_truth'] for r, x in ad]):.3f} → "
                      f"{np.median([r['cost'] / r['cost_truth'] for r, _ in ad]):.3f}")
-            tol = 1 + 1e-6
             L.append(f"| {c} | {d} | {m} | {len(rs)} | {sum(x['refits'] > 0 for x in ss)} "
                      f"({sum(x['adopted'] > 0 for x in ss)}) | {sum(bool(y) for y in rel)} "
                      f"({sum(any(v['adopted'] for v in y) for y in rel)}) | {ratio} | "
-                     f"{sum(b <= r['cost_truth'] * tol for b, r in zip(before, rs))} → "
-                     f"{sum(r['cost'] <= r['cost_truth'] * tol for r in rs)} | {_ms(mb)} → "
+                     f"{sum(_below_truth(r, b) for b, r in zip(before, rs))} → "
+                     f"{sum(map(_below_truth, rs))} | {_ms(mb)} → "
                      f"{_ms([r['mape_table4'] for r in rs])} |")
         L.append("")
 
@@ -959,15 +969,14 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     # under the current rules
     multi = []
     for c, d, m, rs in paper_cells():
-        base, starts, _ = parse_method(m)
+        base, starts, kept = parse_method(m)
         if starts == 1 or any(r.get("no_repair") for r in rs):
             continue
         one = {r["seed"]: r for r in sel(case=c, dataset=d, method=base, subset="paper") if not r.get("no_repair")}
         ps = [(one[r["seed"]], r) for r in rs if r["seed"] in one]
         if ps:
-            multi.append((c, d, m, base, ps))
+            multi.append((c, d, m, base, kept, ps))
     if multi:
-        tol = 1 + 1e-6
         L += ["## Several starts against one, seed for seed", "",
               "Each current-rules fit with several starts (`m/N`, `m/NkK`: `cvfit estimate --starts N --keep K`) beside "
               "the single-start fit of the same method on the same file, every other rule the same (the valve check, "
@@ -980,20 +989,20 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "median APE: one → several | kept starts at the best (of K) | wall s: one → several (fits at once) |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         moved = []
-        for c, d, m, base, ps in multi:
+        for c, d, m, base, kept, ps in multi:
             rel = [s["cost"] / o["cost"] - 1 for o, s in ps]
             moved += [f"{c} {d} {m} seed {s['seed']}: cost {100 * x:+.2f} % ({o['cost'] / o['cost_truth']:.4f} → "
                       f"{s['cost'] / s['cost_truth']:.4f} the truth's), MAPE {o['mape_table4']:.2f} → {s['mape_table4']:.2f}"
                       for (o, s), x in zip(ps, rel) if abs(x) > 1e-4]
             sides = [[p[0] for p in ps], [p[1] for p in ps]]
-            el = [" / ".join(f"{np.median([r['ape'][p] for r in rs]):.2f}" for p in ("E_lv_s", "E_lv_d")) for rs in sides]
+            el = [_elv_medians(rs) for rs in sides]
             L.append(f"| {c} | {d} | {m} | {base} | {len(ps)} | {sum(x < -1e-4 for x in rel)} / "
                      f"{sum(abs(x) <= 1e-4 for x in rel)} / {sum(x > 1e-4 for x in rel)} | "
                      + " → ".join(f"{np.median([r['cost'] / r['cost_truth'] for r in rs]):.4f}" for rs in sides) + " | "
-                     + " → ".join(f"{sum(r['cost'] <= r['cost_truth'] * tol for r in rs)}/{len(rs)}" for rs in sides)
+                     + " → ".join(f"{sum(map(_below_truth, rs))}/{len(rs)}" for rs in sides)
                      + f" | {_ms([r['mape_table4'] for r in sides[0]])} → {_ms([r['mape_table4'] for r in sides[1]])} | "
                      f"{el[0]} → {el[1]} | {np.mean([r['reached_best'] for r in sides[1]]):.1f} "
-                     f"(of {parse_method(m)[2]}) | "
+                     f"(of {kept}) | "
                      + " → ".join(f"{np.mean([r['wall_s'] for r in rs]):.1f}" for rs in sides)
                      + f" ({'/'.join(map(str, sorted({workers(r) for r in sides[0] + sides[1]})))}) |")
         L.append("")
@@ -1165,8 +1174,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
 
                 sm = [(x, y) for x, y in ps if same(x, y)]
                 ratios = [x["cost"] / y["cost"] for x, y in sm]
-                two = [(x, y) for x, y in ps if not same(x, y) and x["cost"] <= x["cost_truth"] * (1 + 1e-6)
-                       and y["cost"] <= y["cost_truth"] * (1 + 1e-6)]
+                two = [(x, y) for x, y in ps if not same(x, y) and _below_truth(x)
+                       and _below_truth(y)]
                 rest = [(x, y) for x, y in ps if not same(x, y) and (x, y) not in two]
                 L.append(f"| {c} | {d} | {len(ps)} | {len(sm)} | "
                          + (f"{np.median(ratios):.5f}; {min(ratios):.5f}–{max(ratios):.5f}" if ratios else "-") + " | "
