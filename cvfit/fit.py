@@ -189,12 +189,13 @@ def _adam(pr: Problem, Z0, iters: int, grad_fn, name: str, progress: Progress | 
     return np.asarray(Z), hist, Phase(name, its, its, stopped, c_s, time.perf_counter() - t)
 
 
-def _fd_value_and_grad(z, pr: Problem):
-    """Cost and its central-difference gradient: 2k + 1 solves batched with vmap."""
+def _fd_value_and_grad(z, pr: Problem, cost_fn: Callable = cost, step: float = FD_STEP):
+    """Cost and its central-difference gradient, ``(c(z + h e_i) - c(z - h e_i)) / 2h`` with
+    ``h = step``: 2k + 1 solves of ``cost_fn`` batched with vmap."""
     k = z.shape[0]
-    pts = jnp.concatenate([z[None], z + FD_STEP * jnp.eye(k), z - FD_STEP * jnp.eye(k)])
-    c = jax.vmap(lambda zz: cost(zz, pr))(pts)
-    return c[0], (c[1:k + 1] - c[k + 1:]) / (2 * FD_STEP)
+    pts = jnp.concatenate([z[None], z + step * jnp.eye(k), z - step * jnp.eye(k)])
+    c = jax.vmap(lambda zz: cost_fn(zz, pr))(pts)
+    return c[0], (c[1:k + 1] - c[k + 1:]) / (2 * step)
 
 
 def _u_cost(u, pr):
