@@ -105,7 +105,7 @@ def run_file(r: dict, which_runs: list[str], limit_s: float) -> list[dict]:
                     "cost_at": {s: float(h[s - 1]) for s in STEPS if s <= len(h)}})
         print(f"{r['case']} {r['dataset']} seed {r['seed']} {label}: {len(h)} steps ({stopped}), cost {h[-1]:.4g} "
               f"(truth {c_truth:.4g}), MAPE {out[-1]['mape_table4']}, {wall:.0f} s", flush=True)
-    checks = [dict(point=p, **x) for p, z in (("start", z0[0]), ("adam's end", ends.get("adam"))) if z is not None
+    checks = [dict(case=r["case"], dataset=r["dataset"], seed=r["seed"], point=p, **x) for p, z in (("start", z0[0]), ("adam's end", ends.get("adam"))) if z is not None
               for x in gradient_check(pr1, z)]
     return out, checks
 
