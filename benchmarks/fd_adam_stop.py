@@ -39,9 +39,16 @@ OUT = ROOT / "benchmarks" / "results" / "fd_adam_stop"
 STORE = PT.OUT / "paper_tables.cells.jsonl"
 RUNS_FILE, CHECKS_FILE = OUT.with_suffix(".runs.json"), OUT.with_suffix(".checks.json")
 STEPS = (50, 100, 200, 500, 1000)
-RUNS = ("adam", "fd-adam", "fd-adam-1000", "fd-adam-accurate", "fd-adam-accurate-small")
-#: the central-difference step of the last run (scaled units; cvfit's is ``fit.FD_STEP``)
-SMALL_STEP = 1e-4
+#: key: (label, the differenced cost ("plain": the fit's tolerance; "accurate": ``estimate.
+#: accurate_cost``), step in scaled units, early stop); ``None``: the sensitivity gradient
+RUNS = {
+    "adam": ("adam: the sensitivity gradient, early stop", None, None, True),
+    "fd-adam": ("differences, step 1e-2, plain solves, early stop (fd-adam before the 24th round)", "plain", 1e-2, True),
+    "fd-adam-1000": ("differences, step 1e-2, plain solves, 1000 steps (the study's count)", "plain", 1e-2, False),
+    "fd-adam-accurate": ("differences, step 1e-2, accurate solves, 1000 steps", "accurate", 1e-2, False),
+    "fd-adam-accurate-small": ("differences, step 1e-4, accurate solves, 1000 steps", "accurate", 1e-4, False),
+    "fd-adam-accurate-small-stop": ("differences, step 1e-4, accurate solves, early stop", "accurate", 1e-4, True),
+}
 #: the steps and costs of the gradient check
 CHECK_STEPS = (1e-2, 1e-3, 1e-4)
 
@@ -65,16 +72,12 @@ def run_file(r: dict, which_runs: list[str], limit_s: float) -> list[dict]:
     z0 = E.starting_points(pr, params, r["start"], 0, 1)[:, :k1]
     c_truth = float(E._COST(jax.numpy.asarray(E.truth_point(pat, pr1, params)), pr1))
     truth = E.truth_point(pat, pr1, params) * (hi - lo) + lo
-    runs = {"adam": ("adam (cvfit: early stop)", jax.value_and_grad(E.cost), True),
-            "fd-adam": ("fd-adam (cvfit: early stop)", F._fd_value_and_grad, True),
-            "fd-adam-1000": ("fd-adam (the study: 1000 steps)", F._fd_value_and_grad, False),
-            "fd-adam-accurate": (f"fd-adam, 1000 steps, differences of solves at {E.PLAIN_TOL_FACTOR:g} x the tolerances",
-                                 functools.partial(F._fd_value_and_grad, cost_fn=E.accurate_cost), False),
-            "fd-adam-accurate-small": (f"fd-adam, 1000 steps, step {SMALL_STEP:g}, solves at {E.PLAIN_TOL_FACTOR:g} x the tolerances",
-                                       functools.partial(F._fd_value_and_grad, cost_fn=E.accurate_cost, step=SMALL_STEP), False)}
+    costs_of = {"plain": E.cost, "accurate": E.accurate_cost}
     out, ends = [], {}
     for which in which_runs:
-        label, grad, stop = runs[which]
+        label, how, h, stop = RUNS[which]
+        grad = (jax.value_and_grad(E.cost) if how is None
+                else functools.partial(F._fd_value_and_grad, cost_fn=costs_of[how], step=h))
         costs, secs = [], []
         t = time.perf_counter()
 
@@ -123,7 +126,7 @@ def gradient_check(pr1, z) -> list[dict]:
     z = jnp.asarray(z)
     g = np.asarray(jax.jit(jax.grad(E.cost))(z, pr1))
     rows = []
-    for name, fn in (("plain", E.cost), (f"{E.PLAIN_TOL_FACTOR:g} x the tolerances", E.accurate_cost)):
+    for name, fn in (("plain", E.cost), ("accurate", E.accurate_cost)):
         for h in CHECK_STEPS:
             _, gf = jax.jit(functools.partial(F._fd_value_and_grad, cost_fn=fn, step=h))(z, pr1)
             gf = np.asarray(gf)
@@ -154,7 +157,7 @@ def table(runs: list[dict]) -> list[str]:
         ct = x["cost_truth"]
         at = ", ".join(f"{x['cost_at'][str(s)] / ct:.2f}" if str(s) in x["cost_at"] else "-" for s in STEPS)
         el = "-" if x["ape"] is None else f"{x['ape']['E_lv_s']:.2f} / {x['ape']['E_lv_d']:.2f}"
-        L.append(f"| {x['case']} | {x['dataset']} | {x['seed']} | {x['run']} | {x['steps']} | {x['stopped_by']} | "
+        L.append(f"| {x['case']} | {x['dataset']} | {x['seed']} | {RUNS[x['key']][0]} | {x['steps']} | {x['stopped_by']} | "
                  f"{x['cost'] / ct:.2f} | {x['lowest'] / ct:.2f} ({x['lowest_at']}) | {f(x['mape_table4'], '.2f')} | "
                  f"{el} | {x['wall_s']:.0f} | {f(x['slowest_50_steps_s'], '.1f')} | {at} |")
     return L
@@ -170,6 +173,7 @@ def main() -> None:
     a = ap.parse_args()
 
     import cvfit
+    from cvfit import estimate as E
     from cvfit import fit as F
 
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
@@ -192,7 +196,7 @@ def main() -> None:
             x["cost_at"] = {str(k): v for k, v in x["cost_at"].items()}
         done = {(x["case"], x["dataset"], x["seed"], x["key"]) for x in new}
         runs = [x for x in stored(RUNS_FILE) if (x["case"], x["dataset"], x["seed"], x["key"]) not in done] + new
-        runs.sort(key=lambda x: (PT.CASES.index(x["case"]), x["dataset"], x["seed"], RUNS.index(x["key"])))
+        runs.sort(key=lambda x: (PT.CASES.index(x["case"]), x["dataset"], x["seed"], list(RUNS).index(x["key"])))
         RUNS_FILE.write_text(json.dumps(runs, indent=1) + "\n")
         if checks:
             old = [x for x in stored(CHECKS_FILE) if (x["case"], x["dataset"], x["seed"]) != (c, d, s)]
@@ -204,13 +208,14 @@ def main() -> None:
              f"{', '.join(sorted({x['commit'] for x in runs + checks}))} · {platform.machine()} {os.cpu_count()} cores · "
              f"cvfit {cvfit.__version__} · {time.strftime('%Y-%m-%d')}.", "",
              "The first stage of every fit (range weights, initial volumes held) from the paper tables' start, on the "
-             "problem of a stored current-rules fit, by Adam at the study's learning rate: on the sensitivity gradient "
-             f"(`adam`), on cvfit's central differences (`fd-adam`, step {F.FD_STEP:g}) with the early stop both use "
-             f"(cost down < {F.ADAM_FTOL:g} relative over {F.ADAM_WINDOW} steps, which also fires where the cost has "
-             f"risen over the window), without it (the study's 1000 steps), and with the differences of solves at "
-             f"tighter tolerances, at cvfit's step and at {SMALL_STEP:g}. `cost / truth's`: the run's last cost over the "
-             f"cost at the truth on the same problem (> 1: the run ended above a point the data prefer); a run past "
-             f"{a.limit_s:g} s is stopped there (`time limit`, no estimate).", ""]
+             "problem of a stored current-rules fit, by Adam at the study's learning rate: on the sensitivity gradient, "
+             "or on central differences `(c(z + h e_i) - c(z - h e_i)) / 2h` of the cost from plain solves at the fit's "
+             f"tolerance (`plain`) or at {E.PLAIN_TOL_FACTOR:g} times it (`accurate`, `estimate.accurate_cost`), "
+             f"with the early stop of cvfit's Adam (cost down < {F.ADAM_FTOL:g} relative over {F.ADAM_WINDOW} steps, "
+             "which also fires where the cost has risen over the window) or for the study's 1000 steps. `cost / "
+             "truth's`: the run's last cost over the cost at the truth on the same problem (> 1: the run ended above a "
+             f"point the data prefer); a run past {a.limit_s:g} s is stopped after the step that crosses it (`time "
+             "limit`, no estimate). MAPE over table 4's rows of this stage's estimate (the whole fit goes on from it).", ""]
     lines += table(runs)
     if checks:
         lines += ["", "The central-difference gradient against the sensitivity gradient, at the start and where the "
