@@ -108,12 +108,14 @@ def run_file(r: dict, which_runs: list[str], limit_s: float) -> list[dict]:
                     "cost_at": {s: float(h[s - 1]) for s in STEPS if s <= len(h)}})
         print(f"{r['case']} {r['dataset']} seed {r['seed']} {label}: {len(h)} steps ({stopped}), cost {h[-1]:.4g} "
               f"(truth {c_truth:.4g}), MAPE {out[-1]['mape_table4']}, {wall:.0f} s", flush=True)
-    checks = [dict(case=r["case"], dataset=r["dataset"], seed=r["seed"], point=p, **x) for p, z in (("start", z0[0]), ("adam's end", ends.get("adam"))) if z is not None
-              for x in gradient_check(pr1, z)]
+    points = [("start", pr1, z0[0]), ("adam's end", pr1, ends.get("adam")),
+              ("the truth, the whole fit's problem", pr, E.truth_point(pat, pr, params))]
+    checks = [dict(case=r["case"], dataset=r["dataset"], seed=r["seed"], point=p, **x)
+              for p, prob, z in points if z is not None for x in gradient_check(prob, z)]
     return out, checks
 
 
-def gradient_check(pr1, z) -> list[dict]:
+def gradient_check(pr1, z) -> list[dict]:  # pr1: the problem at z
     """The central-difference gradient at ``z`` for each step of :data:`CHECK_STEPS`, of the
     plain and the accurate cost, against the sensitivity gradient: max error over the largest
     component, median relative error, components of the wrong sign."""
@@ -170,6 +172,7 @@ def main() -> None:
     ap.add_argument("--seeds", default="0")
     ap.add_argument("--runs", default=",".join(RUNS))
     ap.add_argument("--limit-s", type=float, default=1800.0, help="wall-time limit of one run")
+    ap.add_argument("--tables-only", action="store_true", help="write the tables from the stored runs, run nothing")
     a = ap.parse_args()
 
     import cvfit
@@ -178,9 +181,11 @@ def main() -> None:
 
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()  # the code that runs, read before the run
+    cmd = " ".join(["python", "benchmarks/fd_adam_stop.py"] + sys.argv[1:])
     rules = PT.parser().parse_args([])
     store = [json.loads(x) for x in STORE.read_text().splitlines() if x.strip()]
-    want = [(c, d, int(s)) for c in a.cases.split(",") for d in a.datasets.split(",") for s in a.seeds.split(",")]
+    want = [] if a.tables_only else [(c, d, int(s)) for c in a.cases.split(",") for d in a.datasets.split(",")
+                                     for s in a.seeds.split(",")]
     def stored(path: Path) -> list[dict]:  # read again before each write: another run may have added files
         return json.loads(path.read_text()) if path.exists() else []
 
@@ -191,7 +196,7 @@ def main() -> None:
             raise SystemExit(f"no current-rules adam fit of {c} {d} seed {s} in {STORE}")
         new, checks = run_file(rec, a.runs.split(","), a.limit_s)
         for x in new + checks:
-            x["commit"] = commit
+            x["commit"], x["command"] = commit, cmd
         for x in new:
             x["cost_at"] = {str(k): v for k, v in x["cost_at"].items()}
         done = {(x["case"], x["dataset"], x["seed"], x["key"]) for x in new}
@@ -203,8 +208,7 @@ def main() -> None:
             CHECKS_FILE.write_text(json.dumps(old + checks, indent=1) + "\n")
     runs, checks = stored(RUNS_FILE), stored(CHECKS_FILE)
     lines = ["# fd-adam: why its fits end far from the study's FD baseline", "",
-             f"Command: `python benchmarks/fd_adam_stop.py --cases {a.cases} --datasets {a.datasets} --seeds {a.seeds} "
-             f"--runs {a.runs}` (runs of other files and runs kept from earlier commands) · commits "
+             "Commands: " + "; ".join(f"`{c}`" for c in dict.fromkeys(x["command"] for x in runs)) + " · commits "
              f"{', '.join(sorted({x['commit'] for x in runs + checks}))} · {platform.machine()} {os.cpu_count()} cores · "
              f"cvfit {cvfit.__version__} · {time.strftime('%Y-%m-%d')}.", "",
              "The first stage of every fit (range weights, initial volumes held) from the paper tables' start, on the "
@@ -214,12 +218,13 @@ def main() -> None:
              f"with the early stop of cvfit's Adam (cost down < {F.ADAM_FTOL:g} relative over {F.ADAM_WINDOW} steps, "
              "which also fires where the cost has risen over the window) or for the study's 1000 steps. `cost / "
              "truth's`: the run's last cost over the cost at the truth on the same problem (> 1: the run ended above a "
-             f"point the data prefer); a run past {a.limit_s:g} s is stopped after the step that crosses it (`time "
-             "limit`, no estimate). MAPE over table 4's rows of this stage's estimate (the whole fit goes on from it).", ""]
+             "point the data prefer); a run past `--limit-s` is stopped after the step that crosses it (`time limit`, "
+             "no estimate; `slowest 50 steps s` shows where the steps slow down). MAPE over table 4's rows of this stage's estimate (the whole fit goes on from it).", ""]
     lines += table(runs)
     if checks:
-        lines += ["", "The central-difference gradient against the sensitivity gradient, at the start and where the "
-                  "`adam` run ended:", ""] + check_table(checks)
+        lines += ["", "The central-difference gradient against the sensitivity gradient: at the start and where the "
+                  "`adam` run ended (the first stage's problem), and at the truth on the whole fit's problem (noise "
+                  "weights, every unknown):", ""] + check_table(checks)
     OUT.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
