@@ -6,6 +6,11 @@ the sensitivity (AD) gradient, at the default tolerance, for several steps.
 Bundled healthy D2 patient, the study's 16 unknowns, start ``mid``. Finite differences of an
 adaptive solve see its step-choice noise (about 1e-5 relative in the cost) divided by the step;
 truncation error grows with the step squared. Writes ``benchmarks/results/fd_step.md``.
+
+It differences plain solves at the fit's tolerance, at the start only: what chose fd-adam's step
+until the twenty-fourth round (1e-2). fd-adam now differences solves at a tighter tolerance with
+step 1e-4 (``cvfit.fit.FD_STEP``, ``FD_COST``), chosen at the start and near the minimum, where
+1e-2 is off by several times the largest component: ``benchmarks/fd_adam_stop.py``.
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ def main() -> None:
     lines = ["# fd-adam: central-difference step against the sensitivity gradient", "",
              f"Command: `python benchmarks/fd_step.py` · commit {commit} · {platform.machine()} {os.cpu_count()} cores · "
              f"cvfit {cvfit.__version__}. Healthy D2 seed 0, 16 unknowns, at `mid`, rtol = atol = 1e-6. "
-             f"cvfit uses FD_STEP = {F.FD_STEP:g}.", "",
+             f"cvfit's fd-adam: step {F.FD_STEP:g} of `{F.FD_COST.__name__}` (fd_adam_stop.md).", "",
              "| step (scaled units) | max error / max abs gradient | median relative error |", "|---|---|---|"]
     for h in (1e-5, 1e-4, 1e-3, 1e-2, 3e-2):
         pts = jnp.concatenate([z + h * jnp.eye(k), z - h * jnp.eye(k)])

@@ -296,6 +296,7 @@ def refresh_truth_costs(done: dict, commit: str) -> None:
 def covered(r: dict, a) -> bool:
     """Whether stored fit ``r`` was run under the rules the tables of this invocation cover."""
     return (same_rules(r, a) and lbfgs_rule(r) == current_lbfgs_rule(r["method"])
+            and fd_rule(r) == current_fd_rule(r["method"])
             and valve_rule(r) in (None, a.valve_check) and scan_rule(r) == a.scan and psat_rule(r) == a.initial_p_sat
             and weights_rule(r) == a.weights and rescue_unchanged(r) and profile_rule(r) == current_profile_rule(a))
 
@@ -410,6 +411,25 @@ def current_lbfgs_rule(method: str) -> str | None:
     from cvfit import fit as F
 
     return f"limit {F.LBFGS_MAX}, LM polish" if parse_method(method)[0] == "adam-lbfgs" else None
+
+
+#: fd-adam's differences before the twenty-fourth round (step 1e-2 of solves at the fit's
+#: tolerance): fits stored without ``fd_step`` ran under it.
+OLD_FD_RULE = {"fd_step": 1e-2, "fd_cost": "cost"}
+
+
+def fd_rule(t: dict) -> str | None:
+    """fd-adam's central differences fit ``t`` ran (or runs) under: step and differenced cost
+    (:data:`cvfit.fit.FD_STEP`, :data:`cvfit.fit.FD_COST`); None for the other methods."""
+    if parse_method(t["method"])[0] != "fd-adam":
+        return None
+    return f"step {t.get('fd_step', OLD_FD_RULE['fd_step']):g} of {t.get('fd_cost', OLD_FD_RULE['fd_cost'])}"
+
+
+def current_fd_rule(method: str) -> str | None:
+    from cvfit import fit as F
+
+    return fd_rule({"method": method, "fd_step": F.FD_STEP, "fd_cost": F.FD_COST.__name__})
 
 
 def next_lbfgs_rule(rule: str | None) -> str | None:
@@ -554,8 +574,9 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
          f"P_SAT(0) = P_AS(0) `{a.initial_p_sat}`, residual weights `{a.weights}` (docs/model.md 23a), "
          f"t = 0 valve check `{a.valve_check}`, coordinate scan `{a.scan or 'none'}`, profile intervals "
          f"`{current_profile_rule(a)}` (docs/model.md 32d; fits stored before `--profile` count as `none`), adam-lbfgs with its "
-         f"Levenberg–Marquardt polish (docs/model.md 22d, 22e, 22f, 26c; `{NO_REPAIR}` = a cell not yet rerun under "
-         "these rules: its fits were stored before the check, the scan, the polish, the P_SAT(0) rule or the profiles existed and "
+         f"Levenberg–Marquardt polish, fd-adam with its differences of `{current_fd_rule('fd-adam')}` (docs/model.md 22d, 22e, 22f, 26b, 26c; `{NO_REPAIR}` = a cell not yet rerun under "
+         "these rules: its fits were stored before the check, the scan, the polish, the P_SAT(0) rule, the profiles or fd-adam's "
+         f"current differences (until the twenty-fourth round `{fd_rule(dict(method='fd-adam'))}`) existed and "
          "ran without them; fits stored before `--weights` count as `range`; with the scan, since 27880e4, an "
          "unknown left at a bound is released (docs/model.md 22g) and the check, scan and release run up to three "
          "times (22d); since 1e73632 the truth's and the scan's costs are plain solves at 1/100 of the fit's "
@@ -1297,7 +1318,8 @@ def main() -> None:
                       "p_sat": a.initial_p_sat, "weights": a.weights, "commit": commit, "command": cmd, "workers": a.workers, "valve_check": a.valve_check,
                       "scan": a.scan, "profile": a.profile, "profile_inward": P.PROFILE_INWARD,
                       "profile_gate": PROFILE_GATE,
-                      **({} if current_lbfgs_rule(m) is None else {"lbfgs_max": F.LBFGS_MAX, "lbfgs_polish": "lm"})})
+                      **({} if current_lbfgs_rule(m) is None else {"lbfgs_max": F.LBFGS_MAX, "lbfgs_polish": "lm"}),
+                      **({} if current_fd_rule(m) is None else {"fd_step": F.FD_STEP, "fd_cost": F.FD_COST.__name__})})
 
     if a.quick:
         for c in CASES:

@@ -5,7 +5,8 @@ Adam warm-up and L-BFGS, then a Levenberg-Marquardt polish from where L-BFGS sto
 Each driver steps a jitted, ahead-of-time compiled update from Python, so that it can record
 the cost history, report progress and stop on a convergence criterion; compile and run time
 are measured separately. Every step costs one solve of the model: a sensitivity solve for the
-derivative-based methods, 2k + 1 plain solves (batched with ``jax.vmap``) for ``fd-adam``.
+derivative-based methods, 2k + 1 plain solves at a tighter tolerance (batched with ``jax.vmap``)
+for ``fd-adam``.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 import optax
 import optimistix as optx
 
-from .estimate import Z_EPS, Problem, cost, n_residuals, residuals, residuals_and_jacobian
+from .estimate import Z_EPS, Problem, accurate_cost, cost, n_residuals, residuals, residuals_and_jacobian
 
 METHODS = ("adam-lbfgs", "adam", "fd-adam", "lm")
 #: A fit with estimated initial volumes in two stages: (what runs with them held, what goes on
@@ -54,10 +55,18 @@ LBFGS_MAX = 2000
 #: on the healthy D2 fit from `mid` it took 257 iterations instead of 268 but stopped in a worse
 #: local minimum (cost 0.110 vs 0.0796), so it bought nothing.
 LBFGS_HISTORY = 10
-#: fd-adam central-difference step in scaled units (1 % of each bound range). Finite differences
-#: of an adaptive solve divide its step-choice noise by the step: at 1e-5 the FD gradient was off
-#: by 43x the largest gradient component, at 1e-2 by 0.19x (median 10 %) (benchmarks/fd_step.py).
-FD_STEP = 1e-2
+#: fd-adam's central differences: step in scaled units and the cost they difference -- plain
+#: solves at :data:`cvfit.estimate.PLAIN_TOL_FACTOR` times the fit's tolerances. Until the
+#: twenty-fourth round the step was 1e-2 of solves at the fit's tolerance, chosen at the `mid`
+#: start alone (benchmarks/fd_step.py: 0.19x the largest gradient component off there, 43x at
+#: 1e-5): where the adam run ends (aortic stenosis D2 seed 0, the fit's first stage), 1e-2 is off
+#: by 7.6x with 4 of 16 signs wrong -- truncation across the narrow valley near the minimum --
+#: and Adam on it ended at 2.66x the truth's cost after 1000 steps (1.35x where its early stop
+#: fired, step 221); differences of step 1e-4 of the accurate solves are off by 0.0055x at the
+#: start and 0.087x at adam's end, and Adam on them reached 0.38x in 1000 steps against the
+#: sensitivity gradient's 0.49x (benchmarks/fd_adam_stop.py, docs/model.md 26b).
+FD_STEP = 1e-4
+FD_COST = accurate_cost
 #: First-order test at a "converged" L-BFGS / LM point: max |d cost / d u| <= GTOL * cost, with
 #: u = logit(z). optimistix's Cauchy test fires on any accepted step that moves y and the cost
 #: little -- also after a run of rejected steps has shrunk the trust region, far from a minimum
@@ -189,9 +198,9 @@ def _adam(pr: Problem, Z0, iters: int, grad_fn, name: str, progress: Progress | 
     return np.asarray(Z), hist, Phase(name, its, its, stopped, c_s, time.perf_counter() - t)
 
 
-def _fd_value_and_grad(z, pr: Problem, cost_fn: Callable = cost, step: float = FD_STEP):
+def _fd_value_and_grad(z, pr: Problem, cost_fn: Callable = FD_COST, step: float = FD_STEP):
     """Cost and its central-difference gradient, ``(c(z + h e_i) - c(z - h e_i)) / 2h`` with
-    ``h = step``: 2k + 1 solves of ``cost_fn`` batched with vmap."""
+    ``h = step``: 2k + 1 solves of ``cost_fn`` (default :data:`FD_COST`) batched with vmap."""
     k = z.shape[0]
     pts = jnp.concatenate([z[None], z + step * jnp.eye(k), z - step * jnp.eye(k)])
     c = jax.vmap(lambda zz: cost_fn(zz, pr))(pts)

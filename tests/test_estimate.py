@@ -136,13 +136,16 @@ def test_gradient_and_jacobian_match_finite_differences(noisy_d2):
     r, J = jax.jit(E.residuals_and_jacobian)(z, pr)
     np.testing.assert_allclose(np.asarray(jax.jit(jax.jacfwd(E.residuals))(z, pr)), np.asarray(J))
     assert np.all(np.isfinite(np.asarray(J)))
-    # the study's FD baseline is central differences with step F.FD_STEP (its accuracy against the
-    # sensitivity gradient is measured by benchmarks/fd_step.py, not asserted here)
-    _, gfd = jax.jit(F._fd_value_and_grad)(z, tight)
-    h = F.FD_STEP
-    fd_h = np.array([(c(z + h * np.eye(k)[j], tight) - c(z - h * np.eye(k)[j], tight)) / (2 * h) for j in range(k)])
-    np.testing.assert_allclose(np.asarray(gfd), fd_h, rtol=1e-3, atol=1e-6 * np.max(np.abs(fd_h)))  # vmapped solves step differently
-    assert np.corrcoef(np.asarray(gfd), fd)[0, 1] > 0.9  # and it points the same way as the true gradient
+    # fd-adam's central differences (step F.FD_STEP of F.FD_COST's tighter solves) near the
+    # minimum, at the truth: median relative error 0.096 and max error 0.64 x the largest
+    # component against the sensitivity gradient, where the step 1e-2 of plain solves used
+    # until the twenty-fourth round is off by 0.65 and 13x (benchmarks/fd_adam_stop.py measures
+    # what that does to Adam)
+    zt = jnp.asarray(E.truth_point(noisy_d2, pr, PARAMS))
+    gt = np.asarray(jax.jit(jax.grad(E.cost))(zt, pr))
+    _, gfd = jax.jit(F._fd_value_and_grad)(zt, pr)
+    err = np.abs(np.asarray(gfd) - gt)
+    assert np.median(err / np.abs(gt)) <= 0.2 and np.max(err) <= np.max(np.abs(gt)), (gfd, gt)
 
 
 def test_initial_state_from_channels_and_scalars(noisy_d2, clean_d3):
