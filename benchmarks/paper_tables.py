@@ -701,6 +701,10 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                         "similar cost (compare the other methods' MSE)")
         if s is not None and pred > s:
             verdict += f"; the study's {s:g} is below what these data allow an unbiased estimator ({pred:.1f})"
+        old_fd = sorted({fd_rule(r) for r in rs} - {current_fd_rule(m)} - {None})
+        if old_fd:
+            verdict += (f"; fd-adam's old differences ({', '.join(old_fd)}), which near the minimum are off by several "
+                        "times the largest gradient component (`fd_adam_stop.md`, docs/model.md 26b)")
         L.append(f"| {c} | {d} | {m}{mark(rs)} | {below}/{len(rs)} | {np.median([r['mse'] for r in rs]):.2e} | "
                  f"{np.median([r['cost_truth'] / r['n_residuals'] for r in rs]):.2e} | {mape:.2f} | "
                  f"{le_study} | {pred:.1f} | "
