@@ -60,7 +60,8 @@ LBFGS_HISTORY = 10
 #: twenty-fourth round the step was 1e-2 of solves at the fit's tolerance, chosen at the `mid`
 #: start alone (benchmarks/fd_step.py: 0.19x the largest gradient component off there, 43x at
 #: 1e-5): where the adam run ends (aortic stenosis D2 seed 0, the fit's first stage), 1e-2 is off
-#: by 7.6x with 4 of 16 signs wrong -- truncation across the narrow valley near the minimum --
+#: by 7.6x with 4 of 16 signs wrong -- truncation: differences of the tighter solves at that
+#: step are as far off (7.8x) --
 #: and Adam on it ended at 2.66x the truth's cost after 1000 steps (1.35x where its early stop
 #: fired, step 221); differences of step 1e-4 of the accurate solves are off by 0.0055x at the
 #: start and 0.087x at adam's end, and Adam on them reached 0.38x in 1000 steps against the
