@@ -1,20 +1,25 @@
-"""Why ``fd-adam`` ends so far from the study's FD baseline: its early stop, on Adam's bounces.
+"""Why ``fd-adam`` ended so far from the study's FD baseline: its finite-difference step.
 
     python benchmarks/fd_adam_stop.py [--cases healthy,aortic_stenosis,mitral_regurgitation]
-                                      [--datasets D2] [--seeds 0]
+                                      [--datasets D2] [--seeds 0] [--runs adam,fd-adam,...]
+                                      [--limit-s 1800] [--tables-only]
 
 The study's FD baseline is 1000 Adam steps on central-difference gradients (sec. 2.3, 3.2).
-cvfit's ``fd-adam`` runs the same Adam (``cvfit.fit.ADAM_LR``) with the early stop that
-``adam`` uses (cost down by less than ``ADAM_FTOL`` relative over ``ADAM_WINDOW`` steps). For
-each file this runs, from the paper tables' start and on the problem of their first stage
-(the study's range weights, initial volumes held: ``estimate.fit_problem``'s first fit), three
-Adam runs of at most ``ADAM_ITERS`` steps: ``adam`` with the early stop (cvfit's), ``fd-adam``
-with it (cvfit's) and ``fd-adam`` without it (the study's protocol). The problem is that of a
-stored current-rules fit of the paper tables (``paper_tables.problem_of``), so its file and
-rules are theirs. Reports each run's steps, stop, final cost against the truth's on the same
-problem, lowest cost and its step, MAPE over table 4's rows, E_lv_s / E_lv_d APE and wall
-time, and the costs at steps 50, 100, 200, 500 and 1000.
-Writes ``benchmarks/results/fd_adam_stop.md``, ``.runs.json`` and ``.checks.json`` (other runs kept).
+For each file this runs, from the paper tables' start and on the problem of their first stage
+(the study's range weights, initial volumes held: ``estimate.fit_problem``'s first fit), Adam
+at the study's learning rate (``cvfit.fit._adam``) for at most ``ADAM_ITERS`` steps, on the
+sensitivity gradient or on central differences of each kind in :data:`RUNS`: step 1e-2 (fd-adam
+until the twenty-fourth round) or 1e-4 (now), of plain solves at the fit's tolerance or at
+``estimate.PLAIN_TOL_FACTOR`` times it, with cvfit's early stop (cost down by less than
+``ADAM_FTOL`` relative over ``ADAM_WINDOW`` steps) or for the study's 1000 steps. The problem
+is that of a stored current-rules adam fit of the paper tables (``paper_tables.problem_of``),
+so its file and rules are theirs. Reports each run's steps, stop, final and lowest cost against
+the truth's on the same problem, MAPE over table 4's rows, E_lv_s / E_lv_d APE, wall time, the
+slowest 50 steps and the costs at steps 50, 100, 200, 500 and 1000; then the differences
+against the sensitivity gradient (:func:`gradient_check`) at the start, where the ``adam`` run
+ended and at the truth on the whole fit's problem. A run past ``--limit-s`` stops after the step
+that crosses it. Writes ``benchmarks/results/fd_adam_stop.md``, ``.runs.json`` and
+``.checks.json`` (the runs of other files and other runs kept).
 """
 
 from __future__ import annotations
@@ -57,7 +62,8 @@ class TimeLimit(Exception):
     """A run past ``--limit-s``: stopped there, its cost so far reported."""
 
 
-def run_file(r: dict, which_runs: list[str], limit_s: float) -> list[dict]:
+def run_file(r: dict, which_runs: list[str], limit_s: float) -> tuple[list[dict], list[dict]]:
+    """The runs ``which_runs`` on stored fit ``r``'s file and the gradient check: (runs, checks)."""
     import jax
 
     from cvfit import estimate as E
@@ -91,7 +97,7 @@ def run_file(r: dict, which_runs: list[str], limit_s: float) -> list[dict]:
 
         try:
             Z, _, ph = F._adam(pr1, z0, F.ADAM_ITERS, grad, label, progress, early_stop=stop)
-            stopped, ape = ph.stopped_by[0], None
+            stopped = ph.stopped_by[0]
             ends[which] = np.asarray(Z)[0]
             theta = np.asarray(Z)[0] * (hi - lo) + lo
             ape = {n: float(100 * abs(theta[i] - truth[i]) / abs(truth[i])) for i, n in enumerate(names)}
