@@ -76,8 +76,9 @@ def run_file(r: dict, which_runs: list[str], limit_s: float) -> tuple[list[dict]
     names = E.unknown_names(params, pr1)
     lo, hi = np.asarray(pr1.lower), np.asarray(pr1.upper)
     z0 = E.starting_points(pr, params, r["start"], 0, 1)[:, :k1]
-    c_truth = float(E._COST(jax.numpy.asarray(E.truth_point(pat, pr1, params)), pr1))
-    truth = E.truth_point(pat, pr1, params) * (hi - lo) + lo
+    zt = E.truth_point(pat, pr1, params)
+    c_truth = float(E._COST(jax.numpy.asarray(zt), pr1))
+    truth = zt * (hi - lo) + lo
     costs_of = {"plain": E.cost, "accurate": E.accurate_cost}
     out, ends = [], {}
     for which in which_runs:
