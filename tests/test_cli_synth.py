@@ -177,5 +177,26 @@ def test_bundled_patient_files_are_what_synth_writes(name, case):
     """cases/patients/*.json (the README's first command reads one) stay reproducible."""
     from pathlib import Path
 
-    bundled = (Path(__file__).resolve().parents[1] / "cases" / "patients" / f"{name}.json").read_text()
-    assert _synth(case, "--dataset", "D2", "--seed", "0").stdout == bundled
+    bundled = json.loads((Path(__file__).resolve().parents[1] / "cases" / "patients" / f"{name}.json").read_text())
+    _assert_same_json(json.loads(_synth(case, "--dataset", "D2", "--seed", "0").stdout), bundled)
+
+
+def _assert_same_json(a, b, path="$"):
+    """``a`` and ``b`` the same JSON tree: the same keys, strings, integers and list lengths,
+    floats within 1e-9 relative. Not byte for byte: XLA's CPU code depends on the CPU (the
+    2026-12-18 machine, an AMD EPYC with AVX2, moves the last digit of a few samples of the
+    files an earlier machine wrote), while a changed model, noise draw or schema moves them by
+    far more."""
+    assert type(a) is type(b) or {type(a), type(b)} <= {int, float}, f"{path}: {a!r} against {b!r}"
+    if isinstance(a, dict):
+        assert list(a) == list(b), f"{path}: keys {list(a)} against {list(b)}"
+        for k in a:
+            _assert_same_json(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), f"{path}: {len(a)} items against {len(b)}"
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_same_json(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) or isinstance(b, float):
+        assert np.isclose(a, b, rtol=1e-9, atol=0.0), f"{path}: {a!r} against {b!r}"
+    else:
+        assert a == b, f"{path}: {a!r} against {b!r}"
