@@ -460,7 +460,7 @@ def test_valve_check_runs_again_after_a_scan_that_moved_the_estimate(capsys):
     cost 447.6). The check after the scan repairs it: 424.57, the t = 0 flow within noise.
     Before the check ran again (4c160dc) the fit ended at 809.6."""
     pat = _synth("healthy", "--dataset", "D2", "--seed", "7")
-    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0)
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0, profile="none")  # the profiles come after: 22 s
     vc = r["valve_check"]
     assert vc["repair"]["valves"] == ["ti"] and vc["repair"]["cycle"] == 0
     rep = vc["repairs_after_scan"][0]
@@ -516,14 +516,23 @@ def test_scan_refit_leaves_the_plateau(cliff_d2):
     assert _q_ti_38(pat, pr, out.z[0]) < 5
 
 
-def test_adam_lbfgs_holds_the_volumes_for_adam_and_frees_them_for_lbfgs(noisy_d2):
+@pytest.fixture(scope="module")
+def two_elastance_fits(noisy_d2):
+    """adam-lbfgs fits of E_lv_s and E_lv_d to healthy D2 seed 0 from `nominal`: one pass
+    under range weights, and the two-pass fit under noise weights (its first pass is the same
+    fit again: compared with this one below). Shared by the two tests that follow."""
+    params = ["E_lv_s", "E_lv_d"]
+    pr_r, _ = E.build_problem(noisy_d2, params, weights="range")
+    pr, _ = E.build_problem(noisy_d2, params)
+    Z0 = E.starting_points(pr, params, "nominal", None, 1)
+    return params, pr_r, E.fit_problem(pr_r, Z0, "adam-lbfgs"), pr, E.fit_problem(pr, Z0, "adam-lbfgs")
+
+
+def test_adam_lbfgs_holds_the_volumes_for_adam_and_frees_them_for_lbfgs(two_elastance_fits):
     """With estimated initial volumes, adam-lbfgs is 50 Adam steps on the problem with the
     volumes held, then one L-BFGS run with them free, which lowers the cost, then the
     Levenberg-Marquardt polish, which ends at or below L-BFGS's end and at a first-order point."""
-    params = ["E_lv_s", "E_lv_d"]
-    pr, _ = E.build_problem(noisy_d2, params, weights="range")  # one pass (noise weights: the next test)
-    Z0 = E.starting_points(pr, params, "nominal", None, 1)
-    res = E.fit_problem(pr, Z0, "adam-lbfgs")
+    _, pr, res, _, _ = two_elastance_fits  # one pass (range weights; noise weights: the next test)
     assert [ph.name for ph in res.phases] == ["Adam", "L-BFGS (initial volumes free)",
                                              "Levenberg-Marquardt (polish) (initial volumes free)"], res.phases
     assert res.phases[0].iterations == [F.ADAM_WARMUP] and res.z.shape == (1, 10)
@@ -539,20 +548,15 @@ def test_adam_lbfgs_holds_the_volumes_for_adam_and_frees_them_for_lbfgs(noisy_d2
     assert float(jnp.max(jnp.abs(g))) <= F.GN_FIRST_ORDER * float(f), (float(jnp.max(jnp.abs(g))), float(f))
 
 
-def test_noise_weighted_fit_refines_the_range_weighted_one(noisy_d2):
+def test_noise_weighted_fit_refines_the_range_weighted_one(two_elastance_fits):
     """Under noise weights a fit is two passes: the whole method on the range-weighted cost
     (``range_weighted``: the problem ``build_problem(weights="range")`` returns), then the
     method's last stage on the noise-weighted cost from its end, which only lowers that cost."""
-    params = ["E_lv_s", "E_lv_d"]
-    pr, _ = E.build_problem(noisy_d2, params)
-    pr_r, _ = E.build_problem(noisy_d2, params, weights="range")
+    params, pr_r, one, pr, res = two_elastance_fits
     rw = E.range_weighted(pr)
     assert pr.weights == "noise" and rw.weights == "range" and E.range_weighted(pr_r) is pr_r
     for f in ("scale", "prior_weight", "lower", "upper", "data"):
         np.testing.assert_allclose(np.asarray(getattr(rw, f)), np.asarray(getattr(pr_r, f)), rtol=1e-14, err_msg=f)
-    Z0 = E.starting_points(pr, params, "nominal", None, 1)
-    res = E.fit_problem(pr, Z0, "adam-lbfgs")
-    one = E.fit_problem(pr_r, Z0, "adam-lbfgs")
     assert [ph.name for ph in res.phases] == [ph.name + " (range weights)" for ph in one.phases] + [
         "L-BFGS (noise weights)", "Levenberg-Marquardt (polish) (noise weights)"], res.phases
     np.testing.assert_array_equal(res.first_pass.z, one.z)
@@ -576,20 +580,25 @@ def test_lm_does_not_stop_on_a_false_convergence():
     assert ape["E_lv_s"] < 2 and ape["E_lv_d"] < 2, ape
 
 
-@pytest.mark.parametrize("method", ["lm", "adam-lbfgs"])
-def test_noise_free_data_recovers_the_elastances(clean_d3, method):
-    pr, _ = E.build_problem(clean_d3, PARAMS)
-    zt = _truth_z(clean_d3, pr, PARAMS)
+@pytest.mark.parametrize("method,dataset", [("lm", "D3"), ("adam-lbfgs", "D2")])
+def test_noise_free_data_recovers_the_elastances(clean_d3, method, dataset):
+    """Noise-free data from 0.05 (scaled) around the truth: the method's fit ends at < 1e-3 of
+    its starting cost with E_lv_s and E_lv_d within 0.5 % of the truth. adam-lbfgs on D2, not
+    D3: noise-free D3 took L-BFGS 1,132 steps and the test 131 s (CI at 945f7d1); D2 took 527
+    steps and 69 s, elastances 0.003 % / 0.0003 % off (/tmp/exp/t1.py, session 26: not kept)."""
+    data = clean_d3 if dataset == "D3" else _synth("healthy", "--dataset", "D2", "--noise-free")
+    pr, _ = E.build_problem(data, PARAMS)
+    zt = _truth_z(data, pr, PARAMS)
     z0 = np.clip(zt + np.random.default_rng(0).uniform(-0.05, 0.05, zt.size), 0.01, 0.99)
     res = F.fit(pr, z0, method)
     assert res.z.shape == (1, z0.size) and res.history.shape[1] == 1
     theta = np.asarray(pr.lower) + res.z[0] * np.asarray(pr.upper - pr.lower)
-    # adam-lbfgs: stopped at the old 500-step L-BFGS limit it ended at cost 4e-5 (from 22) with
-    # E_lv_s 0.53 % off (at 1ea1f8f); run to its own test (1,132 L-BFGS steps at 8758ff7) at cost
-    # 8e-7 with E_lv_s 0.047 % and E_lv_d 0.010 % off (both from an uncommitted run of this fit)
+    # adam-lbfgs on D3: stopped at the old 500-step L-BFGS limit it ended at cost 4e-5 (from 22)
+    # with E_lv_s 0.53 % off (at 1ea1f8f); run to its own test (1,132 L-BFGS steps at 8758ff7) at
+    # cost 8e-7 with E_lv_s 0.047 % and E_lv_d 0.010 % off (both from an uncommitted run of this fit)
     tol = 0.005
     for i, n in enumerate(("E_lv_s", "E_lv_d")):
-        true = clean_d3.truth.parameters[n]
+        true = data.truth.parameters[n]
         assert abs(theta[i] - true) / true < tol, (method, n, theta[i], true)
     assert res.history[-1, 0] < 1e-3 * res.history[0, 0]
 
@@ -810,7 +819,7 @@ def test_a_local_minimum_fails_the_goodness_of_fit_test_and_is_rescued():
     files of 50 (benchmarks/results/coverage_mitral_regurgitation_D2_lm_mid_p-sat-estimated_
     weights-noise_rescue-0.md)."""
     pat = _synth("mitral_regurgitation", "--dataset", "D2", "--seed", "22")
-    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0)
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0, profile="none")  # the profiles come after: 45 s
     rs = r["rescue"]
     assert rs["trigger"]["p_value"] < 1e-10 and rs["trigger"]["cost"] > 1.4 * r["cost_at_truth"], rs["trigger"]
     assert rs["adopted"] and rs["attempts"][-1]["passed"] and len(rs["attempts"]) <= E.RESCUE_FITS
@@ -918,7 +927,8 @@ def test_rescue_when_and_what(monkeypatch, noisy_d2, costs, weights, rescue_star
 def test_several_patients_write_one_result_each_and_a_summary(tmp_path):
     """Two patient files, one after the other (``--batch sequential``), so the second reuses
     every program the first compiled. (In parallel, the two race through the two passes of the
-    noise weights and either may compile a program first.)"""
+    noise weights and either may compile a program first.) Without the scan and the profiles,
+    tested on their own: with them the test took 114 s in CI at 945f7d1, 53 s of it profiles."""
     files = []
     for case in ("healthy", "aortic_stenosis"):
         f = tmp_path / f"{case}.json"
@@ -927,7 +937,7 @@ def test_several_patients_write_one_result_each_and_a_summary(tmp_path):
     outdir = tmp_path / "results"
     outdir.mkdir()
     r = runner.invoke(app, ["estimate", *files, "--method", "lm", "--params", "paper", "--start", "nominal",
-                            "--batch", "sequential", "--out", str(outdir)])
+                            "--batch", "sequential", "--scan", "0", "--profile", "none", "--out", str(outdir)])
     assert r.exit_code == 0, r.output
     assert sorted(p.name for p in outdir.iterdir()) == ["aortic_stenosis.json", "healthy.json", "summary.json"]
     summary = json.loads((outdir / "summary.json").read_text())["summary"]
