@@ -584,8 +584,10 @@ def test_lm_does_not_stop_on_a_false_convergence():
 def test_noise_free_data_recovers_the_elastances(clean_d3, method, dataset):
     """Noise-free data from 0.05 (scaled) around the truth: the method's fit ends at < 1e-3 of
     its starting cost with E_lv_s and E_lv_d within 0.5 % of the truth. adam-lbfgs on D2, not
-    D3: noise-free D3 took L-BFGS 1,132 steps and the test 131 s (CI at 945f7d1); D2 took 527
-    steps and 69 s, elastances 0.003 % / 0.0003 % off (/tmp/exp/t1.py, session 26: not kept)."""
+    D3, for the suite's time: on noise-free D3 L-BFGS takes ~1,000 steps and the test took 131 s
+    (`pytest --durations` on a clean clone of 945f7d1, empty compilation cache); on D2 527 steps,
+    E_lv_s / E_lv_d 0.003 / 0.0003 % off (an uncommitted run of this fit), the test 56 s with the
+    compilation cache warm."""
     data = clean_d3 if dataset == "D3" else _synth("healthy", "--dataset", "D2", "--noise-free")
     pr, _ = E.build_problem(data, PARAMS)
     zt = _truth_z(data, pr, PARAMS)
