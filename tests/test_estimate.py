@@ -460,7 +460,7 @@ def test_valve_check_runs_again_after_a_scan_that_moved_the_estimate(capsys):
     cost 447.6). The check after the scan repairs it: 424.57, the t = 0 flow within noise.
     Before the check ran again (4c160dc) the fit ended at 809.6."""
     pat = _synth("healthy", "--dataset", "D2", "--seed", "7")
-    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0, profile="none")  # the profiles come after: 22 s
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0, profile="none")  # profiles come after what is tested (22 s)
     vc = r["valve_check"]
     assert vc["repair"]["valves"] == ["ti"] and vc["repair"]["cycle"] == 0
     rep = vc["repairs_after_scan"][0]
@@ -821,7 +821,7 @@ def test_a_local_minimum_fails_the_goodness_of_fit_test_and_is_rescued():
     files of 50 (benchmarks/results/coverage_mitral_regurgitation_D2_lm_mid_p-sat-estimated_
     weights-noise_rescue-0.md)."""
     pat = _synth("mitral_regurgitation", "--dataset", "D2", "--seed", "22")
-    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0, profile="none")  # the profiles come after: 45 s
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0, profile="none")  # profiles come after what is tested (45 s)
     rs = r["rescue"]
     assert rs["trigger"]["p_value"] < 1e-10 and rs["trigger"]["cost"] > 1.4 * r["cost_at_truth"], rs["trigger"]
     assert rs["adopted"] and rs["attempts"][-1]["passed"] and len(rs["attempts"]) <= E.RESCUE_FITS
@@ -930,7 +930,8 @@ def test_several_patients_write_one_result_each_and_a_summary(tmp_path):
     """Two patient files, one after the other (``--batch sequential``), so the second reuses
     every program the first compiled. (In parallel, the two race through the two passes of the
     noise weights and either may compile a program first.) Without the scan and the profiles,
-    tested on their own: with them the test took 114 s in CI at 945f7d1, 53 s of it profiles."""
+    tested on their own: with them the test took 114 s (`pytest --durations`, clean clone of
+    945f7d1), ~53 s of it the two fits' profiles (their `timing_s`, a run of the same command)."""
     files = []
     for case in ("healthy", "aortic_stenosis"):
         f = tmp_path / f"{case}.json"
