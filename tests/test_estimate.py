@@ -460,7 +460,7 @@ def test_valve_check_runs_again_after_a_scan_that_moved_the_estimate(capsys):
     cost 447.6). The check after the scan repairs it: 424.57, the t = 0 flow within noise.
     Before the check ran again (4c160dc) the fit ended at 809.6."""
     pat = _synth("healthy", "--dataset", "D2", "--seed", "7")
-    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0, profile="none")  # profiles come after what is tested (22 s)
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0, profile="none")  # profiles come after what is tested
     vc = r["valve_check"]
     assert vc["repair"]["valves"] == ["ti"] and vc["repair"]["cycle"] == 0
     rep = vc["repairs_after_scan"][0]
@@ -584,10 +584,10 @@ def test_lm_does_not_stop_on_a_false_convergence():
 def test_noise_free_data_recovers_the_elastances(clean_d3, method, dataset):
     """Noise-free data from 0.05 (scaled) around the truth: the method's fit ends at < 1e-3 of
     its starting cost with E_lv_s and E_lv_d within 0.5 % of the truth. adam-lbfgs on D2, not
-    D3, for the suite's time: on noise-free D3 L-BFGS takes ~1,000 steps and the test took 131 s
-    (`pytest --durations` on a clean clone of 945f7d1, empty compilation cache); on D2 527 steps,
-    E_lv_s / E_lv_d 0.003 / 0.0003 % off (an uncommitted run of this fit), the test 56 s with the
-    compilation cache warm."""
+    D3, for the suite's time: the test took 131 s on D3 (`pytest --durations` on a clean clone of
+    945f7d1, empty compilation cache); this fit's L-BFGS takes 1,048 steps on D3 (135 s) and 527
+    on D2 (77 s), E_lv_s / E_lv_d 0.0026 / 0.00027 % off (`benchmarks/noise_free_fit.py`,
+    `benchmarks/results/noise_free_fit.md`)."""
     data = clean_d3 if dataset == "D3" else _synth("healthy", "--dataset", "D2", "--noise-free")
     pr, _ = E.build_problem(data, PARAMS)
     zt = _truth_z(data, pr, PARAMS)
@@ -821,7 +821,7 @@ def test_a_local_minimum_fails_the_goodness_of_fit_test_and_is_rescued():
     files of 50 (benchmarks/results/coverage_mitral_regurgitation_D2_lm_mid_p-sat-estimated_
     weights-noise_rescue-0.md)."""
     pat = _synth("mitral_regurgitation", "--dataset", "D2", "--seed", "22")
-    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0, profile="none")  # profiles come after what is tested (45 s)
+    r = E.run_estimate(pat, PARAMS, "lm", start="mid", seed=0, profile="none")  # profiles come after what is tested
     rs = r["rescue"]
     assert rs["trigger"]["p_value"] < 1e-10 and rs["trigger"]["cost"] > 1.4 * r["cost_at_truth"], rs["trigger"]
     assert rs["adopted"] and rs["attempts"][-1]["passed"] and len(rs["attempts"]) <= E.RESCUE_FITS
@@ -931,7 +931,8 @@ def test_several_patients_write_one_result_each_and_a_summary(tmp_path):
     every program the first compiled. (In parallel, the two race through the two passes of the
     noise weights and either may compile a program first.) Without the scan and the profiles,
     tested on their own: with them the test took 114 s (`pytest --durations`, clean clone of
-    945f7d1), ~53 s of it the two fits' profiles (their `timing_s`, a run of the same command)."""
+    945f7d1), ~53 s of it the two fits' profiles (their `timing_s` in one uncommitted run of the
+    same command)."""
     files = []
     for case in ("healthy", "aortic_stenosis"):
         f = tmp_path / f"{case}.json"
