@@ -180,14 +180,18 @@ def run_cell(task: dict) -> dict:
     sc = r["scan"]
     refits = [] if sc is None else [x["refit"] for x in sc["rounds"] if x["refit"] is not None]
     adopted = [f for f in refits if f["adopted"]]
-    # the first refit the scan phase ran: the cost before it (rounds before releases in a cycle)
+    # the first refit the scan phase ran: the cost before it (rounds before releases in a cycle, each
+    # list in the order it ran; until the twenty-seventh round the cost broke ties, which picked a
+    # later refit's: `cost_before_of` marks the summaries stored since, `_scan_cost_before`)
     first = [] if sc is None else sorted(
-        [(x.get("cycle", 0), 0, x["refit"]["cost_before"]) for x in sc["rounds"] if x["refit"] is not None]
-        + [(x["cycle"], 1, x["cost_before"]) for x in sc.get("releases", [])])
+        [(x.get("cycle", 0), 0, j, x["refit"]["cost_before"]) for j, x in enumerate(sc["rounds"])
+         if x["refit"] is not None]
+        + [(x["cycle"], 1, j, x["cost_before"]) for j, x in enumerate(sc.get("releases", []))])
     scan_sum = None if sc is None else {
         "refits": len(refits), "adopted": len(adopted),
         "releases": [{k: x[k] for k in ("unknown", "scaled_from", "cost_before", "cost_after", "adopted")}
-                     for x in sc.get("releases", [])], "cost_before": first[0][2] if first else r["cost"],
+                     for x in sc.get("releases", [])], "cost_before": first[0][3] if first else r["cost"],
+        "cost_before_of": "first refit",
         "ape_before": None if not (adopted or any(x["adopted"] for x in sc.get("releases", []))) else {n: 100 * abs(rows[n]["lower"] + z * (rows[n]["upper"] - rows[n]["lower"])
                                                              - rows[n]["truth"]) / abs(rows[n]["truth"])
                                                for n, z in zip(names, sc["scaled_before"])}}
@@ -516,6 +520,21 @@ def _below_truth(r: dict, cost: float | None = None) -> bool:
     """Whether fit ``r``'s cost (or ``cost``, one it had before a later stage) is at or below the
     cost at the truth (to 1e-6 relative): the optimiser found a point the data prefer."""
     return (r["cost"] if cost is None else cost) <= r["cost_truth"] * (1 + 1e-6)
+
+
+def _scan_cost_before(x: dict) -> float | None:
+    """The cost before the coordinate scan's first refit or release, from scan summary ``x``.
+
+    Until the twenty-seventh round the summary's ``cost_before`` was the lowest starting cost of the
+    refits (or, with none in its cycle, the releases) of the first cycle, a later one's where there
+    were two. The cost never rises during the scan phase, so the first one's is the highest: the
+    releases store theirs, and with at most one refit the answer is the highest of those and
+    ``cost_before``; with two or more refits theirs are not stored: None."""
+    if "cost_before_of" in x:
+        return x["cost_before"]
+    if x["refits"] >= 2:
+        return None
+    return max([x["cost_before"]] + [v["cost_before"] for v in x.get("releases", [])])
 
 
 def _elv_medians(rs) -> str:
@@ -936,22 +955,37 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               "| case | dataset | method | fits | refitted (adopted) | released (adopted) | cost / truth's, adopted fits (median): "
               "before → after | fits at or below the truth's cost: before → after | MAPE: before → after |",
               "|---|---|---|---|---|---|---|---|---|"]
+        unknown = []
         for c, d, m, rs in scanned:
             ss = [r["scan_summary"] for r in rs]
             rel = [x.get("releases", []) for x in ss]
             ad = [(r, x) for r, x, y in zip(rs, ss, rel) if x["adopted"] or any(v["adopted"] for v in y)]
-            before = [x["cost_before"] for x in ss]
+            # a fit whose cost before the scan is not stored: the costs only fall, so one that ends above
+            # the truth's cost was above it before (else: not known); the ratio's median leaves it out
+            # (listed below the table)
+            before = [b if (b := _scan_cost_before(x)) is not None else (None if _below_truth(r) else r["cost"])
+                      for r, x in zip(rs, ss)]
+            unknown += [(c, d, m, r) for r, x in zip(rs, ss) if _scan_cost_before(x) is None]
+            n_unk = sum(b is None for b in before)
             mb = [np.mean([x["ape_before"][p] for p in TABLE4_ROWS if p in x["ape_before"]]) if x["ape_before"]
                   else r["mape_table4"] for r, x in zip(rs, ss)]
-            ratio = ("-" if not ad else f"{np.median([x['cost_before'] / r['cost_truth'] for r, x in ad]):.3f} → "
-                     f"{np.median([r['cost'] / r['cost_truth'] for r, _ in ad]):.3f}")
+            known = [(r, x) for r, x in ad if _scan_cost_before(x) is not None]
+            ratio = ("-" if not known else f"{np.median([x['cost_before'] / r['cost_truth'] for r, x in known]):.3f} → "
+                     f"{np.median([r['cost'] / r['cost_truth'] for r, _ in known]):.3f}"
+                     + ("" if len(known) == len(ad) else f" ({len(known)} of {len(ad)})"))
             L.append(f"| {c} | {d} | {m} | {len(rs)} | {sum(x['refits'] > 0 for x in ss)} "
                      f"({sum(x['adopted'] > 0 for x in ss)}) | {sum(bool(y) for y in rel)} "
                      f"({sum(any(v['adopted'] for v in y) for y in rel)}) | {ratio} | "
-                     f"{sum(_below_truth(r, b) for b, r in zip(before, rs))} → "
+                     f"{sum(_below_truth(r, b) for b, r in zip(before, rs) if b is not None)}"
+                     f"{f' (+{n_unk} not known)' if n_unk else ''} → "
                      f"{sum(map(_below_truth, rs))} | {_ms(mb)} → "
                      f"{_ms([r['mape_table4'] for r in rs])} |")
         L.append("")
+        if unknown:
+            L += ["Fits whose cost before the scan is not stored (two or more refits, summarised by this "
+                  "script before the twenty-seventh round's fix, which kept a later refit's starting cost; left "
+                  "out of the ratio's median): " + "; ".join(f"{c} {d} {m} seed {r['seed']} ({r['commit']})"
+                                                   for c, d, m, r in unknown) + ".", ""]
 
     # the goodness-of-fit rescue (cvfit estimate --rescue-starts): which fits failed the test, and
     # what the rescue's fits gave them
