@@ -1195,12 +1195,14 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                                                 for r in miss) + ".")
                 L.append("")
 
-    # adam-lbfgs against lm on the same files: one minimum or two
-    both = [(x, y) for x in sel(method="adam-lbfgs", subset="paper") if "estimate" in x
-            for y in sel(method="lm", subset="paper") if "estimate" in y
-            and (y["case"], y["dataset"], y["seed"]) == (x["case"], x["dataset"], x["seed"])
-            and weights_rule(y) == weights_rule(x)]  # costs under other weights are in other units
-    if both:
+    # two methods on the same files: one minimum or two (adam-lbfgs against lm; fd-adam and adam against adam-lbfgs)
+    for ma, mb in (("adam-lbfgs", "lm"), ("fd-adam", "adam-lbfgs"), ("adam", "adam-lbfgs")):
+        both = [(x, y) for x in sel(method=ma, subset="paper") if "estimate" in x
+                for y in sel(method=mb, subset="paper") if "estimate" in y
+                and (y["case"], y["dataset"], y["seed"]) == (x["case"], x["dataset"], x["seed"])
+                and weights_rule(y) == weights_rule(x)]  # costs under other weights are in other units
+        if not both:
+            continue
         from cvfit.schema import load_case
         from cvfit.synth import synthesize
 
@@ -1209,14 +1211,14 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
             if (x["case"], x["dataset"]) not in truth:
                 t = synthesize(load_case(x["case"]), x["dataset"], None, noise=False).truth
                 truth[x["case"], x["dataset"]] = {**t.parameters, **t.initial_state}
-        L += ["## adam-lbfgs against lm, file for file", "",
+        L += [f"## {ma} against {mb}, file for file", "",
               "The same files (fits that store their estimates). `same basin` = every table-4 unknown within one "
               "standard error of the other fit's (the larger of the two fits' SDs): the same minimum as far as the data "
               "can tell; "
               "`two minima below the truth` = not the same basin, both at or below the cost at the truth: the data do not "
               "single out one point, and an interval drawn round either cannot describe that; `elsewhere` = the other "
               "files (one fit above the truth's cost), by which method's cost is lower.", "",
-              "| case | dataset | files | same basin | adam-lbfgs cost / lm's there (median; range) | two minima below the truth | of them: seeds | adam-lbfgs lower elsewhere | lm lower elsewhere |",
+              f"| case | dataset | files | same basin | {ma} cost / {mb}'s there (median; range) | two minima below the truth | of them: seeds | {ma} lower elsewhere | {mb} lower elsewhere |",
               "|---|---|---|---|---|---|---|---|---|"]
         for c in cases:
             for d in dsets:
