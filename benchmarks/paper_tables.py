@@ -1196,6 +1196,10 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                 L.append("")
 
     # two methods on the same files: one minimum or two (adam-lbfgs against lm; fd-adam and adam against adam-lbfgs)
+    from cvfit.schema import load_case
+    from cvfit.synth import synthesize
+
+    truth = {}  # (case, dataset) -> true parameters and initial state (noise-free file), shared by the pairs
     for ma, mb in (("adam-lbfgs", "lm"), ("fd-adam", "adam-lbfgs"), ("adam", "adam-lbfgs")):
         both = [(x, y) for x in sel(method=ma, subset="paper") if "estimate" in x
                 for y in sel(method=mb, subset="paper") if "estimate" in y
@@ -1203,10 +1207,6 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                 and weights_rule(y) == weights_rule(x)]  # costs under other weights are in other units
         if not both:
             continue
-        from cvfit.schema import load_case
-        from cvfit.synth import synthesize
-
-        truth = {}  # (case, dataset) -> true parameters and initial state (noise-free file)
         for x, _ in both:
             if (x["case"], x["dataset"]) not in truth:
                 t = synthesize(load_case(x["case"]), x["dataset"], None, noise=False).truth
