@@ -3,9 +3,11 @@
     python benchmarks/paper_tables.py --quick          # seed 0, 12 fits: ~12 min on 2 cores
     python benchmarks/paper_tables.py                  # the full protocol (hours on 2 cores)
     python benchmarks/paper_tables.py --seeds 3 --methods adam-lbfgs,lm --workers 2
+    python benchmarks/paper_tables.py --seed-list 2,5,9 --methods adam-lbfgs/16k2 --datasets D1
 
 Protocol (paper sec. 2.5 and 3.2): cases healthy / aortic_stenosis / mitral_regurgitation ×
-datasets D1, D2, D3 × methods, over noise seeds 0..N-1 (the study used one draw), every fit from
+datasets D1, D2, D3 × methods, over noise seeds 0..N-1 (``--seeds N``; ``--seed-list`` names them
+instead; the study used one draw), every fit from
 the same initial vector (``--start``, default ``mid``: eq. 29 cannot be mapped onto eq. 28, see
 docs/model.md choice 19), estimating eq. 28's 16 unknowns (``paper``); ``--subsets paper,default``
 adds cvfit's own sensitivity subset beside it. A method written ``lm/4`` runs 4 starts (``--start``
@@ -1298,7 +1300,10 @@ def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true",
                     help="seed 0; adam-lbfgs and lm on D2 and D3 of every case (12 fits)")
-    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--seeds", type=int, default=10, help="noise seeds 0..N-1")
+    ap.add_argument("--seed-list", type=lambda v: [int(x) for x in v.split(",")], default=None,
+                    help="comma-separated noise seeds to run instead of 0..N-1 (e.g. 2,5,9: the files one rule "
+                         "singles out); the tables still cover every stored seed")
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--datasets", default=",".join(DATASETS))
     ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated; m/N = N starts fitted to the end, m/NkK = N screened, K fitted")
@@ -1371,7 +1376,8 @@ def main() -> None:
             for d in a.datasets.split(","):
                 for m in a.methods.split(","):
                     for s in a.subsets.split(","):
-                        seeds = list(range(a.seeds)) + ([None] if a.noise_free else [])
+                        seeds = (list(range(a.seeds)) if a.seed_list is None else a.seed_list) \
+                            + ([None] if a.noise_free else [])
                         for seed in seeds:
                             add(c, d, m, s, seed)
     OUT.mkdir(parents=True, exist_ok=True)
