@@ -335,6 +335,13 @@ def mark(rs) -> str:
     return NO_REPAIR if any(r.get("no_repair") for r in rs) else ""
 
 
+def named_seeds(rs) -> str:
+    """`` [seeds 2, 5, 9]`` when fits ``rs`` are not noise seeds 0..n-1 (``--seed-list`` ran chosen
+    files: their mean is not comparable with a 0..n-1 cell's, only seed for seed); else ``""``."""
+    seeds = sorted(r["seed"] for r in rs if r["seed"] is not None)
+    return "" if seeds == list(range(len(seeds))) else f" [seeds {', '.join(map(str, seeds))}]"
+
+
 def valve_rule(t: dict) -> str | None:
     """The t = 0 valve rule fit ``t`` ran under (``cvfit estimate --valve-check``; fits stored
     before it existed had none, which is ``report``'s outcome); None on D1, which has no flow
@@ -606,8 +613,9 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
          + ("unknowns: table 4's 15 rows (`paper`: eq. 28 with P_PAT(0) = P_PS(0)). "
             if a.initial_p_pat == "tied" else
             "unknowns: eq. 28 (`paper`, 16; MAPE over table 4's 15 rows, P_PAT left out as the study did). ")
-         + "`(x)` = the study's number "
-         "(one draw). Method `m/N` = N starts, each fitted to the end, the best kept; `m/NkK` = N starts "
+         + "`(x)` = the study's number (one draw); `[seeds …]` = a cell of chosen seeds only (`--seed-list`), "
+         "not 0..n-1: its mean is not comparable with the other cells', only seed for seed (section \"Several "
+         "starts against one\"). Method `m/N` = N starts, each fitted to the end, the best kept; `m/NkK` = N starts "
          "screened (cvfit estimate --starts N --keep K), the K best fitted to the end.", ""]
     res = {"commits": commits, "commands": cmds, "seeds": seeds, "start": a.start, "initial_flows": a.initial_flows,
            "initial_volumes": a.initial_volumes, "initial_p_pat": a.initial_p_pat, "initial_p_sat": a.initial_p_sat,
@@ -626,7 +634,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                 rs = sel(case="healthy", dataset=d, method=m, subset="paper")
                 v = _ms([r["mape_table4"] if p == "MAPE" else r["ape"].get(p) for r in rs])
                 s = study("healthy", d, m, p)
-                cells.append(v + mark(rs) + (f" ({s:g})" if s is not None else ""))
+                cells.append(v + mark(rs) + named_seeds(rs) + (f" ({s:g})" if s is not None else ""))
             L.append(f"| {'**MAPE**' if p == 'MAPE' else p} | " + " | ".join(cells) + " |")
         L.append("")
 
@@ -639,7 +647,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
             for m in methods:
                 rs = sel(case=c, dataset=d, method=m, subset="paper")
                 s = study(c, d, m)
-                cells.append(_ms([r["mape_table4"] for r in rs]) + mark(rs) + (f" ({s:g})" if s is not None else ""))
+                cells.append(_ms([r["mape_table4"] for r in rs]) + mark(rs) + named_seeds(rs)
+                             + (f" ({s:g})" if s is not None else ""))
             L.append(f"| {c} | {d} | " + " | ".join(cells) + " |")
     L.append("")
 
@@ -651,7 +660,7 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         med = [float(np.median([r["ape"][p] for r in rs])) for p in ("E_lv_s", "E_lv_d")]
         bar = ELASTANCE_BAR.get(d)
         ok = "-" if bar is None else ("met" if max(med) <= bar else "missed")
-        L.append(f"| {c} | {d} | {m}{mark(rs)} | {med[0]:.2f} | {_ms([r['ape']['E_lv_s'] for r in rs])} | {med[1]:.2f} | "
+        L.append(f"| {c} | {d} | {m}{mark(rs)}{named_seeds(rs)} | {med[0]:.2f} | {_ms([r['ape']['E_lv_s'] for r in rs])} | {med[1]:.2f} | "
                  f"{_ms([r['ape']['E_lv_d'] for r in rs])} | {ok} |")
     L.append("")
 
