@@ -1079,6 +1079,44 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
         if moved:
             L += ["The fits whose several starts moved the cost by more than 0.01 %: " + "; ".join(moved) + ".", ""]
 
+    # the lowest minimum any method found on each file, against adam-lbfgs's fit there: if taking it
+    # does not lower the error, the cell's error is the data's, not a local minimum's
+    files = {}
+    for r in current:
+        if r["seed"] is not None and r["subset"] == "paper" and weights_rule(r) == a.weights:
+            files.setdefault((r["case"], r["dataset"], r["seed"]), []).append(r)
+    low_rows = []
+    for c in cases:
+        for d in dsets:
+            fs = [(k, rs) for k, rs in sorted(files.items()) if k[:2] == (c, d) and len(rs) > 1
+                  and any(r["method"] == "adam-lbfgs" for r in rs)]
+            if not fs:
+                continue
+            ours = [next(r for r in rs if r["method"] == "adam-lbfgs") for _, rs in fs]
+            best = [min(rs, key=lambda r: r["cost"]) for _, rs in fs]
+            by = {}
+            for b in best:
+                by[b["method"]] = by.get(b["method"], 0) + 1
+            rel = [b["cost"] / o["cost"] for b, o in zip(best, ours)]
+            low_rows.append(
+                f"| {c} | {d} | {len(fs)} | {np.mean([len(rs) for _, rs in fs]):.1f} | "
+                + ", ".join(f"{m} {n}" for m, n in sorted(by.items(), key=lambda x: -x[1])) + " | "
+                f"{np.median(rel):.5f}; {min(rel):.5f}–{max(rel):.5f} | {_ms([r['mape_table4'] for r in ours])} → "
+                f"{_ms([r['mape_table4'] for r in best])} | {_elv_medians(ours)} → {_elv_medians(best)} | "
+                f"{_ms([min(r['mape_table4'] for r in rs) for _, rs in fs])} |")
+    if low_rows:
+        L += ["## The lowest minimum found on each file, against adam-lbfgs's", "",
+              "Every file (case, dataset, seed) with an adam-lbfgs fit and at least one other current-rules fit "
+              f"(any method, one start or several; residual weights `{a.weights}`, so the costs compare): `lowest` = "
+              "the fit of lowest cost there, whichever method found it. If the lowest minimum known has no lower "
+              "error than adam-lbfgs's, a cell's miss is not a local minimum the optimiser could leave: the data "
+              "do not single out the truth's basin. `best MAPE of the file's fits` = the lowest MAPE among the fits "
+              "on the file (which needs the truth to pick: no cost can).", "",
+              "| case | dataset | files | fits a file (mean) | lowest found by (files) | lowest cost / adam-lbfgs's "
+              "(median; range) | MAPE: adam-lbfgs → lowest | E_lv_s / E_lv_d median APE: adam-lbfgs → lowest | "
+              "best MAPE of the file's fits |",
+              "|---|---|---|---|---|---|---|---|---|"] + low_rows + [""]
+
     # the profile intervals (cvfit estimate --profile) against the fits stored before them, seed for
     # seed, every other rule current on both sides
     ppairs = pair_up(current, lambda r: (profile_rule(r) == current_profile_rule(a) or current_profile_rule(a) == "none"
