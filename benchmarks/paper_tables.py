@@ -1341,6 +1341,17 @@ def history_plots(recs: list[dict], stem: str, weights: str) -> list[str]:
     return made
 
 
+def _seed_list(v: str) -> list[int]:
+    """``--seed-list``'s value: comma-separated non-negative integers, each once."""
+    try:
+        seeds = [int(x) for x in v.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{v!r} is not a comma-separated list of integers") from None
+    if any(x < 0 for x in seeds) or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"{v!r}: seeds must be non-negative and each given once")
+    return seeds
+
+
 def parser() -> argparse.ArgumentParser:
     """The command line; ``parser().parse_args([])`` is the current rules, the ones the tables
     cover by default (other benchmarks select stored fits with it and :func:`covered`)."""
@@ -1348,7 +1359,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--quick", action="store_true",
                     help="seed 0; adam-lbfgs and lm on D2 and D3 of every case (12 fits)")
     ap.add_argument("--seeds", type=int, default=10, help="noise seeds 0..N-1")
-    ap.add_argument("--seed-list", type=lambda v: [int(x) for x in v.split(",")], default=None,
+    ap.add_argument("--seed-list", type=_seed_list, default=None,
                     help="comma-separated noise seeds to run instead of 0..N-1 (e.g. 2,5,9: the files one rule "
                          "singles out); the tables still cover every stored seed")
     ap.add_argument("--cases", default=",".join(CASES))
