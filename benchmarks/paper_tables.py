@@ -56,6 +56,7 @@ import re
 import subprocess
 import sys
 import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
@@ -1081,33 +1082,35 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
 
     # the lowest minimum any method found on each file, against adam-lbfgs's fit there: if taking it
     # does not lower the error, the cell's error is the data's, not a local minimum's
-    files = {}
+    files = {}  # (case, dataset) -> seed -> the file's fits
     for r in current:
         if r["seed"] is not None and r["subset"] == "paper" and weights_rule(r) == a.weights:
-            files.setdefault((r["case"], r["dataset"], r["seed"]), []).append(r)
+            files.setdefault((r["case"], r["dataset"]), {}).setdefault(r["seed"], []).append(r)
     low_rows = []
-    for c in cases:
-        for d in dsets:
-            fs = [(k, rs) for k, rs in sorted(files.items()) if k[:2] == (c, d) and len(rs) > 1
-                  and any(r["method"] == "adam-lbfgs" for r in rs)]
-            if not fs:
-                continue
-            ours = [next(r for r in rs if r["method"] == "adam-lbfgs") for _, rs in fs]
-            best = [min(rs, key=lambda r: r["cost"]) for _, rs in fs]
-            by = {}
-            for b in best:
-                by[b["method"]] = by.get(b["method"], 0) + 1
-            rel = [b["cost"] / o["cost"] for b, o in zip(best, ours)]
-            low_rows.append(
-                f"| {c} | {d} | {len(fs)} | {np.mean([len(rs) for _, rs in fs]):.1f} | "
-                + ", ".join(f"{m} {n}" for m, n in sorted(by.items(), key=lambda x: -x[1])) + " | "
-                f"{np.median(rel):.5f}; {min(rel):.5f}–{max(rel):.5f} | {_ms([r['mape_table4'] for r in ours])} → "
-                f"{_ms([r['mape_table4'] for r in best])} | {_elv_medians(ours)} → {_elv_medians(best)} | "
-                f"{_ms([min(r['mape_table4'] for r in rs) for _, rs in fs])} |")
+    for (c, d), by_seed in sorted(files.items(), key=lambda x: (cases.index(x[0][0]), dsets.index(x[0][1]))):
+        fs = []
+        for _, rs in sorted(by_seed.items()):
+            ours = next((r for r in rs if r["method"] == "adam-lbfgs"), None)
+            # costs compare only where the fits share the cost at the truth (the same residuals and rules)
+            rs = [] if ours is None else [r for r in rs if abs(r["cost_truth"] / ours["cost_truth"] - 1) < 1e-9]
+            if len(rs) > 1:
+                fs.append((ours, rs))
+        if not fs:
+            continue
+        ours = [o for o, _ in fs]
+        best = [min(rs, key=lambda r: r["cost"]) for _, rs in fs]
+        rel = [b["cost"] / o["cost"] for b, o in zip(best, ours)]
+        low_rows.append(
+            f"| {c} | {d} | {len(fs)} | {np.mean([len(rs) for _, rs in fs]):.1f} | "
+            + ", ".join(f"{m} {n}" for m, n in Counter(b["method"] for b in best).most_common()) + " | "
+            f"{np.median(rel):.5f}; {min(rel):.5f}–{max(rel):.5f} | {_ms([r['mape_table4'] for r in ours])} → "
+            f"{_ms([r['mape_table4'] for r in best])} | {_elv_medians(ours)} → {_elv_medians(best)} | "
+            f"{_ms([min(r['mape_table4'] for r in rs) for _, rs in fs])} |")
     if low_rows:
         L += ["## The lowest minimum found on each file, against adam-lbfgs's", "",
               "Every file (case, dataset, seed) with an adam-lbfgs fit and at least one other current-rules fit "
-              f"(any method, one start or several; residual weights `{a.weights}`, so the costs compare): `lowest` = "
+              f"(any method, one start or several; residual weights `{a.weights}` and the same cost at the truth, so "
+              "the costs compare): `lowest` = "
               "the fit of lowest cost there, whichever method found it. If the lowest minimum known has no lower "
               "error than adam-lbfgs's, a cell's miss is not a local minimum the optimiser could leave: the data "
               "do not single out the truth's basin. `best MAPE of the file's fits` = the lowest MAPE among the fits "
