@@ -110,10 +110,14 @@ ELASTANCE_BAR = {"D2": 2.0, "D3": 5.0}
 
 # ---- one fit (runs in a worker process) ----------------------------------------------------------
 
-def _worker_init() -> None:
-    # one XLA thread per worker: the workers share the cores instead of fighting over them
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
-                               " intra_op_parallelism_threads=1").strip()
+def _worker_init(workers: int) -> None:
+    # the workers share the cores instead of fighting over them: no Eigen thread pool, and each
+    # worker's share of the cores as its host devices (cvfit._jaxconfig; fd-adam's differences
+    # run on all of them). Until the thirty-third round the flags also held a token that is not
+    # an XLA flag ("intra_op_parallelism_threads=1", last, so it changed nothing; XLA stops
+    # reading XLA_FLAGS there)
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+    os.environ.setdefault("CVFIT_CPU_DEVICES", str(max(1, (os.cpu_count() or 1) // workers)))
 
 
 def parse_method(spec: str) -> tuple[str, int, int]:
@@ -1463,7 +1467,8 @@ def main() -> None:
     print(f"{len(tasks)} fits, {len(tasks) - len(todo)} stored, {len(todo)} to run on {a.workers} worker(s)", flush=True)
     t0 = time.perf_counter()
     if todo:
-        with ProcessPoolExecutor(a.workers, mp_context=get_context("spawn"), initializer=_worker_init) as ex:
+        with ProcessPoolExecutor(a.workers, mp_context=get_context("spawn"), initializer=_worker_init,
+                                 initargs=(a.workers,)) as ex:
             futs = {ex.submit(reprofile_cell if "stored" in t else run_cell, t): t for t in todo}
             for i, f in enumerate(as_completed(futs), 1):
                 t = futs[f]

@@ -5,11 +5,22 @@ never written to JAX's persistent cache; ``EQX_ON_ERROR=nan`` turns them into Na
 checks ``sol.result`` itself), so a second ``cvfit`` process loads its compiled solves from
 the cache instead of compiling them again. ``CVFIT_CACHE_DIR`` moves the cache; setting it to
 an empty string turns it off.
+
+XLA runs a computation on one CPU core per device, so cvfit asks for one host device per core
+it may use (``CVFIT_CPU_DEVICES``, default: the cores this process may run on) and
+:func:`cvfit.fit.over_devices` spreads a batch of independent solves over them -- fd-adam's
+2k + 1 solves of a finite-difference gradient. Everything else runs on the first device as
+before. The setting must reach XLA before JAX starts its backend; where JAX has started it
+already, or ``XLA_FLAGS`` names a device count of its own and ``CVFIT_CPU_DEVICES`` is unset,
+it is left as it is.
 """
 
 from __future__ import annotations
 
 import os
+import re
+
+_DEVICE_FLAG = "--xla_force_host_platform_device_count"
 
 
 def cache_dir() -> str | None:
@@ -19,8 +30,25 @@ def cache_dir() -> str | None:
     return d or None
 
 
+def cpu_devices() -> int:
+    """Host devices to ask XLA for: ``CVFIT_CPU_DEVICES``, else the cores this process may use."""
+    n = os.environ.get("CVFIT_CPU_DEVICES")
+    if n:
+        if not n.isdigit() or int(n) < 1:
+            raise ValueError(f"CVFIT_CPU_DEVICES: expected a whole number >= 1, got {n!r}")
+        return int(n)
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
 def configure() -> None:
     os.environ.setdefault("EQX_ON_ERROR", "nan")
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "CVFIT_CPU_DEVICES" in os.environ or _DEVICE_FLAG not in flags:
+        flags = re.sub(_DEVICE_FLAG + r"=\S*", "", flags)
+        os.environ["XLA_FLAGS"] = " ".join(flags.split() + [f"{_DEVICE_FLAG}={cpu_devices()}"])
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -6,7 +6,7 @@ Each driver steps a jitted, ahead-of-time compiled update from Python, so that i
 the cost history, report progress and stop on a convergence criterion; compile and run time
 are measured separately. Every step costs one solve of the model: a sensitivity solve for the
 derivative-based methods, 2k + 1 plain solves at a tighter tolerance (batched with ``jax.vmap``)
-for ``fd-adam``.
+for ``fd-adam``, spread over the host's cores by :func:`over_devices`.
 """
 
 from __future__ import annotations
@@ -199,12 +199,34 @@ def _adam(pr: Problem, Z0, iters: int, grad_fn, name: str, progress: Progress | 
     return np.asarray(Z), hist, Phase(name, its, its, stopped, c_s, time.perf_counter() - t)
 
 
+def over_devices(f: Callable, xs, devices=None):
+    """``jax.vmap(f)(xs)``, its rows split over ``devices`` (default ``jax.devices()``, at most
+    one device per row): each device runs ``vmap(f)`` on its share in its own loop
+    (``jax.shard_map``), so on a CPU with one host device per core
+    (:func:`cvfit._jaxconfig.cpu_devices`) a batch of adaptive solves runs on all cores, and one
+    row's small steps near a valve event do not hold the others back. Rows are padded with
+    copies of the first to a multiple of the device count. Each row's result is that of
+    ``vmap(f)`` on it alone -- the same arithmetic. With one device it is ``vmap(f)``."""
+    devices = list(jax.devices() if devices is None else devices)[:xs.shape[0]]
+    if len(devices) == 1:
+        return jax.vmap(f)(xs)
+    n, d = xs.shape[0], len(devices)
+    pad = jnp.concatenate([xs, jnp.repeat(xs[:1], -n % d, axis=0)])
+    mesh = jax.sharding.Mesh(np.array(devices), ("rows",))
+    rows = jax.sharding.PartitionSpec("rows")
+    # check_vma=False: equinox's error checks (a lax.cond) inside diffrax do not type-check
+    # under shard_map's varying-manual-axes rules; every row is independent, so there is
+    # nothing for the check to find
+    return jax.shard_map(jax.vmap(f), mesh=mesh, in_specs=rows, out_specs=rows, check_vma=False)(pad)[:n]
+
+
 def _fd_value_and_grad(z, pr: Problem, cost_fn: Callable = FD_COST, step: float = FD_STEP):
     """Cost and its central-difference gradient, ``(c(z + h e_i) - c(z - h e_i)) / 2h`` with
-    ``h = step``: 2k + 1 solves of ``cost_fn`` (default :data:`FD_COST`) batched with vmap."""
+    ``h = step``: 2k + 1 solves of ``cost_fn`` (default :data:`FD_COST`) batched with vmap and
+    spread over the devices (:func:`over_devices`)."""
     k = z.shape[0]
     pts = jnp.concatenate([z[None], z + step * jnp.eye(k), z - step * jnp.eye(k)])
-    c = jax.vmap(lambda zz: cost_fn(zz, pr))(pts)
+    c = over_devices(lambda zz: cost_fn(zz, pr), pts)
     return c[0], (c[1:k + 1] - c[k + 1:]) / (2 * step)
 
 

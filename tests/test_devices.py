@@ -1,0 +1,77 @@
+"""The host devices cvfit asks XLA for, and fd-adam's differences spread over them.
+
+Each check runs in a fresh process: XLA reads its device count once, when JAX starts its
+backend, so the test process's own setting cannot be changed from inside it."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+SCRIPT = textwrap.dedent("""
+    import jax, jax.numpy as jnp, numpy as np
+    import cvfit
+    from cvfit import estimate as E, fit as F, registry as reg
+    from cvfit.schema import load_case
+    from cvfit.synth import synthesize
+
+    assert len(jax.devices()) == 3, jax.devices()
+
+    def f(x):  # a row-dependent number of loop trips, as an adaptive solve's steps are
+        body = lambda c: (c[0] + 1, 0.5 * c[1] + jnp.sin(c[1]) + x[1])
+        n, y = jax.lax.while_loop(lambda c: c[0] < 3 + 10 * x[0], body, (0.0, x[1]))
+        return jnp.stack([n, y])
+
+    xs = jnp.asarray(np.random.default_rng(0).uniform(0, 1, (7, 2)))  # 7 rows on 3 devices: padded
+    want = np.asarray(jax.vmap(f)(xs))
+    assert len(set(want[:, 0])) > 3  # the rows do take different numbers of trips
+    np.testing.assert_array_equal(np.asarray(jax.jit(lambda a: F.over_devices(f, a))(xs)), want)
+    one = jax.jit(lambda a: F.over_devices(f, a, jax.devices()[:1]))(xs)
+    np.testing.assert_array_equal(np.asarray(one), want)
+
+    # fd-adam's gradient on 3 devices against the same 2k + 1 solves vmapped on one
+    pat = synthesize(load_case("healthy"), "D2", seed=0)
+    params = list(reg.PAPER_SUBSET)
+    pr, _ = E.build_problem(pat, params)
+    z = jnp.asarray(E.start_point(pr, params, "random", 3))
+    c, g = jax.jit(F._fd_value_and_grad)(z, pr)
+    k, h = z.shape[0], F.FD_STEP
+    pts = jnp.concatenate([z[None], z + h * jnp.eye(k), z - h * jnp.eye(k)])
+    cs = np.asarray(jax.jit(jax.vmap(lambda zz: F.FD_COST(zz, pr)))(pts))
+    assert np.all(np.isfinite(cs))
+    np.testing.assert_allclose(float(c), cs[0], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(g), (cs[1:k + 1] - cs[k + 1:]) / (2 * h), rtol=1e-9, atol=1e-12 * np.abs(cs).max())
+    print("ok")
+""")
+
+
+def _run(env_extra: dict, code: str) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "CVFIT_CPU_DEVICES")}
+    return subprocess.run([sys.executable, "-c", code], env=env | env_extra, capture_output=True, text=True, timeout=600)
+
+
+def test_fd_differences_over_three_devices_equal_one_batch():
+    r = _run({"CVFIT_CPU_DEVICES": "3"}, SCRIPT)
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-3000:]
+
+
+@pytest.mark.parametrize("env, want", [
+    ({"CVFIT_CPU_DEVICES": "2"}, 2),
+    # an XLA_FLAGS device count of the user's own stands when CVFIT_CPU_DEVICES is unset ...
+    ({"XLA_FLAGS": "--xla_force_host_platform_device_count=3"}, 3),
+    # ... and CVFIT_CPU_DEVICES replaces it when set
+    ({"XLA_FLAGS": "--xla_force_host_platform_device_count=3", "CVFIT_CPU_DEVICES": "1"}, 1),
+    ({}, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()),
+])
+def test_device_count(env, want):
+    r = _run(env, "import cvfit, jax; print(len(jax.devices()))")
+    assert r.returncode == 0 and r.stdout.split()[-1] == str(want), r.stderr[-2000:]
+
+
+def test_bad_device_count_names_the_variable():
+    r = _run({"CVFIT_CPU_DEVICES": "two"}, "import cvfit")
+    assert r.returncode != 0 and "CVFIT_CPU_DEVICES: expected a whole number >= 1, got 'two'" in r.stderr
