@@ -11,8 +11,8 @@ it may use (``CVFIT_CPU_DEVICES``, default: the cores this process may run on) a
 :func:`cvfit.fit.over_devices` spreads a batch of independent solves over them -- fd-adam's
 2k + 1 solves of a finite-difference gradient. Everything else runs on the first device as
 before. The setting must reach XLA before JAX starts its backend; where JAX has started it
-already, or ``XLA_FLAGS`` names a device count of its own and ``CVFIT_CPU_DEVICES`` is unset,
-it is left as it is.
+already, or ``XLA_FLAGS`` names a device count of its own and ``CVFIT_CPU_DEVICES`` is unset
+(or empty), it is left as it is.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def cpu_devices() -> int:
 def configure() -> None:
     os.environ.setdefault("EQX_ON_ERROR", "nan")
     flags = os.environ.get("XLA_FLAGS", "")
-    if "CVFIT_CPU_DEVICES" in os.environ or _DEVICE_FLAG not in flags:
+    if os.environ.get("CVFIT_CPU_DEVICES") or _DEVICE_FLAG not in flags:
         flags = re.sub(_DEVICE_FLAG + r"=\S*", "", flags)
         os.environ["XLA_FLAGS"] = " ".join(flags.split() + [f"{_DEVICE_FLAG}={cpu_devices()}"])
     import jax

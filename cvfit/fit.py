@@ -204,9 +204,10 @@ def over_devices(f: Callable, xs, devices=None):
     one device per row): each device runs ``vmap(f)`` on its share in its own loop
     (``jax.shard_map``), so on a CPU with one host device per core
     (:func:`cvfit._jaxconfig.cpu_devices`) a batch of adaptive solves runs on all cores, and one
-    row's small steps near a valve event do not hold the others back. Rows are padded with
-    copies of the first to a multiple of the device count. Each row's result is that of
-    ``vmap(f)`` on it alone -- the same arithmetic. With one device it is ``vmap(f)``."""
+    row's small steps near a valve event do not hold back the rows on other devices. Rows are
+    padded with copies of the first to a multiple of the device count. The result is that of
+    one ``vmap(f)`` over all rows, bit for bit in ``tests/test_devices.py`` and
+    ``benchmarks/fd_devices.py``. With one device it is ``vmap(f)``."""
     devices = list(jax.devices() if devices is None else devices)[:xs.shape[0]]
     if len(devices) == 1:
         return jax.vmap(f)(xs)
