@@ -6,11 +6,11 @@ checks ``sol.result`` itself), so a second ``cvfit`` process loads its compiled 
 the cache instead of compiling them again. ``CVFIT_CACHE_DIR`` moves the cache; setting it to
 an empty string turns it off.
 
-XLA runs a computation on one CPU core per device, so cvfit asks for one host device per core
-it may use (``CVFIT_CPU_DEVICES``, default: the cores this process may run on) and
-:func:`cvfit.fit.over_devices` spreads a batch of independent solves over them -- fd-adam's
-2k + 1 solves of a finite-difference gradient. Everything else runs on the first device as
-before. The setting must reach XLA before JAX starts its backend; where JAX has started it
+XLA runs a computation on one CPU core per device. ``CVFIT_CPU_DEVICES=N`` asks XLA for N host
+devices, and :func:`cvfit.fit.over_devices` spreads a batch of independent solves over them --
+fd-adam's 2k + 1 solves of a finite-difference gradient; everything else runs on the first
+device. The default is one device: with two, one timing of a test's adam-lbfgs fit ran 6-18 %
+slower (CHANGELOG, thirty-third round), which was not resolved, and only fd-adam gains. The setting must reach XLA before JAX starts its backend; where JAX has started it
 already, or ``XLA_FLAGS`` names a device count of its own and ``CVFIT_CPU_DEVICES`` is unset
 (or empty), it is left as it is.
 """
@@ -31,16 +31,13 @@ def cache_dir() -> str | None:
 
 
 def cpu_devices() -> int:
-    """Host devices to ask XLA for: ``CVFIT_CPU_DEVICES``, else the cores this process may use."""
+    """Host devices to ask XLA for: ``CVFIT_CPU_DEVICES``, else 1."""
     n = os.environ.get("CVFIT_CPU_DEVICES")
     if n:
         if not n.isdigit() or int(n) < 1:
             raise ValueError(f"CVFIT_CPU_DEVICES: expected a whole number >= 1, got {n!r}")
         return int(n)
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
+    return 1
 
 
 def configure() -> None:

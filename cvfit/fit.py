@@ -6,7 +6,7 @@ Each driver steps a jitted, ahead-of-time compiled update from Python, so that i
 the cost history, report progress and stop on a convergence criterion; compile and run time
 are measured separately. Every step costs one solve of the model: a sensitivity solve for the
 derivative-based methods, 2k + 1 plain solves at a tighter tolerance (batched with ``jax.vmap``)
-for ``fd-adam``, spread over the host's cores by :func:`over_devices`.
+for ``fd-adam``, spread over the host devices by :func:`over_devices` (``CVFIT_CPU_DEVICES``).
 """
 
 from __future__ import annotations
@@ -203,7 +203,7 @@ def over_devices(f: Callable, xs, devices=None):
     """``jax.vmap(f)(xs)``, its rows split over ``devices`` (default ``jax.devices()``, at most
     one device per row): each device runs ``vmap(f)`` on its share in its own loop
     (``jax.shard_map``), so on a CPU with one host device per core
-    (:func:`cvfit._jaxconfig.cpu_devices`) a batch of adaptive solves runs on all cores, and one
+    (``CVFIT_CPU_DEVICES``, :func:`cvfit._jaxconfig.cpu_devices`) a batch of adaptive solves runs on all cores, and one
     row's small steps near a valve event do not hold back the rows on other devices. Rows are
     padded with copies of the first to a multiple of the device count. The result is that of
     one ``vmap(f)`` over all rows, bit for bit in ``tests/test_devices.py`` and

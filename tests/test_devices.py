@@ -66,7 +66,7 @@ def test_fd_differences_over_three_devices_equal_one_batch():
     ({"XLA_FLAGS": "--xla_force_host_platform_device_count=3", "CVFIT_CPU_DEVICES": ""}, 3),
     # ... and CVFIT_CPU_DEVICES replaces it when set
     ({"XLA_FLAGS": "--xla_force_host_platform_device_count=3", "CVFIT_CPU_DEVICES": "1"}, 1),
-    ({}, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()),
+    ({}, 1),
 ])
 def test_device_count(env, want):
     r = _run(env, "import cvfit, jax; print(len(jax.devices()))")
