@@ -5,7 +5,8 @@
 fd-adam's gradient is 2k + 1 plain solves (``cvfit.fit._fd_value_and_grad``). XLA runs a
 computation on one CPU core per device, so with one host device the batch runs on one core;
 ``cvfit.fit.over_devices`` splits it over the host devices cvfit asks for
-(``CVFIT_CPU_DEVICES``, default one per core). For each device count this runs, in a fresh
+(``CVFIT_CPU_DEVICES``; default 1, one per core when the results file was written). For each
+device count this runs, in a fresh
 process (XLA reads the count once), the jitted gradient on the bundled healthy D2 file
 (``cases/patients/healthy_D2_seed0.json``, the study's parameters, ``random`` starts, seed 3)
 for a batch of N starts (``jax.vmap`` over starts, as ``fit`` steps N starts), times ``--calls``
