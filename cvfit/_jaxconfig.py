@@ -9,8 +9,9 @@ an empty string turns it off.
 XLA runs a computation on one CPU core per device. ``CVFIT_CPU_DEVICES=N`` asks XLA for N host
 devices, and :func:`cvfit.fit.over_devices` spreads a batch of independent solves over them --
 fd-adam's 2k + 1 solves of a finite-difference gradient; everything else runs on the first
-device. The default is one device: with two, one timing of a test's adam-lbfgs fit ran 6-18 %
-slower (CHANGELOG, thirty-third round), which was not resolved, and only fd-adam gains. The
+device. The default is one device: with two, the test suite took 20 min against 15.5 with one and a
+test's adam-lbfgs fit timed 6-18 % slower (CHANGELOG, thirty-third round; the cause is not
+known), and only fd-adam gains. The
 setting must reach XLA before JAX starts its backend; where JAX has started it already, or ``XLA_FLAGS`` names a device count of its own and ``CVFIT_CPU_DEVICES`` is unset
 (or empty), it is left as it is.
 """
