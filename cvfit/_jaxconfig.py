@@ -9,11 +9,10 @@ an empty string turns it off.
 XLA runs a computation on one CPU core per device. ``CVFIT_CPU_DEVICES=N`` asks XLA for N host
 devices, and :func:`cvfit.fit.over_devices` spreads a batch of independent solves over them --
 fd-adam's 2k + 1 solves of a finite-difference gradient; everything else runs on the first
-device. The default is one device: with two, the test suite took 20 min against 15.5 with one and a
-test's adam-lbfgs fit timed 6-18 % slower (CHANGELOG, thirty-third round; the cause is not
-known), and only fd-adam gains. The
-setting must reach XLA before JAX starts its backend; where JAX has started it already, or ``XLA_FLAGS`` names a device count of its own and ``CVFIT_CPU_DEVICES`` is unset
-(or empty), it is left as it is.
+device. Unset or empty, cvfit leaves ``XLA_FLAGS`` alone: one device, unless the user's flags
+name a count. One is the default because with two the test suite took 20 min against 15.5 with
+one (CHANGELOG, thirty-third round; the cause is not known), and only fd-adam gains. The
+setting must reach XLA before JAX starts its backend.
 """
 
 from __future__ import annotations
@@ -32,7 +31,7 @@ def cache_dir() -> str | None:
 
 
 def cpu_devices() -> int:
-    """Host devices to ask XLA for: ``CVFIT_CPU_DEVICES``, else 1."""
+    """Host devices ``CVFIT_CPU_DEVICES`` asks XLA for (1 where it is unset or empty)."""
     n = os.environ.get("CVFIT_CPU_DEVICES")
     if n:
         if not n.isdigit() or int(n) < 1:
@@ -43,9 +42,8 @@ def cpu_devices() -> int:
 
 def configure() -> None:
     os.environ.setdefault("EQX_ON_ERROR", "nan")
-    flags = os.environ.get("XLA_FLAGS", "")
-    if os.environ.get("CVFIT_CPU_DEVICES") or _DEVICE_FLAG not in flags:
-        flags = re.sub(_DEVICE_FLAG + r"=\S*", "", flags)
+    if os.environ.get("CVFIT_CPU_DEVICES"):
+        flags = re.sub(_DEVICE_FLAG + r"=\S*", "", os.environ.get("XLA_FLAGS", ""))
         os.environ["XLA_FLAGS"] = " ".join(flags.split() + [f"{_DEVICE_FLAG}={cpu_devices()}"])
     import jax
 

@@ -202,12 +202,12 @@ def _adam(pr: Problem, Z0, iters: int, grad_fn, name: str, progress: Progress | 
 def over_devices(f: Callable, xs, devices=None):
     """``jax.vmap(f)(xs)``, its rows split over ``devices`` (default ``jax.devices()``, at most
     one device per row): each device runs ``vmap(f)`` on its share in its own loop
-    (``jax.shard_map``), so on a CPU with one host device per core
-    (``CVFIT_CPU_DEVICES``, :func:`cvfit._jaxconfig.cpu_devices`) a batch of adaptive solves runs on all cores, and one
-    row's small steps near a valve event do not hold back the rows on other devices. Rows are
-    padded with copies of the first to a multiple of the device count. The result is that of
-    one ``vmap(f)`` over all rows, bit for bit in ``tests/test_devices.py`` and
-    ``benchmarks/fd_devices.py``. With one device it is ``vmap(f)``."""
+    (``jax.shard_map``), so on a CPU with one host device per core (``CVFIT_CPU_DEVICES``)
+    a batch of adaptive solves runs on all cores, and one row's small steps near a valve event
+    do not hold back the rows on other devices. Rows are padded with copies of the first to a
+    multiple of the device count. The result is that of one ``vmap(f)`` over all rows, bit for
+    bit in ``tests/test_devices.py`` and ``benchmarks/fd_devices.py``. With one device it is
+    ``vmap(f)``."""
     devices = list(jax.devices() if devices is None else devices)[:xs.shape[0]]
     if len(devices) == 1:
         return jax.vmap(f)(xs)
