@@ -71,11 +71,17 @@ def main() -> None:
             runs.append(x)
             print(f"rep {r} devices {d}: {x['wall_s']:.1f} s, rc {x['rc']}, {x['summary']}", flush=True)
     names = sorted({t for x in runs for t in x["tests"]})
-    med = {d: {t: float(np.median([x["tests"].get(t, np.nan) for x in runs if x["devices"] == d])) for t in names}
-           for d in devs}
+    def median(d, t):
+        # over the runs in which the test ran; a test that ran in none of a setting's runs is NaN
+        v = [x["tests"][t] for x in runs if x["devices"] == d and t in x["tests"]]
+        return float(np.median(v)) if v else float("nan")
+
+    med = {d: {t: median(d, t) for t in names} for d in devs}
+    partial = [t for t in names if any(t not in x["tests"] for x in runs)]
     wall = {d: [x["wall_s"] for x in runs if x["devices"] == d] for d in devs}
     a0, a1 = devs
-    rows = sorted(names, key=lambda t: -(med[a1][t] - med[a0][t]))
+    # NaN differences (a test missing from every run of one setting) sort last, not arbitrarily
+    rows = sorted(names, key=lambda t: (not np.isfinite(med[a1][t] - med[a0][t]), -(med[a1][t] - med[a0][t])))
     tot = {d: sum(v for v in med[d].values() if np.isfinite(v)) for d in devs}
     stem = "device_count_ab" + (f"_{a.name}" if a.name else "")
     out = ROOT / "benchmarks" / "results" / stem
@@ -89,6 +95,9 @@ def main() -> None:
     L += ["", f"Median wall: {a0} device(s) {np.median(wall[a0]):.1f} s, {a1} devices {np.median(wall[a1]):.1f} s "
           f"({np.median(wall[a1]) / np.median(wall[a0]):.3f}×). Sum of the tests' median durations: "
           f"{tot[a0]:.1f} s against {tot[a1]:.1f} s.", "",
+          (f"Tests missing from at least one run (their medians are over the runs they ran in; "
+           f"a setting with none reads nan): {', '.join(f'`{t}`' for t in partial)}." if partial
+           else "Every test ran in every run."), "",
           f"Per test (setup + call + teardown, median over repetitions), largest increase with {a1} first:", "",
           f"| test | {a0} dev s | {a1} dev s | ratio | difference s |", "|---|---|---|---|---|"]
     for t in rows:
