@@ -124,6 +124,30 @@ class estimate_progress:
         return False
 
 
+def lower_minimum_lines(pf: dict, method: str) -> list[str]:
+    """The report's lines on the profiles' lower minima (JSON ``profile.rounds[].lower_minimum``):
+    each point below the estimate's cost and what the method's refit from it gave. A refit not
+    adopted ended at or above the estimate's cost, so above the profile point's own: the
+    method's last stage left the lower minimum (Adam at the study's fixed learning rate does:
+    ``docs/model.md`` §26b), and the reported estimate is not the lowest cost the run saw: a
+    bold line says so."""
+    out = []
+    for rnd in pf.get("rounds", []):
+        lm = rnd.get("lower_minimum")
+        if lm is None:
+            continue
+        after = "a failed solve" if lm["refit_cost"] is None else f"{lm['refit_cost']:.5g}"
+        out.append(f"profile of {lm['unknown']}: at {lm['value']:.4g} the cost is {lm['profile_cost']:.5g}, below the "
+                   f"estimate's {rnd['cost']:.5g}; refitted from there: {after}, "
+                   f"{'adopted' if lm['adopted'] else 'not adopted (higher cost)'}")
+        if not lm["adopted"]:
+            out.append(f"[bold]! profile:[/] {method}'s refit did not stay in the lower minimum at "
+                       f"{lm['unknown']} = {lm['value']:.4g} (cost {lm['profile_cost']:.5g}): the estimate is not the "
+                       f"lowest cost found; a method ending in L-BFGS or Levenberg-Marquardt (--method adam-lbfgs, lm) "
+                       f"descends into such minima (docs/model.md §26b)")
+    return out
+
+
 def print_estimate(res: dict) -> None:
     c = Console(stderr=True, width=max(110, Console(stderr=True).width))
     has_truth = any("truth" in r for r in res["parameters"])
@@ -201,13 +225,8 @@ def print_estimate(res: dict) -> None:
                         f"{outcome(rel)}", highlight=False)
     pf = res.get("profile")
     if pf:
-        for rnd in pf.get("rounds", []):
-            lm = rnd.get("lower_minimum")
-            if lm is not None:
-                after = "a failed solve" if lm["refit_cost"] is None else f"{lm['refit_cost']:.5g}"
-                c.print(f"profile of {lm['unknown']}: at {lm['value']:.4g} the cost is {lm['profile_cost']:.5g}, below the "
-                        f"estimate's {rnd['cost']:.5g}; refitted from there: {after}, "
-                        f"{'adopted' if lm['adopted'] else 'not adopted (higher cost)'}", highlight=False)
+        for line in lower_minimum_lines(pf, res["method"]):
+            c.print(line, highlight=False)
         if pf.get("skipped"):
             c.print(f"profiles: none ({pf['skipped']})", highlight=False)
         elif pf.get("profiled"):

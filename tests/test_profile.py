@@ -315,3 +315,22 @@ def test_a_failed_fit_is_fitted_again_from_the_inward_start():
                             batch="sequential", inward=0.0)
     assert not any(np.isfinite(off.lower.rises)) and not any(np.isfinite(off.upper.rises))
     assert 0.96 < off.lower.end < 1 < off.upper.end < 1.04
+
+
+def test_the_report_says_when_a_refit_left_the_profiles_lower_minimum():
+    """A lower minimum the refit did not keep gets the bold warning; an adopted one does not."""
+    from cvfit.report import lower_minimum_lines
+
+    def rounds(refit_cost, adopted):
+        return {"rounds": [{"cost": 799.85, "lower_minimum": {"unknown": "V_lv0", "value": 1.0, "profile_cost": 477.93,
+                                                              "refit_cost": refit_cost, "adopted": adopted}},
+                           {"cost": 477.9, "lower_minimum": None}]}
+
+    left = lower_minimum_lines(rounds(873.8, False), "fd-adam")
+    assert len(left) == 2 and "not adopted (higher cost)" in left[0]
+    assert "fd-adam's refit did not stay" in left[1] and "477.93" in left[1] and "not the lowest cost" in left[1]
+    failed = lower_minimum_lines(rounds(None, False), "adam")
+    assert "a failed solve" in failed[0] and len(failed) == 2
+    kept = lower_minimum_lines(rounds(477.9, True), "adam-lbfgs")
+    assert len(kept) == 1 and kept[0].endswith("adopted")
+    assert lower_minimum_lines({"rounds": [{"cost": 1.0, "lower_minimum": None}]}, "lm") == []
