@@ -1300,6 +1300,30 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
                          f"{sum(x['cost'] < y['cost'] for x, y in rest)} | {sum(x['cost'] > y['cost'] for x, y in rest)} |")
         L.append("")
 
+    # profile points below an estimate that the method's refit did not keep (Adam's refits climb back out)
+    left = [(r, m) for r in sel(subset="paper") for m in (r.get("profile_summary") or {}).get("lower_minima") or []
+            if not m["adopted"]]
+    if left:
+        def lowest(r):  # the lowest adam-lbfgs / lm cost on the same file under the same weights
+            cs = [y["cost"] for y in sel(subset="paper") if y["method"].split("/")[0] in ("adam-lbfgs", "lm")
+                  and (y["case"], y["dataset"], y["seed"]) == (r["case"], r["dataset"], r["seed"])
+                  and weights_rule(y) == weights_rule(r)]
+            return min(cs) if cs else None
+        L += ["## Profile lower minima the refit did not keep", "",
+              "Fits whose profiles found a point below the estimate's cost from which the method's last stage, "
+              "refitting every unknown, ended at or above the estimate's cost (not adopted: the estimate stays the "
+              "method's; `cvfit estimate` reports it in bold). `lowest adam-lbfgs / lm` = the lowest cost of those "
+              "methods' fits of the same file under the same weights.", "",
+              "| case | dataset | method | seed | unknown | at | profile point's cost | estimate's cost | refit's cost "
+              "| lowest adam-lbfgs / lm | profile point / it − 1 |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r, m in sorted(left, key=lambda x: (x[0]["method"], x[0]["case"], x[0]["dataset"], x[0]["seed"])):
+            b = lowest(r)
+            rc = "failed" if m["refit_cost"] is None else f"{m['refit_cost']:.2f}"
+            L.append(f"| {r['case']} | {r['dataset']} | {r['method']} | {r['seed']} | {m['unknown']} | {m['value']:.4g} | "
+                     f"{m['profile_cost']:.2f} | {r['cost']:.2f} | {rc} | " + ("-" if b is None else f"{b:.2f}") + " | "
+                     + ("-" if b is None else f"{100 * (m['profile_cost'] / b - 1):+.3f} %") + " |")
+        L.append("")
+
     # bar summary
     lb = [x for x in res["cells"] if x["method"] == "adam-lbfgs" and x["study_mape"] is not None]
     if lb:
