@@ -129,8 +129,8 @@ def lower_minimum_lines(pf: dict, method: str) -> list[str]:
     each point below the estimate's cost and what the method's refit from it gave. A refit not
     adopted ended at or above the estimate's cost, so above the profile point's own: the
     method's last stage left the lower minimum (Adam at the study's fixed learning rate does:
-    ``docs/model.md`` §26b), and the reported estimate is not the lowest cost the run saw: a
-    bold line says so."""
+    ``docs/model.md`` §32d), and the reported estimate is not the lowest cost the run saw: a
+    bold line says so, and for adam / fd-adam names the methods that descend there."""
     out = []
     for rnd in pf.get("rounds", []):
         lm = rnd.get("lower_minimum")
@@ -141,10 +141,11 @@ def lower_minimum_lines(pf: dict, method: str) -> list[str]:
                    f"estimate's {rnd['cost']:.5g}; refitted from there: {after}, "
                    f"{'adopted' if lm['adopted'] else 'not adopted (higher cost)'}")
         if not lm["adopted"]:
+            hint = ("; a method ending in L-BFGS or Levenberg-Marquardt (--method adam-lbfgs, lm) descends into "
+                    "such minima" if method in ("adam", "fd-adam") else "")
             out.append(f"[bold]! profile:[/] {method}'s refit did not stay in the lower minimum at "
                        f"{lm['unknown']} = {lm['value']:.4g} (cost {lm['profile_cost']:.5g}): the estimate is not the "
-                       f"lowest cost found; a method ending in L-BFGS or Levenberg-Marquardt (--method adam-lbfgs, lm) "
-                       f"descends into such minima (docs/model.md §26b)")
+                       f"lowest cost found{hint} (docs/model.md §32d)")
     return out
 
 

@@ -329,8 +329,11 @@ def test_the_report_says_when_a_refit_left_the_profiles_lower_minimum():
     left = lower_minimum_lines(rounds(873.8, False), "fd-adam")
     assert len(left) == 2 and "not adopted (higher cost)" in left[0]
     assert "fd-adam's refit did not stay" in left[1] and "477.93" in left[1] and "not the lowest cost" in left[1]
+    assert "--method adam-lbfgs, lm" in left[1]
     failed = lower_minimum_lines(rounds(None, False), "adam")
     assert "a failed solve" in failed[0] and len(failed) == 2
+    own = lower_minimum_lines(rounds(873.8, False), "lm")  # no advice to use the method that was used
+    assert len(own) == 2 and "not the lowest cost" in own[1] and "--method" not in own[1]
     kept = lower_minimum_lines(rounds(477.9, True), "adam-lbfgs")
     assert len(kept) == 1 and kept[0].endswith("adopted")
     assert lower_minimum_lines({"rounds": [{"cost": 1.0, "lower_minimum": None}]}, "lm") == []
