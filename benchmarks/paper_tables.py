@@ -136,7 +136,10 @@ def profile_summary(pf: dict | None) -> dict | None:
         "profiled": pf["profiled"], "fits": pf["fits"], "seconds": pf["seconds"], "final": pf["final"],
         **{k: pf[k] for k in ("gates", "inward_fits") if k in pf},
         "lower_minima": [x["lower_minimum"] for x in pf["rounds"] if x["lower_minimum"]],
-        "cost_before": pf["rounds"][0]["cost"]}
+        "cost_before": pf["rounds"][0]["cost"],
+        # the `check` rule's tests at the reported estimate: name -> rises at the two ends, kept
+        **({"checked": {n: {"rises": [d for _, d in ck["points"]], "agrees": ck["agrees"]}
+                        for n, ck in pf["rounds"][-1]["checked"].items()}} if "checked" in pf["rounds"][-1] else {})}
 
 
 def problem_of(r: dict, pats: dict | None = None):

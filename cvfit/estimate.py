@@ -938,14 +938,16 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
     there, the estimate moves to it (its intervals computed again) and the profiles start over,
     at most :data:`cvfit.profile.PROFILE_ROUNDS` times; the valve check, scan and release are
     not run again. Returns a dict: ``record`` (the JSON ``profile``: None when nothing was
-    profiled), ``final`` (name -> Profile of the reported estimate), ``moved`` and, if so, the
+    profiled), ``final`` (name -> Profile of the reported estimate), ``checks`` (name -> Check of
+    the ``check`` rule's tests there, :func:`cvfit.profile.check_unknown`: an unknown whose
+    check fails is profiled too), ``moved`` and, if so, the
     new ``z``, ``cost``, ``ys``, ``unc``, ``histories``, ``stopped_by``; ``phases`` of the
     refits, ``profile_s`` and ``at_estimate_s`` (the intervals computed again)."""
     import time
 
     from . import profile as P
 
-    out = {"record": None, "final": {}, "moved": False, "phases": [], "histories": [], "profile_s": 0.0,
+    out = {"record": None, "final": {}, "checks": {}, "moved": False, "phases": [], "histories": [], "profile_s": 0.0,
            "at_estimate_s": 0.0}
     if rule == "none" or pr.weights != "noise":
         if rule != "none":
@@ -957,8 +959,23 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
         theta = lo + z * (hi - lo)
         wide = ~np.isfinite(unc.sd) | (uncertainty.Z95 * unc.sd > uncertainty.REL_WIDTH * np.abs(theta))
         todo = P.selected(rule, list(names), wide, unc.bound_active)
-        done, better = {}, None
-        for i in todo:
+        # `check`: every other unknown with a finite SD is checked at its linearised ends, and
+        # profiled where the cost does not rise there as a quadratic would
+        to_check = [] if rule != "check" else [j for j in range(len(names)) if j not in todo and np.isfinite(unc.sd[j])]
+        done, checks, better = {}, {}, None
+        for kind, i in [("profile", j) for j in todo] + [("check", j) for j in to_check]:
+            if kind == "check":
+                sd_data = float(np.sqrt(max(unc.sd[i] ** 2 - unc.sd_inputs[i] ** 2, 0.0)))
+                ck = P.check_unknown(pr, z, cost, i, uncertainty.Z95 * sd_data, names[i], batch)
+                checks[names[i]] = ck
+                out["profile_s"] += ck.seconds
+                solves, fits = solves + ck.solves, fits + ck.fits
+                gates, inward_fits = gates + ck.gates, inward_fits + ck.inward_fits
+                if ck.better is not None:
+                    better = (i, ck.better)
+                    break
+                if ck.agrees:
+                    continue
             pf = P.profile_unknown(pr, z, cost, i, (unc.ci_low[i], unc.ci_high[i]), names[i], batch)
             done[names[i]] = pf
             out["profile_s"] += pf.seconds
@@ -970,9 +987,11 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
                 better = (i, pf.better)
                 break  # the others are profiled from the lower minimum
         rec = {"cost": cost, "profiled": list(done), "lower_minimum": None}
+        if rule == "check":
+            rec["checked"] = {n: ck.to_json() for n, ck in checks.items()}
         rounds.append(rec)
         if better is None:
-            out["final"] = done
+            out["final"], out["checks"] = done, checks
             break
         i, (v, c, zv) = better
         zs = np.array(zv, dtype=float)
@@ -983,7 +1002,7 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
         rec["lower_minimum"] = {"unknown": names[i], "value": float(v), "profile_cost": float(c),
                                 "refit_cost": _finite_or_none(c_new), "adopted": bool(c_new < cost)}
         if not c_new < cost:  # (a descent from below the estimate's cost: not seen) the profiles stand
-            out["final"] = done
+            out["final"], out["checks"] = done, checks
             break
         z, cost = np.asarray(rr.z[0], dtype=float), c_new
         out.update(moved=True, z=z, cost=cost, stopped_by=stop)
@@ -997,7 +1016,7 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
         "rule": rule if isinstance(rule, str) else ",".join(rule), "threshold": P.PROFILE_DELTA,
         "profiled": list(out["final"]), "rounds": rounds, "fits": fits, "model_solves": solves,
         "gates": gates, "inward_fits": inward_fits, "seconds": out["profile_s"],
-        "final": final,
+        "checked": list(out["checks"]), "final": final,
         "note": None if final else ("the last round's profile found a lower minimum: the estimate moved there and "
                                     "its intervals are the linearised ones"),
     }
@@ -1318,6 +1337,8 @@ def _estimate_once(patient: Patient, params, method: str, start: str = "nominal"
             "flags": unc.flags[i],
             "interval": "linearised",
         }
+        if n in prof["checks"]:
+            row["linearised_check"] = prof["checks"][n].to_json()
         if n in prof["final"]:
             _profiled_row(row, prof["final"][n], lo[i], hi[i], unc.sd_inputs[i])
         if truth is not None:

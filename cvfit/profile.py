@@ -48,6 +48,17 @@ held by its bound -- its gradient points into it -- instead of a second fit. Whe
 first fit fails (no finite cost), it is fitted once more from its start with the unknowns near
 a bound moved inward, if there are any, ungated (there is no end to take a gradient at).
 
+**Which unknowns** (:data:`PROFILE_RULES`). ``wide`` profiles those whose linearised interval
+is wider than +-50 % of the estimate or reaches a bound. ``check`` profiles those and tests
+every other one's linearised interval (:func:`check_unknown`): two fits with ``theta_i`` held
+at ``theta_i -+ 1.96 sd_data`` (``sd_data``: the SD due to the data alone, without the measured
+inputs' part), where a cost quadratic in the unknown rises by ``chi2_{1, 0.95}``; where either
+rise falls outside :data:`CHECK_BAND` times it, the linearised interval is not the cost's
+shape and the unknown is profiled too. On lm's 30 D1 fits, C_SAT's linearised interval (narrower
+than +-50 %, so ``wide`` leaves it) missed the truth in 6, and its profile interval held it in
+each (``benchmarks/results/profile_stored_*_D1_lm.md``): on healthy seed 8 the cost rose by 0.80,
+not 3.84, at the linearised interval's upper end. ``all`` profiles every unknown.
+
 A held unknown is given equal lower and upper bounds, so that ``theta_i = v`` whatever its
 scaled value: the profile's fits have the estimate's shapes and run its compiled programs.
 """
@@ -88,7 +99,17 @@ PROFILE_ROUNDS = 2
 PROFILE_INWARD = 0.02
 #: ``cvfit estimate --profile``: ``wide`` (default) profiles every unknown whose linearised
 #: interval is wider than +-50 % of it or reaches a bound; ``all``, ``none``, or a list of names.
-PROFILE_RULES = ("wide", "all", "none")
+#: ``check``: the unknowns ``wide`` leaves linearised are fitted at the ends of their data-only
+#: linearised interval, where a cost quadratic in the unknown rises by PROFILE_DELTA; a rise
+#: outside CHECK_BAND x PROFILE_DELTA gets the unknown a profile (:func:`check_unknown`).
+PROFILE_RULES = ("wide", "check", "all", "none")
+#: The band of rises (x PROFILE_DELTA) at a linearised interval's ends inside which ``check``
+#: keeps it: for a cost quadratic through the point, the interval's half-width within
+#: 1/sqrt(2)..sqrt(2) of the linearised one. On lm's 30 D1 fits C_SAT's linearised interval
+#: missed the truth 6 times; its profile interval held it each time
+#: (``benchmarks/results/profile_stored_*_D1_lm.md``: healthy seed 8, rise 0.80 at the
+#: interval's upper end, 1.00 at 1.598, 3.54 at 1.721).
+CHECK_BAND = (0.5, 2.0)
 
 
 class Side(NamedTuple):
@@ -104,6 +125,33 @@ class Side(NamedTuple):
     better: tuple | None  # (value, cost, z) of a point below the estimate's cost by PROFILE_GAIN
     gates: int = 0  # gradient gates evaluated (PROFILE_INWARD: a fit ended near a bound)
     inward_fits: int = 0  # points fitted a second time, from the inward start
+
+
+class Check(NamedTuple):
+    """The ``check`` rule's two fits of an unknown (:func:`check_unknown`): held at ``values``
+    (lower, upper), the ends of its data-only linearised 95 % interval, the cost rose by
+    ``rises`` above the estimate's."""
+
+    name: str
+    values: tuple
+    rises: tuple
+    fits: int
+    solves: int
+    better: tuple | None  # (value, cost, z) of a point below the estimate's cost by PROFILE_GAIN
+    seconds: float
+    gates: int = 0
+    inward_fits: int = 0
+
+    @property
+    def agrees(self) -> bool:
+        """Both rises finite and inside :data:`CHECK_BAND` x :data:`PROFILE_DELTA`."""
+        lo, hi = CHECK_BAND[0] * PROFILE_DELTA, CHECK_BAND[1] * PROFILE_DELTA
+        return all(np.isfinite(d) and lo <= d <= hi for d in self.rises)
+
+    def to_json(self) -> dict:
+        return {"points": [[float(v), None if not np.isfinite(d) else float(d)] for v, d in zip(self.values, self.rises)],
+                "expected_rise": PROFILE_DELTA, "band": [CHECK_BAND[0] * PROFILE_DELTA, CHECK_BAND[1] * PROFILE_DELTA],
+                "agrees": self.agrees, "fits": self.fits, "model_solves": self.solves, "seconds": self.seconds}
 
 
 class Profile(NamedTuple):
@@ -172,6 +220,32 @@ def _uncoord(x, positive: bool):
     return float(np.exp(x)) if positive else float(x)
 
 
+def point_rise(pr, i: int, v: float, zw, cost: float, fit_point, gradient, inward: float):
+    """One profile point, ``theta_i = v``: the others fitted from ``zw`` by ``fit_point`` (again
+    from the inward start where :data:`PROFILE_INWARD`'s rule asks, the lower cost kept; module
+    docstring). Returns (rise of its cost above ``cost`` -- inf if the fits failed --, its
+    scaled point, model solves, gradient gates evaluated, second fits)."""
+    ph = held(pr, i, v)
+    zv, c, n = fit_point(ph, zw)
+    zv = np.asarray(zv, dtype=float)
+    zi, gates = None, 0
+    if inward > 0 and np.isfinite(c):
+        zi = inward_start(zv, i, inward)
+        if zi is not None:  # an unknown ended near a bound: is it held there by the bound?
+            g, m = gradient(ph, zv)
+            n, gates = n + m, 1
+            if not off_bound(zv, g, i, inward).any():
+                zi = None
+    elif inward > 0:  # the fit failed: once more from a start with the unknowns off their bounds
+        zi = inward_start(zw, i, inward)
+    if zi is not None:
+        zg, cg, m = fit_point(ph, zi)
+        n += m
+        if cg < c or not np.isfinite(c):
+            zv, c = np.asarray(zg, dtype=float), cg
+    return (c - cost if np.isfinite(c) else float("inf")), zv, n, gates, int(zi is not None)
+
+
 def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
                     batch: str = "parallel", threshold: float = PROFILE_DELTA, fit_point=None,
                     inward: float | None = None, gradient=None) -> Profile:
@@ -196,26 +270,7 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
     gain = PROFILE_GAIN * cost
 
     def fit_at(v, zw):
-        """(rise, z, model solves, gates evaluated, second fits) of the point ``theta_i = v``."""
-        ph = held(pr, i, v)
-        zv, c, n = fit_point(ph, zw)
-        zv = np.asarray(zv, dtype=float)
-        zi, gates = None, 0
-        if inward > 0 and np.isfinite(c):
-            zi = inward_start(zv, i, inward)
-            if zi is not None:  # an unknown ended near a bound: is it held there by the bound?
-                g, m = gradient(ph, zv)
-                n, gates = n + m, 1
-                if not off_bound(zv, g, i, inward).any():
-                    zi = None
-        elif inward > 0:  # the fit failed: once more from a start with the unknowns off their bounds
-            zi = inward_start(zw, i, inward)
-        if zi is not None:
-            zg, cg, m = fit_point(ph, zi)
-            n += m
-            if cg < c or not np.isfinite(c):
-                zv, c = np.asarray(zg, dtype=float), cg
-        return (c - cost if np.isfinite(c) else float("inf")), zv, n, gates, int(zi is not None)
+        return point_rise(pr, i, v, zw, cost, fit_point, gradient, inward)
 
     def side(sign: int) -> Side:
         first = float(np.clip(linear_interval[0] if sign < 0 else linear_interval[1], lo_b, hi_b))
@@ -296,6 +351,38 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
     return Profile(name, lower, upper, time.perf_counter() - t0)
 
 
+def check_unknown(pr, z, cost: float, i: int, half_width: float, name: str = "", batch: str = "parallel",
+                  fit_point=None, gradient=None, inward: float | None = None) -> Check:
+    """The ``check`` rule's test of unknown ``i``'s linearised interval at the scaled estimate
+    ``z`` of cost ``cost``: the others fitted with ``theta_i`` held at ``theta_i -+ half_width``
+    (clipped to the bounds; ``half_width`` = 1.96 x the SD due to the data alone, so that a cost
+    quadratic in the unknown rises by :data:`PROFILE_DELTA` there), each point as a profile's
+    (:func:`point_rise`), the two at once unless ``batch`` is ``sequential``. A point below the
+    estimate's cost by :data:`PROFILE_GAIN` (relative) is a lower minimum (``better``)."""
+    from . import fit as F
+
+    inward = PROFILE_INWARD if inward is None else inward
+    fit_point = F.profile_point_fit if fit_point is None else fit_point
+    gradient = F.profile_point_gradient if gradient is None else gradient
+    lo_b, hi_b = float(pr.lower[i]), float(pr.upper[i])
+    z = np.asarray(z, dtype=float)
+    theta = lo_b + z[i] * (hi_b - lo_b)
+    vals = (float(np.clip(theta - half_width, lo_b, hi_b)), float(np.clip(theta + half_width, lo_b, hi_b)))
+    t0 = time.perf_counter()
+    run = lambda v: point_rise(pr, i, v, z, cost, fit_point, gradient, inward)  # noqa: E731
+    if batch == "sequential":
+        res = [run(v) for v in vals]
+    else:
+        with ThreadPoolExecutor(min(2, os.cpu_count() or 1)) as ex:
+            res = list(ex.map(run, vals))
+    better = None
+    for v, (d, zv, *_rest) in zip(vals, res):
+        if np.isfinite(d) and d < -PROFILE_GAIN * cost and (better is None or cost + d < better[1]):
+            better = (v, cost + d, zv)
+    return Check(name, vals, tuple(float(r[0]) for r in res), 2 + sum(r[4] for r in res), sum(r[2] for r in res),
+                 better, time.perf_counter() - t0, sum(r[3] for r in res), sum(r[4] for r in res))
+
+
 def check_profile(rule: str, names) -> tuple[str, ...] | str:
     """The unknowns ``rule`` names (a rule of :data:`PROFILE_RULES` is returned as is); raises
     InputError for an unknown name."""
@@ -305,7 +392,7 @@ def check_profile(rule: str, names) -> tuple[str, ...] | str:
         return rule
     picked = tuple(n.strip() for n in rule.split(",") if n.strip())
     if not picked:
-        raise InputError("--profile: empty list; give wide, all, none or unknowns' names")
+        raise InputError("--profile: empty list; give wide, check, all, none or unknowns' names")
     bad = [n for n in picked if n not in names]
     if bad:
         raise InputError(f"--profile: {', '.join(bad)} not among the estimated unknowns ({', '.join(names)})")
@@ -319,6 +406,6 @@ def selected(rule, names, wide, bound_active) -> list[int]:
         return []
     if rule == "all":
         return list(range(len(names)))
-    if rule == "wide":
+    if rule in ("wide", "check"):  # check: the others are checked (check_unknown)
         return [j for j in range(len(names)) if wide[j] or bound_active[j]]
     return [names.index(n) for n in rule]

@@ -149,6 +149,26 @@ def lower_minimum_lines(pf: dict, method: str) -> list[str]:
     return out
 
 
+def check_lines(pf: dict) -> list[str]:
+    """The report's line on the ``check`` rule's tests at the reported estimate (JSON
+    ``profile.rounds[-1].checked``): how many linearised intervals were kept, and each unknown
+    profiled because its cost's rises at the interval's ends left the band."""
+    rounds = pf.get("rounds") or []
+    checked = rounds[-1].get("checked") if rounds else None
+    if not checked:
+        return []
+    kept = [n for n, ck in checked.items() if ck["agrees"]]
+    band = next(iter(checked.values()))["band"]
+
+    def rises(ck):
+        return " / ".join("failed" if d is None else f"{d:.2f}" for _, d in ck["points"])
+
+    failed = [f"{n} ({rises(ck)})" for n, ck in checked.items() if not ck["agrees"]]
+    return [f"linearised intervals checked at their ends (the others refitted; a quadratic cost rises "
+            f"{next(iter(checked.values()))['expected_rise']:.2f}, kept within {band[0]:.2f}-{band[1]:.2f}): "
+            f"{len(kept)} of {len(checked)} kept" + (f"; profiled instead: {', '.join(failed)}" if failed else "")]
+
+
 def print_estimate(res: dict) -> None:
     c = Console(stderr=True, width=max(110, Console(stderr=True).width))
     has_truth = any("truth" in r for r in res["parameters"])
@@ -226,7 +246,7 @@ def print_estimate(res: dict) -> None:
                         f"{outcome(rel)}", highlight=False)
     pf = res.get("profile")
     if pf:
-        for line in lower_minimum_lines(pf, res["method"]):
+        for line in lower_minimum_lines(pf, res["method"]) + check_lines(pf):
             c.print(line, highlight=False)
         if pf.get("skipped"):
             c.print(f"profiles: none ({pf['skipped']})", highlight=False)

@@ -178,6 +178,8 @@ def test_check_profile_names_the_problem():
     assert P.selected("wide", names, [False, True], [False, False]) == [1]
     assert P.selected("wide", names, [False, False], [True, False]) == [0]
     assert P.selected("all", names, [False, False], [False, False]) == [0, 1]
+    assert P.check_profile("check", names) == "check"
+    assert P.selected("check", names, [False, True], [False, False]) == [1]  # the others are checked
     assert P.selected(("C_AS",), names, [False, False], [False, False]) == [1]
 
 
@@ -337,3 +339,80 @@ def test_the_report_says_when_a_refit_left_the_profiles_lower_minimum():
     kept = lower_minimum_lines(rounds(477.9, True), "adam-lbfgs")
     assert len(kept) == 1 and kept[0].endswith("adopted")
     assert lower_minimum_lines({"rounds": [{"cost": 1.0, "lower_minimum": None}]}, "lm") == []
+
+
+@pytest.mark.parametrize("scale, agrees", [(1.0, True), (1.2, True), (0.6, False), (1.5, False)])
+def test_the_check_keeps_a_linearised_interval_only_where_the_cost_rises_as_a_quadratic(scale, agrees):
+    """On a linear model the cost refitted at theta_hat -+ s * 1.96 sd rises by s^2 * 3.84: the
+    check keeps the interval for s = 1 and 1.2 (rises 3.84, 5.53: inside 1.92-7.68), not for
+    s = 0.6 or 1.5 (1.38, 8.64)."""
+    A, b = _linear()
+    res = lambda th: A @ th - b  # noqa: E731
+    theta_hat = np.linalg.lstsq(A, b, rcond=None)[0]
+    cov = np.linalg.inv(A.T @ A)
+    box = Box(jnp.array([0.1, 0.1, 0.1]), jnp.array([10.0, 10.0, 10.0]))
+    lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+    cost = float(np.sum(res(theta_hat) ** 2))
+    for i in range(3):
+        hw = scale * np.sqrt(P.PROFILE_DELTA * cov[i, i])
+        ck = P.check_unknown(box, (theta_hat - lo) / (hi - lo), cost, i, hw, fit_point=exact_fit(res),
+                             batch="sequential")
+        np.testing.assert_allclose(ck.values, [theta_hat[i] - hw, theta_hat[i] + hw], rtol=1e-12)
+        np.testing.assert_allclose(ck.rises, [scale ** 2 * P.PROFILE_DELTA] * 2, rtol=1e-6)
+        assert ck.agrees is agrees and ck.better is None and ck.fits == 2
+        assert ck.to_json()["agrees"] is agrees
+
+
+def test_a_check_point_in_a_lower_well_is_a_lower_minimum():
+    """Fitted into the well at a ~ 1, a check point at a ~ 3 lands in the lower well: ``better``."""
+    res = _double_well(1.0, tilt_at=3.0)
+    x, cost = _local_minimum(res, 1.0)
+    box = Box(jnp.array([0.5, 0.0]), jnp.array([5.0, 6.0]))
+    lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+    ck = P.check_unknown(box, (x - lo) / (hi - lo), cost, 0, 3.0 - x[0], fit_point=exact_fit(res), batch="sequential")
+    v, c, _ = ck.better
+    assert v == pytest.approx(3.0) and c < cost - 0.2 and not ck.agrees
+    assert ck.values[0] == 0.5  # the lower point clipped to the bound
+
+
+def test_the_check_rule_profiles_the_unknowns_whose_check_fails(monkeypatch):
+    """cvfit.estimate.profiles under `check`: the wide unknown is profiled, the others checked at
+    1.96 x their data-only SD, and only the one whose check fails is profiled too; the record and
+    the report say so."""
+    from types import SimpleNamespace
+
+    from cvfit import estimate as E
+    from cvfit import uncertainty as U
+    from cvfit.report import check_lines
+
+    names = ["a", "b", "c"]
+    profiled, checked = [], {}
+    side = P.Side([0.0], [5.0], 0.0, True, False, 1, 1, None)
+
+    def fake_profile(pr, z, cost, i, lin, name="", batch="parallel"):
+        profiled.append(name)
+        return P.Profile(name, side, side, 0.5)
+
+    def fake_check(pr, z, cost, i, hw, name="", batch="parallel"):
+        checked[name] = hw
+        rise = 3.8 if name == "b" else 0.8
+        return P.Check(name, (-hw, hw), (rise, rise), 2, 2, None, 0.25)
+
+    monkeypatch.setattr(P, "profile_unknown", fake_profile)
+    monkeypatch.setattr(P, "check_unknown", fake_check)
+    pr = SimpleNamespace(lower=np.zeros(3), upper=np.full(3, 10.0), weights="noise")
+    sd = np.array([np.inf, 0.1, 0.2])
+    unc = U.Uncertainty(sd, np.array([0.0, 4.8, 4.6]), np.array([10.0, 5.2, 5.4]), np.zeros(3, bool),
+                        np.eye(3), [[], [], []], "stated", np.array([0.0, 0.06, 0.0]))
+    out = E.profiles(None, pr, names, np.full(3, 0.5), 100.0, None, unc, None, "check", "lm")
+    assert profiled == ["a", "c"] and list(out["checks"]) == ["b", "c"]
+    assert checked["b"] == pytest.approx(U.Z95 * 0.08) and checked["c"] == pytest.approx(U.Z95 * 0.2)
+    rec = out["record"]
+    assert rec["profiled"] == ["a", "c"] and rec["checked"] == ["b", "c"] and rec["fits"] == 2 + 2 + 2 + 2
+    assert rec["rounds"][0]["checked"]["b"]["agrees"] and not rec["rounds"][0]["checked"]["c"]["agrees"]
+    line, = check_lines(rec)
+    assert "1 of 2 kept" in line and "profiled instead: c (0.80 / 0.80)" in line
+    # `wide` checks nothing
+    profiled.clear(), checked.clear()
+    out = E.profiles(None, pr, names, np.full(3, 0.5), 100.0, None, unc, None, "wide", "lm")
+    assert profiled == ["a"] and not checked and out["record"]["checked"] == [] and check_lines(out["record"]) == []

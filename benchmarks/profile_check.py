@@ -1,0 +1,165 @@
+"""What `--profile check` adds to `--profile wide` at stored fits: its checks, the profiles they call for, coverage.
+
+    python benchmarks/profile_check.py --cases healthy,aortic_stenosis,mitral_regurgitation --dataset D1 --method lm
+
+For each seed, the fit stored in ``benchmarks/results/paper_tables.cells.jsonl`` under the current
+rules (``paper_tables.py``'s defaults: noise weights, `--profile wide`; its ``covered``) is rebuilt
+from its estimate and its linearised intervals computed again (:func:`cvfit.estimate.at_estimate`).
+Every unknown the stored fit did not profile is checked as ``cvfit estimate --profile check``
+checks it (:func:`cvfit.profile.check_unknown`, from the stored cost, at 1.96 x the SD due to the
+data alone), and profiled (:func:`cvfit.profile.profile_unknown`, the interval widened by the
+measured inputs as the report widens it) where the check fails. That is what `check` gives at
+that estimate where no check point lies below the estimate's cost (the `wide` profiles come
+first and are the stored ones; a point below would move the estimate: listed, not followed).
+Prints and writes ``benchmarks/results/profile_check_<dataset>_<method>.md`` (+ ``.json``): each
+failed check (rises at the two ends, the linearised and the profile interval, whether each holds
+the truth), how often each unknown's reported interval holds the truth under `wide` (stored) and
+under `check`, and the time the checks and their profiles take a fit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import paper_tables as PT  # noqa: E402
+
+STORE = ROOT / "benchmarks" / "results" / "paper_tables.cells.jsonl"
+RULES = PT.parser().parse_args([])
+
+
+def holds(ci, truth) -> bool:
+    return bool(ci[0] <= truth <= ci[1])
+
+
+def check_fit(r: dict) -> dict:
+    """The `check` rule's additions at stored fit ``r`` (the module docstring)."""
+    from cvfit import estimate as E
+    from cvfit import profile as P
+    from cvfit import uncertainty as U
+
+    pat, params, pr, ic = PT.problem_of(r)
+    names = list(E.unknown_names(params, pr))
+    lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
+    theta = np.array([r["estimate"][n] for n in names])
+    z = (theta - lo) / (hi - lo)
+    t0 = time.perf_counter()
+    _, unc = E.at_estimate(pat, pr, names, theta, z, ic)
+    rows, ci = [], {}
+    t_checks = t_prof = 0.0
+    for i, n in enumerate(names):
+        ci[n] = list(r["ci95"][n])
+        if r["interval"][n] == "profile" or not np.isfinite(unc.sd[i]):
+            continue
+        sd_data = float(np.sqrt(max(unc.sd[i] ** 2 - unc.sd_inputs[i] ** 2, 0.0)))
+        ck = P.check_unknown(pr, z, r["cost"], i, U.Z95 * sd_data, n)
+        t_checks += ck.seconds
+        row = {"unknown": n, "rises": list(ck.rises), "agrees": ck.agrees, "linearised": ci[n],
+               "truth": r["truth"][n], "better": None if ck.better is None else [ck.better[0], ck.better[1]]}
+        if not ck.agrees and ck.better is None:
+            pf = P.profile_unknown(pr, z, r["cost"], i, (unc.ci_low[i], unc.ci_high[i]), n)
+            t_prof += pf.seconds
+            out = {"estimate": float(theta[i]), "ci95": list(ci[n]), "flags": []}
+            E._profiled_row(out, pf, float(lo[i]), float(hi[i]), float(unc.sd_inputs[i]))
+            row.update(profile=out["ci95"], profile_fits=pf.lower.fits + pf.upper.fits,
+                       better_in_profile=None if pf.better is None else [pf.better[0], pf.better[1]])
+            ci[n] = out["ci95"]
+        rows.append(row)
+    return {"case": r["case"], "dataset": r["dataset"], "method": r["method"], "seed": r["seed"], "cost": r["cost"],
+            "checks": rows, "ci95_check": ci, "ci95_wide": {n: list(r["ci95"][n]) for n in names},
+            "truth": {n: r["truth"][n] for n in names}, "checks_s": t_checks, "profiles_s": t_prof,
+            "wall_s": time.perf_counter() - t0}
+
+
+def report(results: list, a, commit: str, wall: float) -> str:
+    """The markdown report of the fits checked so far."""
+    names = list(results[0]["truth"])
+    L = [f"# `--profile check` at the stored `wide` fits: {a.dataset} {a.method}", "",
+         f"Command: `python benchmarks/profile_check.py --cases {a.cases} --dataset {a.dataset} --method {a.method} "
+         f"--seeds {a.seeds}` · {len(results)} fits done · commit {commit} · {platform.machine()} {os.cpu_count()} cores. Method: the "
+         "script's docstring (each stored estimate rebuilt; the unknowns `wide` left linearised checked at the "
+         "ends of their data-only linearised interval and profiled where the cost's rise there is outside "
+         "0.5-2 x 3.84).", "",
+         "## Checks that failed", "",
+         "| case | seed | unknown | rises at the ends | truth | linearised 95 % | holds | profile 95 % | holds |",
+         "|---|---|---|---|---|---|---|---|---|"]
+    n_checks = n_failed = 0
+    betters = []
+    for res in results:
+        for x in res["checks"]:
+            n_checks += 1
+            if x["better"] or x.get("better_in_profile"):
+                betters.append((res["case"], res["seed"], x["unknown"], x["better"] or x["better_in_profile"]))
+            if x["agrees"]:
+                continue
+            n_failed += 1
+            rs = " / ".join("failed" if not np.isfinite(d) else f"{d:.2f}" for d in x["rises"])
+            lin, pro = x["linearised"], x.get("profile")
+            L.append(f"| {res['case']} | {res['seed']} | {x['unknown']} | {rs} | {x['truth']:.4g} | "
+                     f"({lin[0]:.4g}, {lin[1]:.4g}) | {'yes' if holds(lin, x['truth']) else 'no'} | "
+                     + ("- | - |" if pro is None else f"({pro[0]:.4g}, {pro[1]:.4g}) | {'yes' if holds(pro, x['truth']) else 'no'} |"))
+    L += ["", f"{n_failed} of {n_checks} checks failed over {len(results)} fits."]
+    if betters:
+        L += ["", "Points below the estimate's cost (would move the estimate; not followed here): "
+              + "; ".join(f"{c} seed {s} {u} at {b[0]:.4g}, cost {b[1]:.5g}" for c, s, u, b in betters)]
+    L += ["", "## How often the reported 95 % interval holds the truth", "",
+          "| unknown | `wide` (stored) | `check` |", "|---|---|---|"]
+    for n in names:
+        w = sum(holds(res["ci95_wide"][n], res["truth"][n]) for res in results)
+        k = sum(holds(res["ci95_check"][n], res["truth"][n]) for res in results)
+        L.append(f"| {n} | {w}/{len(results)} | {k}/{len(results)} |")
+    cs = [res["checks_s"] for res in results]
+    ps = [res["profiles_s"] for res in results]
+    L += ["", f"Checks {np.mean(cs):.1f} s a fit ({min(cs):.1f}-{max(cs):.1f}), the profiles they called for "
+          f"{np.mean(ps):.1f} s a fit ({min(ps):.1f}-{max(ps):.1f}); wall time {wall:.0f} s."]
+    return "\n".join(L) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cases", default="healthy,aortic_stenosis,mitral_regurgitation")
+    ap.add_argument("--dataset", default="D1")
+    ap.add_argument("--method", default="lm")
+    ap.add_argument("--seeds", default="0,1,2,3,4,5,6,7,8,9", help="comma-separated")
+    a = ap.parse_args()
+    cases, seeds = a.cases.split(","), [int(s) for s in a.seeds.split(",")]
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip()
+    stored = {}
+    for line in STORE.read_text().splitlines():
+        r = json.loads(line)
+        if (r["case"] in cases and (r["dataset"], r["method"], r.get("subset")) == (a.dataset, a.method, "paper")
+                and r.get("seed") in seeds and PT.covered(r, RULES)):
+            stored[(r["case"], r["seed"])] = r
+    missing = [(c, s) for c in cases for s in seeds if (c, s) not in stored]
+    if missing:
+        raise SystemExit(f"no stored fit under the current rules for {missing} ({a.dataset} {a.method})")
+    stem = ROOT / "benchmarks" / "results" / f"profile_check_{a.dataset}_{a.method}"
+    t_all = time.perf_counter()
+    results = []
+    for c in cases:
+        for s in seeds:
+            res = check_fit(stored[(c, s)])
+            results.append(res)
+            failed = [x["unknown"] for x in res["checks"] if not x["agrees"]]
+            print(f"{c} seed {s}: {len(res['checks'])} checked, profiled {failed or '-'}, {res['wall_s']:.0f} s",
+                  flush=True)
+            stem.with_suffix(".json").write_text(json.dumps({"commit": commit, "fits": results}, indent=1) + "\n")
+            # written after every fit, so that a run cut short leaves the fits it finished
+            stem.with_suffix(".md").write_text(report(results, a, commit, time.perf_counter() - t_all))
+    print(report(results, a, commit, time.perf_counter() - t_all))
+    print(f"wrote {stem.with_suffix('.md').relative_to(ROOT)}")
+
+
+if __name__ == "__main__":
+    main()
