@@ -138,7 +138,7 @@ def profile_summary(pf: dict | None) -> dict | None:
         "lower_minima": [x["lower_minimum"] for x in pf["rounds"] if x["lower_minimum"]],
         "cost_before": pf["rounds"][0]["cost"],
         # the `check` rule's tests at the reported estimate: name -> rises at the two ends, kept
-        **({"checked": {n: {"rises": [d for _, d in ck["points"]], "agrees": ck["agrees"]}
+        **({"checked": {n: {"rises": [d for _, d in ck["points"]], "agrees": ck["agrees"], "jump": ck["jump"]}
                         for n, ck in pf["rounds"][-1]["checked"].items()}} if "checked" in pf["rounds"][-1] else {})}
 
 

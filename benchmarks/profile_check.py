@@ -8,7 +8,8 @@ from its estimate and its linearised intervals computed again (:func:`cvfit.esti
 Every unknown the stored fit did not profile is checked as ``cvfit estimate --profile check``
 checks it (:func:`cvfit.profile.check_unknown`, from the stored cost, at 1.96 x the SD due to the
 data alone), and profiled (:func:`cvfit.profile.profile_unknown`, the interval widened by the
-measured inputs as the report widens it) where the check fails. That is what `check` gives at
+measured inputs as the report widens it) where the check fails without a jump (a rise above
+``PROFILE_STOP``: such an unknown keeps its linearised interval). That is what `check` gives at
 that estimate where no check point lies below the estimate's cost (the `wide` profiles come
 first and are the stored ones; a point below would move the estimate: listed, not followed).
 Prints and writes ``benchmarks/results/profile_check_<dataset>_<method>.md`` (+ ``.json``): each
@@ -64,21 +65,39 @@ def check_fit(r: dict) -> dict:
         sd_data = float(np.sqrt(max(unc.sd[i] ** 2 - unc.sd_inputs[i] ** 2, 0.0)))
         ck = P.check_unknown(pr, z, r["cost"], i, U.Z95 * sd_data, n)
         t_checks += ck.seconds
-        row = {"unknown": n, "rises": list(ck.rises), "agrees": ck.agrees, "linearised": ci[n],
+        row = {"unknown": n, "rises": list(ck.rises), "agrees": ck.agrees, "jump": ck.jump, "linearised": ci[n],
                "truth": r["truth"][n], "better": None if ck.better is None else [ck.better[0], ck.better[1]]}
-        if not ck.agrees and ck.better is None:
+        if ck.profile and ck.better is None:
             pf = P.profile_unknown(pr, z, r["cost"], i, (unc.ci_low[i], unc.ci_high[i]), n)
             t_prof += pf.seconds
             out = {"estimate": float(theta[i]), "ci95": list(ci[n]), "flags": []}
             E._profiled_row(out, pf, float(lo[i]), float(hi[i]), float(unc.sd_inputs[i]))
             row.update(profile=out["ci95"], profile_fits=pf.lower.fits + pf.upper.fits,
                        better_in_profile=None if pf.better is None else [pf.better[0], pf.better[1]])
-            ci[n] = out["ci95"]
         rows.append(row)
     return {"case": r["case"], "dataset": r["dataset"], "method": r["method"], "seed": r["seed"], "cost": r["cost"],
-            "checks": rows, "ci95_check": ci, "ci95_wide": {n: list(r["ci95"][n]) for n in names},
+            "checks": rows, "ci95_wide": {n: list(r["ci95"][n]) for n in names},
             "truth": {n: r["truth"][n] for n in names}, "checks_s": t_checks, "profiles_s": t_prof,
             "wall_s": time.perf_counter() - t0}
+
+
+def jump(x: dict) -> bool:
+    """A check's rise above cvfit.profile.PROFILE_STOP or a failed fit (rows stored before the
+    field existed get it from their rises)."""
+    from cvfit import profile as P
+
+    return x.get("jump", any(not (np.isfinite(d) and d <= P.PROFILE_STOP) for d in x["rises"]))
+
+
+def check_ci(res: dict) -> dict:
+    """The intervals `check` reports at fit ``res``: the stored ones, a profile's where the check
+    failed without a jump (a row profiled where it jumped, by the script before the rule kept such
+    unknowns linearised, keeps its linearised interval)."""
+    ci = dict(res["ci95_wide"])
+    for x in res["checks"]:
+        if not x["agrees"] and not jump(x) and x.get("profile"):
+            ci[x["unknown"]] = x["profile"]
+    return ci
 
 
 def report(results: list, a, commit: str, wall: float) -> str:
@@ -91,8 +110,8 @@ def report(results: list, a, commit: str, wall: float) -> str:
          "ends of their data-only linearised interval and profiled where the cost's rise there is outside "
          "0.5-2 x 3.84).", "",
          "## Checks that failed", "",
-         "| case | seed | unknown | rises at the ends | truth | linearised 95 % | holds | profile 95 % | holds |",
-         "|---|---|---|---|---|---|---|---|---|"]
+         "| case | seed | unknown | rises at the ends | truth | linearised 95 % | holds | profile 95 % | holds | reported |",
+         "|---|---|---|---|---|---|---|---|---|---|"]
     n_checks = n_failed = 0
     betters = []
     for res in results:
@@ -107,7 +126,8 @@ def report(results: list, a, commit: str, wall: float) -> str:
             lin, pro = x["linearised"], x.get("profile")
             L.append(f"| {res['case']} | {res['seed']} | {x['unknown']} | {rs} | {x['truth']:.4g} | "
                      f"({lin[0]:.4g}, {lin[1]:.4g}) | {'yes' if holds(lin, x['truth']) else 'no'} | "
-                     + ("- | - |" if pro is None else f"({pro[0]:.4g}, {pro[1]:.4g}) | {'yes' if holds(pro, x['truth']) else 'no'} |"))
+                     + ("- | - |" if pro is None else f"({pro[0]:.4g}, {pro[1]:.4g}) | {'yes' if holds(pro, x['truth']) else 'no'} |")
+                     + (" linearised (a jump) |" if jump(x) else " profile |"))
     L += ["", f"{n_failed} of {n_checks} checks failed over {len(results)} fits."]
     if betters:
         L += ["", "Points below the estimate's cost (would move the estimate; not followed here): "
@@ -116,7 +136,7 @@ def report(results: list, a, commit: str, wall: float) -> str:
           "| unknown | `wide` (stored) | `check` |", "|---|---|---|"]
     for n in names:
         w = sum(holds(res["ci95_wide"][n], res["truth"][n]) for res in results)
-        k = sum(holds(res["ci95_check"][n], res["truth"][n]) for res in results)
+        k = sum(holds(check_ci(res)[n], res["truth"][n]) for res in results)
         L.append(f"| {n} | {w}/{len(results)} | {k}/{len(results)} |")
     cs = [res["checks_s"] for res in results]
     ps = [res["profiles_s"] for res in results]
@@ -131,7 +151,14 @@ def main() -> None:
     ap.add_argument("--dataset", default="D1")
     ap.add_argument("--method", default="lm")
     ap.add_argument("--seeds", default="0,1,2,3,4,5,6,7,8,9", help="comma-separated")
+    ap.add_argument("--report-only", action="store_true", help="rewrite the .md from the stored .json, run nothing")
     a = ap.parse_args()
+    if a.report_only:
+        stem = ROOT / "benchmarks" / "results" / f"profile_check_{a.dataset}_{a.method}"
+        d = json.loads(stem.with_suffix(".json").read_text())
+        stem.with_suffix(".md").write_text(report(d["fits"], a, d["commit"], d.get("wall_s", float("nan"))))
+        print(stem.with_suffix(".md").read_text())
+        return
     cases, seeds = a.cases.split(","), [int(s) for s in a.seeds.split(",")]
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
@@ -154,7 +181,8 @@ def main() -> None:
             failed = [x["unknown"] for x in res["checks"] if not x["agrees"]]
             print(f"{c} seed {s}: {len(res['checks'])} checked, profiled {failed or '-'}, {res['wall_s']:.0f} s",
                   flush=True)
-            stem.with_suffix(".json").write_text(json.dumps({"commit": commit, "fits": results}, indent=1) + "\n")
+            stem.with_suffix(".json").write_text(json.dumps({"commit": commit, "fits": results,
+                                                             "wall_s": time.perf_counter() - t_all}, indent=1) + "\n")
             # written after every fit, so that a run cut short leaves the fits it finished
             stem.with_suffix(".md").write_text(report(results, a, commit, time.perf_counter() - t_all))
     print(report(results, a, commit, time.perf_counter() - t_all))

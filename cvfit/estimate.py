@@ -960,7 +960,7 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
         wide = ~np.isfinite(unc.sd) | (uncertainty.Z95 * unc.sd > uncertainty.REL_WIDTH * np.abs(theta))
         todo = P.selected(rule, list(names), wide, unc.bound_active)
         # `check`: every other unknown with a finite SD is checked at its linearised ends, and
-        # profiled where the cost does not rise there as a quadratic would
+        # profiled where the cost does not rise there as a quadratic would (but not across a jump)
         to_check = [] if rule != "check" else [j for j in range(len(names)) if j not in todo and np.isfinite(unc.sd[j])]
         done, checks, better = {}, {}, None
         for kind, i in [("profile", j) for j in todo] + [("check", j) for j in to_check]:
@@ -974,7 +974,7 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
                 if ck.better is not None:
                     better = (i, ck.better)
                     break
-                if ck.agrees:
+                if not ck.profile:  # it agrees, or the refit crossed a jump: linearised (flagged)
                     continue
             pf = P.profile_unknown(pr, z, cost, i, (unc.ci_low[i], unc.ci_high[i]), names[i], batch)
             done[names[i]] = pf
@@ -1338,7 +1338,12 @@ def _estimate_once(patient: Patient, params, method: str, start: str = "nominal"
             "interval": "linearised",
         }
         if n in prof["checks"]:
-            row["linearised_check"] = prof["checks"][n].to_json()
+            ck = prof["checks"][n]
+            row["linearised_check"] = ck.to_json()
+            if ck.jump:
+                rs = " / ".join("a failed fit" if not np.isfinite(d) else f"{d:.3g}" for d in ck.rises)
+                row["flags"] = row["flags"] + [f"check: the cost refitted at the linearised interval's ends rose by "
+                                               f"{rs} (a jump, not profiled; docs/model.md §32d)"]
         if n in prof["final"]:
             _profiled_row(row, prof["final"][n], lo[i], hi[i], unc.sd_inputs[i])
         if truth is not None:

@@ -341,11 +341,12 @@ def test_the_report_says_when_a_refit_left_the_profiles_lower_minimum():
     assert lower_minimum_lines({"rounds": [{"cost": 1.0, "lower_minimum": None}]}, "lm") == []
 
 
-@pytest.mark.parametrize("scale, agrees", [(1.0, True), (1.2, True), (0.6, False), (1.5, False)])
-def test_the_check_keeps_a_linearised_interval_only_where_the_cost_rises_as_a_quadratic(scale, agrees):
+@pytest.mark.parametrize("scale, agrees, jump", [(1.0, True, False), (1.2, True, False), (0.6, False, False),
+                                                 (1.5, False, False), (2.5, False, True)])
+def test_the_check_keeps_a_linearised_interval_only_where_the_cost_rises_as_a_quadratic(scale, agrees, jump):
     """On a linear model the cost refitted at theta_hat -+ s * 1.96 sd rises by s^2 * 3.84: the
-    check keeps the interval for s = 1 and 1.2 (rises 3.84, 5.53: inside 1.92-7.68), not for
-    s = 0.6 or 1.5 (1.38, 8.64)."""
+    check keeps the interval for s = 1 and 1.2 (rises 3.84, 5.53: inside 1.92-7.68), profiles
+    for s = 0.6 or 1.5 (1.38, 8.64), and calls s = 2.5 (24.0 > PROFILE_STOP) a jump."""
     A, b = _linear()
     res = lambda th: A @ th - b  # noqa: E731
     theta_hat = np.linalg.lstsq(A, b, rcond=None)[0]
@@ -359,8 +360,9 @@ def test_the_check_keeps_a_linearised_interval_only_where_the_cost_rises_as_a_qu
                              batch="sequential")
         np.testing.assert_allclose(ck.values, [theta_hat[i] - hw, theta_hat[i] + hw], rtol=1e-12)
         np.testing.assert_allclose(ck.rises, [scale ** 2 * P.PROFILE_DELTA] * 2, rtol=1e-6)
-        assert ck.agrees is agrees and ck.better is None and ck.fits == 2
-        assert ck.to_json()["agrees"] is agrees
+        assert ck.agrees is agrees and ck.jump is jump and ck.profile is (not agrees and not jump)
+        assert ck.better is None and ck.fits == 2
+        assert ck.to_json()["agrees"] is agrees and ck.to_json()["profiled"] is ck.profile
 
 
 def test_a_check_point_in_a_lower_well_is_a_lower_minimum():
@@ -385,7 +387,7 @@ def test_the_check_rule_profiles_the_unknowns_whose_check_fails(monkeypatch):
     from cvfit import uncertainty as U
     from cvfit.report import check_lines
 
-    names = ["a", "b", "c"]
+    names = ["a", "b", "c", "d"]
     profiled, checked = [], {}
     side = P.Side([0.0], [5.0], 0.0, True, False, 1, 1, None)
 
@@ -395,24 +397,26 @@ def test_the_check_rule_profiles_the_unknowns_whose_check_fails(monkeypatch):
 
     def fake_check(pr, z, cost, i, hw, name="", batch="parallel"):
         checked[name] = hw
-        rise = 3.8 if name == "b" else 0.8
-        return P.Check(name, (-hw, hw), (rise, rise), 2, 2, None, 0.25)
+        rises = {"b": (3.8, 3.8), "c": (0.8, 0.8), "d": (3.9, 390.0)}[name]
+        return P.Check(name, (-hw, hw), rises, 2, 2, None, 0.25)
 
     monkeypatch.setattr(P, "profile_unknown", fake_profile)
     monkeypatch.setattr(P, "check_unknown", fake_check)
-    pr = SimpleNamespace(lower=np.zeros(3), upper=np.full(3, 10.0), weights="noise")
-    sd = np.array([np.inf, 0.1, 0.2])
-    unc = U.Uncertainty(sd, np.array([0.0, 4.8, 4.6]), np.array([10.0, 5.2, 5.4]), np.zeros(3, bool),
-                        np.eye(3), [[], [], []], "stated", np.array([0.0, 0.06, 0.0]))
-    out = E.profiles(None, pr, names, np.full(3, 0.5), 100.0, None, unc, None, "check", "lm")
-    assert profiled == ["a", "c"] and list(out["checks"]) == ["b", "c"]
+    pr = SimpleNamespace(lower=np.zeros(4), upper=np.full(4, 10.0), weights="noise")
+    sd = np.array([np.inf, 0.1, 0.2, 0.1])
+    unc = U.Uncertainty(sd, np.array([0.0, 4.8, 4.6, 4.8]), np.array([10.0, 5.2, 5.4, 5.2]), np.zeros(4, bool),
+                        np.eye(4), [[], [], [], []], "stated", np.array([0.0, 0.06, 0.0, 0.0]))
+    out = E.profiles(None, pr, names, np.full(4, 0.5), 100.0, None, unc, None, "check", "lm")
+    assert profiled == ["a", "c"] and list(out["checks"]) == ["b", "c", "d"]  # d: a jump, kept linearised
     assert checked["b"] == pytest.approx(U.Z95 * 0.08) and checked["c"] == pytest.approx(U.Z95 * 0.2)
     rec = out["record"]
-    assert rec["profiled"] == ["a", "c"] and rec["checked"] == ["b", "c"] and rec["fits"] == 2 + 2 + 2 + 2
-    assert rec["rounds"][0]["checked"]["b"]["agrees"] and not rec["rounds"][0]["checked"]["c"]["agrees"]
+    assert rec["profiled"] == ["a", "c"] and rec["checked"] == ["b", "c", "d"] and rec["fits"] == 2 + 2 + 2 + 2 + 2
+    ck = rec["rounds"][0]["checked"]
+    assert ck["b"]["agrees"] and ck["c"]["profiled"] and ck["d"]["jump"] and not ck["d"]["profiled"]
     line, = check_lines(rec)
-    assert "1 of 2 kept" in line and "profiled instead: c (0.80 / 0.80)" in line
+    assert "1 of 3 kept" in line and "profiled instead: c (0.80 / 0.80)" in line
+    assert "across a jump of the cost: d (3.90 / 390.00)" in line
     # `wide` checks nothing
     profiled.clear(), checked.clear()
-    out = E.profiles(None, pr, names, np.full(3, 0.5), 100.0, None, unc, None, "wide", "lm")
+    out = E.profiles(None, pr, names, np.full(4, 0.5), 100.0, None, unc, None, "wide", "lm")
     assert profiled == ["a"] and not checked and out["record"]["checked"] == [] and check_lines(out["record"]) == []
