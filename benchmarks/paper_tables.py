@@ -138,7 +138,8 @@ def profile_summary(pf: dict | None) -> dict | None:
         "lower_minima": [x["lower_minimum"] for x in pf["rounds"] if x["lower_minimum"]],
         "cost_before": pf["rounds"][0]["cost"],
         # the `check` rule's tests at the reported estimate: name -> rises at the two ends, kept
-        **({"checked": {n: {"rises": [d for _, d in ck["points"]], "agrees": ck["agrees"], "jump": ck["jump"]}
+        **({"checked": {n: {"rises": [d for _, d in ck["points"]], "agrees": ck["agrees"], "jump": ck["jump"],
+                            "profiled": ck["profiled"]}
                         for n, ck in pf["rounds"][-1]["checked"].items()}} if "checked" in pf["rounds"][-1] else {})}
 
 
@@ -272,6 +273,8 @@ def reprofile_cell(task: dict) -> dict:
         row = {"estimate": float(theta[i]), "ci95": [float(unc.ci_low[i]), float(unc.ci_high[i])], "flags": []}
         if n in prof["final"]:
             E._profiled_row(row, prof["final"][n], lo[i], hi[i], unc.sd_inputs[i])
+        if n in prof["checks"]:
+            E._checked_row(row, prof["checks"][n])
         ci95[n], interval[n] = row["ci95"], row.get("interval", "linearised")
     pf = prof["record"]
     old_s = (r.get("profile_summary") or {}).get("seconds", 0.0)

@@ -8,8 +8,8 @@ from its estimate and its linearised intervals computed again (:func:`cvfit.esti
 Every unknown the stored fit did not profile is checked as ``cvfit estimate --profile check``
 checks it (:func:`cvfit.profile.check_unknown`, from the stored cost, at 1.96 x the SD due to the
 data alone), and profiled (:func:`cvfit.profile.profile_unknown`, the interval widened by the
-measured inputs as the report widens it) where the check fails without a jump (a rise above
-``PROFILE_STOP``: such an unknown keeps its linearised interval). That is what `check` gives at
+measured inputs as the report widens it) where an end's rise leaves the band without a jump (a
+rise above ``PROFILE_STOP``: such an end stays the linearised one). That is what `check` gives at
 that estimate where no check point lies below the estimate's cost (the `wide` profiles come
 first and are the stored ones; a point below would move the estimate: listed, not followed).
 Prints and writes ``benchmarks/results/profile_check_<dataset>_<method>.md`` (+ ``.json``): each
@@ -65,14 +65,16 @@ def check_fit(r: dict) -> dict:
         sd_data = float(np.sqrt(max(unc.sd[i] ** 2 - unc.sd_inputs[i] ** 2, 0.0)))
         ck = P.check_unknown(pr, z, r["cost"], i, U.Z95 * sd_data, n)
         t_checks += ck.seconds
-        row = {"unknown": n, "rises": list(ck.rises), "agrees": ck.agrees, "jump": ck.jump, "linearised": ci[n],
+        row = {"unknown": n, "rises": list(ck.rises), "agrees": ck.agrees, "jump": list(ck.jumps), "linearised": ci[n],
                "truth": r["truth"][n], "better": None if ck.better is None else [ck.better[0], ck.better[1]]}
         if ck.profile and ck.better is None:
             pf = P.profile_unknown(pr, z, r["cost"], i, (unc.ci_low[i], unc.ci_high[i]), n)
             t_prof += pf.seconds
             out = {"estimate": float(theta[i]), "ci95": list(ci[n]), "flags": []}
             E._profiled_row(out, pf, float(lo[i]), float(hi[i]), float(unc.sd_inputs[i]))
-            row.update(profile=out["ci95"], profile_fits=pf.lower.fits + pf.upper.fits,
+            profile_only = list(out["ci95"])
+            E._checked_row(out, ck)  # an end where the cost jumped stays linearised
+            row.update(profile=profile_only, reported=out["ci95"], profile_fits=pf.lower.fits + pf.upper.fits,
                        better_in_profile=None if pf.better is None else [pf.better[0], pf.better[1]])
         rows.append(row)
     return {"case": r["case"], "dataset": r["dataset"], "method": r["method"], "seed": r["seed"], "cost": r["cost"],
@@ -81,22 +83,13 @@ def check_fit(r: dict) -> dict:
             "wall_s": time.perf_counter() - t0}
 
 
-def jump(x: dict) -> bool:
-    """A check's rise above cvfit.profile.PROFILE_STOP or a failed fit (rows stored before the
-    field existed get it from their rises)."""
-    from cvfit import profile as P
-
-    return x.get("jump", any(not (np.isfinite(d) and d <= P.PROFILE_STOP) for d in x["rises"]))
-
-
 def check_ci(res: dict) -> dict:
-    """The intervals `check` reports at fit ``res``: the stored ones, a profile's where the check
-    failed without a jump (a row profiled where it jumped, by the script before the rule kept such
-    unknowns linearised, keeps its linearised interval)."""
+    """The intervals `check` reports at fit ``res``: the stored ones, and where a check called for
+    a profile, the profile's ends (the linearised end where the cost jumped)."""
     ci = dict(res["ci95_wide"])
     for x in res["checks"]:
-        if not x["agrees"] and not jump(x) and x.get("profile"):
-            ci[x["unknown"]] = x["profile"]
+        if x.get("reported"):
+            ci[x["unknown"]] = x["reported"]
     return ci
 
 
@@ -110,8 +103,8 @@ def report(results: list, a, commit: str, wall: float) -> str:
          "ends of their data-only linearised interval and profiled where the cost's rise there is outside "
          "0.5-2 x 3.84).", "",
          "## Checks that failed", "",
-         "| case | seed | unknown | rises at the ends | truth | linearised 95 % | holds | profile 95 % | holds | reported |",
-         "|---|---|---|---|---|---|---|---|---|---|"]
+         "| case | seed | unknown | rises at the ends | truth | linearised 95 % | holds | profile 95 % | holds | reported 95 % | holds |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
     n_checks = n_failed = 0
     betters = []
     for res in results:
@@ -127,7 +120,8 @@ def report(results: list, a, commit: str, wall: float) -> str:
             L.append(f"| {res['case']} | {res['seed']} | {x['unknown']} | {rs} | {x['truth']:.4g} | "
                      f"({lin[0]:.4g}, {lin[1]:.4g}) | {'yes' if holds(lin, x['truth']) else 'no'} | "
                      + ("- | - |" if pro is None else f"({pro[0]:.4g}, {pro[1]:.4g}) | {'yes' if holds(pro, x['truth']) else 'no'} |")
-                     + (" linearised (a jump) |" if jump(x) else " profile |"))
+                     + (" linearised | - |" if not x.get("reported") else
+                        f" ({x['reported'][0]:.4g}, {x['reported'][1]:.4g}) | {'yes' if holds(x['reported'], x['truth']) else 'no'} |"))
     L += ["", f"{n_failed} of {n_checks} checks failed over {len(results)} fits."]
     if betters:
         L += ["", "Points below the estimate's cost (would move the estimate; not followed here): "

@@ -974,7 +974,7 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
                 if ck.better is not None:
                     better = (i, ck.better)
                     break
-                if not ck.profile:  # it agrees, or the refit crossed a jump: linearised (flagged)
+                if not ck.profile:  # it agrees, or an end off the band is a jump: linearised (flagged)
                     continue
             pf = P.profile_unknown(pr, z, cost, i, (unc.ci_low[i], unc.ci_high[i]), names[i], batch)
             done[names[i]] = pf
@@ -1021,6 +1021,23 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
                                     "its intervals are the linearised ones"),
     }
     return out
+
+
+def _checked_row(row: dict, ck) -> None:
+    """Put the ``check`` rule's test ``ck`` (:class:`cvfit.profile.Check`) into an output row,
+    after :func:`_profiled_row` where the unknown was profiled: ``linearised_check``, and at an end
+    where the cost jumped, the linearised end (``linearised_ends``) and a flag."""
+    row["linearised_check"] = ck.to_json()
+    ends = [s for s, j in zip(("lower", "upper"), ck.jumps) if j]
+    if not ends:
+        return
+    if row.get("interval") == "profile":
+        for s in ends:
+            row["ci95"][0 if s == "lower" else 1] = row["ci95_linearised"][0 if s == "lower" else 1]
+    row["linearised_ends"] = ends
+    rs = " / ".join("a failed fit" if not np.isfinite(d) else f"{d:.3g}" for d in ck.rises)
+    row["flags"] = row["flags"] + [f"check: the cost refitted at the linearised interval's ends rose by {rs}; "
+                                   f"{' and '.join(ends)} end linearised (a jump of the cost; docs/model.md §32d)"]
 
 
 def _profiled_row(row: dict, pf, lower: float, upper: float, sd_inputs: float) -> None:
@@ -1337,15 +1354,10 @@ def _estimate_once(patient: Patient, params, method: str, start: str = "nominal"
             "flags": unc.flags[i],
             "interval": "linearised",
         }
-        if n in prof["checks"]:
-            ck = prof["checks"][n]
-            row["linearised_check"] = ck.to_json()
-            if ck.jump:
-                rs = " / ".join("a failed fit" if not np.isfinite(d) else f"{d:.3g}" for d in ck.rises)
-                row["flags"] = row["flags"] + [f"check: the cost refitted at the linearised interval's ends rose by "
-                                               f"{rs} (a jump, not profiled; docs/model.md §32d)"]
         if n in prof["final"]:
             _profiled_row(row, prof["final"][n], lo[i], hi[i], unc.sd_inputs[i])
+        if n in prof["checks"]:
+            _checked_row(row, prof["checks"][n])
         if truth is not None:
             tv = truth.parameters[n] if is_par else truth.initial_state[n]
             row["truth"] = float(tv)

@@ -54,13 +54,13 @@ every other one's linearised interval (:func:`check_unknown`): two fits with ``t
 at ``theta_i -+ 1.96 sd_data`` (``sd_data``: the SD due to the data alone, without the measured
 inputs' part), where a cost quadratic in the unknown rises by ``chi2_{1, 0.95}``; where either
 rise falls outside :data:`CHECK_BAND` times it, the linearised interval is not the cost's
-shape and the unknown is profiled too -- unless a rise exceeds :data:`PROFILE_STOP` (or a fit
-fails): a jump, not a curve, where the refit held off the estimate crossed a valve event the
-continuation does not follow. On aortic stenosis D3 seed 3 (lm from `mid`) six right-heart
+shape and the unknown is profiled too -- except at an end whose rise exceeds
+:data:`PROFILE_STOP` (or whose fit fails): a jump, not a curve, where the refit held off the
+estimate crossed a valve event the continuation does not follow. Such an end stays the
+linearised one (flagged); the other end is the profile's if its rise left the band. On aortic stenosis D3 seed 3 (lm from `mid`) six right-heart
 unknowns rose by 389-395 at one end, and E_rv_d's profile, cut at that jump, ended at 0.09998
 (truth 0.1) where the linearised interval (0.0986, 0.1004) held it, while the cost at the truth
-is only 19.3 above the estimate's -- so the profile point at 0.1 (+389) was no minimum. Such an
-unknown keeps its linearised interval with a flag. On lm's 30 D1 fits, C_SAT's linearised interval (narrower
+is only 19.3 above the estimate's -- so the profile point at 0.1 (+389) was no minimum. On lm's 30 D1 fits, C_SAT's linearised interval (narrower
 than +-50 %, so ``wide`` leaves it) missed the truth in 6, and its profile interval held it in
 each (``benchmarks/results/profile_stored_*_D1_lm.md``): on healthy seed 8 the cost rose by 0.80,
 not 3.84, at the linearised interval's upper end. ``all`` profiles every unknown.
@@ -155,20 +155,27 @@ class Check(NamedTuple):
         return all(np.isfinite(d) and lo <= d <= hi for d in self.rises)
 
     @property
+    def jumps(self) -> tuple:
+        """Per end (lower, upper): a rise above :data:`PROFILE_STOP` or a failed fit -- the refit
+        crossed a jump of the cost, not a smooth curve; ``check`` keeps that end linearised."""
+        return tuple(not (np.isfinite(d) and d <= PROFILE_STOP) for d in self.rises)
+
+    @property
     def jump(self) -> bool:
-        """A rise above :data:`PROFILE_STOP` (or a failed fit) at either end: the refit crossed a
-        jump of the cost, not a smooth curve; ``check`` keeps the linearised interval, flagged."""
-        return any(not (np.isfinite(d) and d <= PROFILE_STOP) for d in self.rises)
+        return any(self.jumps)
 
     @property
     def profile(self) -> bool:
-        """Whether ``check`` profiles the unknown: the rises leave the band without a jump."""
-        return not self.agrees and not self.jump
+        """Whether ``check`` profiles the unknown: an end's rise outside the band, not a jump
+        (the interval then takes the profile's end on such a side, the linearised end where the
+        cost jumped)."""
+        lo, hi = CHECK_BAND[0] * PROFILE_DELTA, CHECK_BAND[1] * PROFILE_DELTA
+        return any(not j and not lo <= d <= hi for d, j in zip(self.rises, self.jumps))
 
     def to_json(self) -> dict:
         return {"points": [[float(v), None if not np.isfinite(d) else float(d)] for v, d in zip(self.values, self.rises)],
                 "expected_rise": PROFILE_DELTA, "band": [CHECK_BAND[0] * PROFILE_DELTA, CHECK_BAND[1] * PROFILE_DELTA],
-                "agrees": self.agrees, "jump": self.jump, "profiled": self.profile, "fits": self.fits, "model_solves": self.solves, "seconds": self.seconds}
+                "agrees": self.agrees, "jump": list(self.jumps), "profiled": self.profile, "fits": self.fits, "model_solves": self.solves, "seconds": self.seconds}
 
 
 class Profile(NamedTuple):

@@ -164,11 +164,11 @@ def check_lines(pf: dict) -> list[str]:
         return " / ".join("failed" if d is None else f"{d:.2f}" for _, d in ck["points"])
 
     failed = [f"{n} ({rises(ck)})" for n, ck in checked.items() if ck.get("profiled", not ck["agrees"])]
-    jumps = [f"{n} ({rises(ck)})" for n, ck in checked.items() if ck.get("jump")]
+    jumps = [f"{n} ({rises(ck)})" for n, ck in checked.items() if any(ck.get("jump") or ())]
     return [f"linearised intervals checked at their ends (the others refitted; a quadratic cost rises "
             f"{next(iter(checked.values()))['expected_rise']:.2f}, kept within {band[0]:.2f}-{band[1]:.2f}): "
             f"{len(kept)} of {len(checked)} kept" + (f"; profiled instead: {', '.join(failed)}" if failed else "")
-            + (f"; kept linearised across a jump of the cost: {', '.join(jumps)}" if jumps else "")]
+            + (f"; an end kept linearised across a jump of the cost: {', '.join(jumps)}" if jumps else "")]
 
 
 def print_estimate(res: dict) -> None:

@@ -416,6 +416,12 @@ def test_the_check_rule_profiles_the_unknowns_whose_check_fails(monkeypatch):
     line, = check_lines(rec)
     assert "1 of 3 kept" in line and "profiled instead: c (0.80 / 0.80)" in line
     assert "across a jump of the cost: d (3.90 / 390.00)" in line
+    # an end whose rise is a jump keeps its linearised end; the other end is the profile's
+    row = {"interval": "profile", "ci95": [4.5, 5.9], "ci95_linearised": [4.8, 5.2], "flags": []}
+    E._checked_row(row, P.Check("e", (4.8, 5.2), (0.8, 390.0), 2, 2, None, 0.1))
+    assert P.Check("e", (4.8, 5.2), (0.8, 390.0), 2, 2, None, 0.1).profile
+    assert row["ci95"] == [4.5, 5.2] and row["linearised_ends"] == ["upper"] and "upper end linearised" in row["flags"][0]
+    assert row["linearised_check"]["jump"] == [False, True]
     # `wide` checks nothing
     profiled.clear(), checked.clear()
     out = E.profiles(None, pr, names, np.full(4, 0.5), 100.0, None, unc, None, "wide", "lm")
