@@ -270,6 +270,26 @@ def point_rise(pr, i: int, v: float, zw, cost: float, fit_point, gradient, inwar
     return (c - cost if np.isfinite(c) else float("inf")), zv, n, gates, int(zi is not None)
 
 
+def _hooks(fit_point, gradient, inward):
+    """The point fit, gradient gate and inward distance a profile or check uses: cvfit's
+    (:func:`cvfit.fit.profile_point_fit`, :func:`cvfit.fit.profile_point_gradient`,
+    :data:`PROFILE_INWARD`) where not given."""
+    from . import fit as F
+
+    return (F.profile_point_fit if fit_point is None else fit_point,
+            F.profile_point_gradient if gradient is None else gradient,
+            PROFILE_INWARD if inward is None else inward)
+
+
+def _both(f, items, batch: str) -> list:
+    """``[f(x) for x in items]`` for the two sides of an estimate, on two threads unless
+    ``batch`` is ``sequential`` (the sides run at once on a 2-core CPU)."""
+    if batch == "sequential":
+        return [f(x) for x in items]
+    with ThreadPoolExecutor(min(2, os.cpu_count() or 1)) as ex:
+        return list(ex.map(f, items))
+
+
 def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
                     batch: str = "parallel", threshold: float = PROFILE_DELTA, fit_point=None,
                     inward: float | None = None, gradient=None) -> Profile:
@@ -280,12 +300,7 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
     ``gradient(pr_held, z) -> (d cost / d z, model solves)`` gates the second fit (default
     :func:`cvfit.fit.profile_point_gradient`); ``inward``: default :data:`PROFILE_INWARD` (0:
     each point fitted once). See the module docstring."""
-    from . import fit as F
-
-    inward = PROFILE_INWARD if inward is None else inward
-    fit_point = F.profile_point_fit if fit_point is None else fit_point
-    gradient = F.profile_point_gradient if gradient is None else gradient
-
+    fit_point, gradient, inward = _hooks(fit_point, gradient, inward)
     lo_b, hi_b = float(pr.lower[i]), float(pr.upper[i])
     z = np.asarray(z, dtype=float)
     theta = lo_b + z[i] * (hi_b - lo_b)
@@ -367,11 +382,7 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
                     solves, better, gates, second)
 
     t0 = time.perf_counter()
-    if batch == "sequential":
-        lower, upper = side(-1), side(+1)
-    else:
-        with ThreadPoolExecutor(min(2, os.cpu_count() or 1)) as ex:
-            lower, upper = ex.map(side, (-1, +1))
+    lower, upper = _both(side, (-1, +1), batch)
     return Profile(name, lower, upper, time.perf_counter() - t0)
 
 
@@ -383,22 +394,13 @@ def check_unknown(pr, z, cost: float, i: int, half_width: float, name: str = "",
     quadratic in the unknown rises by :data:`PROFILE_DELTA` there), each point as a profile's
     (:func:`point_rise`), the two at once unless ``batch`` is ``sequential``. A point below the
     estimate's cost by :data:`PROFILE_GAIN` (relative) is a lower minimum (``better``)."""
-    from . import fit as F
-
-    inward = PROFILE_INWARD if inward is None else inward
-    fit_point = F.profile_point_fit if fit_point is None else fit_point
-    gradient = F.profile_point_gradient if gradient is None else gradient
+    fit_point, gradient, inward = _hooks(fit_point, gradient, inward)
     lo_b, hi_b = float(pr.lower[i]), float(pr.upper[i])
     z = np.asarray(z, dtype=float)
     theta = lo_b + z[i] * (hi_b - lo_b)
     vals = (float(np.clip(theta - half_width, lo_b, hi_b)), float(np.clip(theta + half_width, lo_b, hi_b)))
     t0 = time.perf_counter()
-    run = lambda v: point_rise(pr, i, v, z, cost, fit_point, gradient, inward)  # noqa: E731
-    if batch == "sequential":
-        res = [run(v) for v in vals]
-    else:
-        with ThreadPoolExecutor(min(2, os.cpu_count() or 1)) as ex:
-            res = list(ex.map(run, vals))
+    res = _both(lambda v: point_rise(pr, i, v, z, cost, fit_point, gradient, inward), vals, batch)
     better = None
     for v, (d, zv, *_rest) in zip(vals, res):
         if np.isfinite(d) and d < -PROFILE_GAIN * cost and (better is None or cost + d < better[1]):

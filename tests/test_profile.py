@@ -53,17 +53,20 @@ def _linear(seed=0):
     return A, b
 
 
+def _linear_problem():
+    """The linear model's residual, least-squares estimate, covariance, box and its bounds."""
+    A, b = _linear()
+    box = Box(jnp.array([0.1, 0.1, 0.1]), jnp.array([10.0, 10.0, 10.0]))
+    return (lambda th: A @ th - b, np.linalg.lstsq(A, b, rcond=None)[0], np.linalg.inv(A.T @ A), box,
+            np.asarray(box.lower), np.asarray(box.upper))
+
+
 @pytest.mark.parametrize("shrink", [1.0, 0.4, 3.0])
 def test_profile_of_a_linear_model_is_the_exact_interval(shrink):
     """For a linear model the profile is exactly quadratic, d(v) = (v - theta_hat)^2 / var, so
     its 95 % interval is theta_hat -+ sqrt(3.8415 var) whatever the linearised interval the
     profile starts from (here exact, 0.4x and 3x as wide)."""
-    A, b = _linear()
-    res = lambda th: A @ th - b  # noqa: E731
-    theta_hat = np.linalg.lstsq(A, b, rcond=None)[0]
-    cov = np.linalg.inv(A.T @ A)
-    box = Box(jnp.array([0.1, 0.1, 0.1]), jnp.array([10.0, 10.0, 10.0]))
-    lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+    res, theta_hat, cov, box, lo, hi = _linear_problem()
     z = (theta_hat - lo) / (hi - lo)
     cost = float(np.sum(res(theta_hat) ** 2))
     for i in range(3):
@@ -347,12 +350,7 @@ def test_the_check_keeps_a_linearised_interval_only_where_the_cost_rises_as_a_qu
     """On a linear model the cost refitted at theta_hat -+ s * 1.96 sd rises by s^2 * 3.84: the
     check keeps the interval for s = 1 and 1.2 (rises 3.84, 5.53: inside 1.92-7.68), profiles
     for s = 0.6 or 1.5 (1.38, 8.64), and calls s = 2.5 (24.0 > PROFILE_STOP) a jump."""
-    A, b = _linear()
-    res = lambda th: A @ th - b  # noqa: E731
-    theta_hat = np.linalg.lstsq(A, b, rcond=None)[0]
-    cov = np.linalg.inv(A.T @ A)
-    box = Box(jnp.array([0.1, 0.1, 0.1]), jnp.array([10.0, 10.0, 10.0]))
-    lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+    res, theta_hat, cov, box, lo, hi = _linear_problem()
     cost = float(np.sum(res(theta_hat) ** 2))
     for i in range(3):
         hw = scale * np.sqrt(P.PROFILE_DELTA * cov[i, i])
