@@ -57,13 +57,16 @@ rise falls outside :data:`CHECK_BAND` times it, the linearised interval is not t
 shape and the unknown is profiled too -- except at an end whose rise exceeds
 :data:`PROFILE_STOP` (or whose fit fails): a jump, not a curve, where the refit held off the
 estimate crossed a valve event the continuation does not follow. Such an end stays the
-linearised one (flagged); the other end is the profile's if its rise left the band. On aortic stenosis D3 seed 3 (lm from `mid`) six right-heart
-unknowns rose by 389-395 at one end, and E_rv_d's profile, cut at that jump, ended at 0.09998
-(truth 0.1) where the linearised interval (0.0986, 0.1004) held it, while the cost at the truth
-is only 19.3 above the estimate's -- so the profile point at 0.1 (+389) was no minimum. On lm's 30 D1 fits, C_SAT's linearised interval (narrower
-than +-50 %, so ``wide`` leaves it) missed the truth in 6, and its profile interval held it in
-each (``benchmarks/results/profile_stored_*_D1_lm.md``): on healthy seed 8 the cost rose by 0.80,
-not 3.84, at the linearised interval's upper end. ``all`` profiles every unknown.
+linearised one (flagged); the other end is the profile's if its rise left the band. On aortic
+stenosis D3 seed 3 (lm from `mid`) six right-heart unknowns rose by 389-395 at one end, and
+E_rv_d's profile, cut at that jump, ended at 0.09998 (truth 0.1) where the linearised interval
+(0.0986, 0.1004) held it, while the cost at the truth is only 19.3 above the estimate's -- so
+the profile point at 0.1 (+389) was no minimum. On lm's 30 D1 fits, C_SAT's linearised
+interval (narrower than +-50 %, so ``wide`` leaves it) missed the truth in 6, and its profile
+interval held it in each (``benchmarks/results/profile_stored_*_D1_lm.md``): on healthy seed 8
+the cost rose by 0.80, not 3.84, at the linearised interval's upper end
+(``benchmarks/results/profile_check_D1_lm.md``: what ``check`` changes at 14 stored D1 fits).
+``all`` profiles every unknown.
 
 A held unknown is given equal lower and upper bounds, so that ``theta_i = v`` whatever its
 scaled value: the profile's fits have the estimate's shapes and run its compiled programs.
@@ -175,7 +178,8 @@ class Check(NamedTuple):
     def to_json(self) -> dict:
         return {"points": [[float(v), None if not np.isfinite(d) else float(d)] for v, d in zip(self.values, self.rises)],
                 "expected_rise": PROFILE_DELTA, "band": [CHECK_BAND[0] * PROFILE_DELTA, CHECK_BAND[1] * PROFILE_DELTA],
-                "agrees": self.agrees, "jump": list(self.jumps), "profiled": self.profile, "fits": self.fits, "model_solves": self.solves, "seconds": self.seconds}
+                "agrees": self.agrees, "jump": list(self.jumps), "profiled": self.profile, "fits": self.fits,
+                "model_solves": self.solves, "seconds": self.seconds}
 
 
 class Profile(NamedTuple):
