@@ -55,8 +55,8 @@ at ``theta_i -+ 1.96 sd_data`` (``sd_data``: the SD due to the data alone, witho
 inputs' part), where a cost quadratic in the unknown rises by ``chi2_{1, 0.95}``; where either
 rise falls outside :data:`CHECK_BAND` times it, the linearised interval is not the cost's
 shape and the unknown is profiled too -- except at an end whose rise exceeds
-:data:`PROFILE_STOP` (or whose fit fails): a jump, not a curve, where the refit held off the
-estimate crossed a valve event the continuation does not follow. Such an end stays the
+:data:`PROFILE_STOP` (or whose fit fails): a jump, not a curve, which the refit from the
+estimate did not follow (the cost at the truth can lie far below it). Such an end stays the
 linearised one (flagged); the other end is the profile's if its rise left the band. On aortic
 stenosis D3 seed 3 (lm from `mid`) six right-heart unknowns rose by 389-395 at one end, and
 E_rv_d's profile, cut at that jump, ended at 0.09998 (truth 0.1) where the linearised interval
