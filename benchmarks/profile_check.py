@@ -56,21 +56,20 @@ def check_fit(r: dict) -> dict:
     z = (theta - lo) / (hi - lo)
     t0 = time.perf_counter()
     _, unc = E.at_estimate(pat, pr, names, theta, z, ic)
-    rows, ci = [], {}
+    rows = []
     t_checks = t_prof = 0.0
     for i, n in enumerate(names):
-        ci[n] = list(r["ci95"][n])
         if r["interval"][n] == "profile" or not np.isfinite(unc.sd[i]):
             continue
         sd_data = float(np.sqrt(max(unc.sd[i] ** 2 - unc.sd_inputs[i] ** 2, 0.0)))
         ck = P.check_unknown(pr, z, r["cost"], i, U.Z95 * sd_data, n)
         t_checks += ck.seconds
-        row = {"unknown": n, "rises": list(ck.rises), "agrees": ck.agrees, "jump": list(ck.jumps), "linearised": ci[n],
+        row = {"unknown": n, "rises": list(ck.rises), "agrees": ck.agrees, "jump": list(ck.jumps), "linearised": r["ci95"][n],
                "truth": r["truth"][n], "better": None if ck.better is None else [ck.better[0], ck.better[1]]}
         if ck.profile and ck.better is None:
             pf = P.profile_unknown(pr, z, r["cost"], i, (unc.ci_low[i], unc.ci_high[i]), n)
             t_prof += pf.seconds
-            out = {"estimate": float(theta[i]), "ci95": list(ci[n]), "flags": []}
+            out = {"estimate": float(theta[i]), "ci95": list(r["ci95"][n]), "flags": []}
             E._profiled_row(out, pf, float(lo[i]), float(hi[i]), float(unc.sd_inputs[i]))
             profile_only = list(out["ci95"])
             E._checked_row(out, ck)  # an end where the cost jumped stays linearised
