@@ -92,12 +92,17 @@ def check_ci(res: dict) -> dict:
     return ci
 
 
-def report(results: list, a, commit: str, wall: float) -> str:
-    """The markdown report of the fits checked so far."""
+def report(results: list, a) -> str:
+    """The markdown report of the fits checked so far (each fit carries the commit that checked it)."""
     names = list(results[0]["truth"])
+    commits = {}
+    for res in results:
+        commits[res["commit"]] = commits.get(res["commit"], 0) + 1
+    by_commit = ", ".join(f"{c} ({k} fits)" for c, k in commits.items())
     L = [f"# `--profile check` at the stored `wide` fits: {a.dataset} {a.method}", "",
          f"Command: `python benchmarks/profile_check.py --cases {a.cases} --dataset {a.dataset} --method {a.method} "
-         f"--seeds {a.seeds}` · {len(results)} fits done · commit {commit} · {platform.machine()} {os.cpu_count()} cores. Method: the "
+         f"--seeds {a.seeds}` (`--resume` keeps the fits already in the .json and runs the rest) · "
+         f"{len(results)} fits done · commit {by_commit} · {platform.machine()} {os.cpu_count()} cores. Method: the "
          "script's docstring (each stored estimate rebuilt; the unknowns `wide` left linearised checked at the "
          "ends of their data-only linearised interval and profiled where the cost's rise there is outside "
          "0.5-2 x 3.84).", "",
@@ -134,7 +139,8 @@ def report(results: list, a, commit: str, wall: float) -> str:
     cs = [res["checks_s"] for res in results]
     ps = [res["profiles_s"] for res in results]
     L += ["", f"Checks {np.mean(cs):.1f} s a fit ({min(cs):.1f}-{max(cs):.1f}), the profiles they called for "
-          f"{np.mean(ps):.1f} s a fit ({min(ps):.1f}-{max(ps):.1f}); wall time {wall:.0f} s."]
+          f"{np.mean(ps):.1f} s a fit ({min(ps):.1f}-{max(ps):.1f}); {sum(res['wall_s'] for res in results):.0f} s "
+          "in all (each fit's rebuild, checks and profiles)."]
     return "\n".join(L) + "\n"
 
 
@@ -145,11 +151,13 @@ def main() -> None:
     ap.add_argument("--method", default="lm")
     ap.add_argument("--seeds", default="0,1,2,3,4,5,6,7,8,9", help="comma-separated")
     ap.add_argument("--report-only", action="store_true", help="rewrite the .md from the stored .json, run nothing")
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the fits already in the .json (each with the commit that checked it), run the rest")
     a = ap.parse_args()
+    stem = ROOT / "benchmarks" / "results" / f"profile_check_{a.dataset}_{a.method}"
     if a.report_only:
-        stem = ROOT / "benchmarks" / "results" / f"profile_check_{a.dataset}_{a.method}"
         d = json.loads(stem.with_suffix(".json").read_text())
-        stem.with_suffix(".md").write_text(report(d["fits"], a, d["commit"], d.get("wall_s", float("nan"))))
+        stem.with_suffix(".md").write_text(report(_fits(d), a))
         print(stem.with_suffix(".md").read_text())
         return
     cases, seeds = a.cases.split(","), [int(s) for s in a.seeds.split(",")]
@@ -164,22 +172,31 @@ def main() -> None:
     missing = [(c, s) for c in cases for s in seeds if (c, s) not in stored]
     if missing:
         raise SystemExit(f"no stored fit under the current rules for {missing} ({a.dataset} {a.method})")
-    stem = ROOT / "benchmarks" / "results" / f"profile_check_{a.dataset}_{a.method}"
-    t_all = time.perf_counter()
+    done = {}
+    if a.resume and stem.with_suffix(".json").exists():
+        done = {(f["case"], f["seed"]): f for f in _fits(json.loads(stem.with_suffix(".json").read_text()))}
     results = []
     for c in cases:
         for s in seeds:
+            if (c, s) in done:
+                results.append(done[(c, s)])
+                continue
             res = check_fit(stored[(c, s)])
+            res["commit"] = commit
             results.append(res)
             failed = [x["unknown"] for x in res["checks"] if not x["agrees"]]
             print(f"{c} seed {s}: {len(res['checks'])} checked, profiled {failed or '-'}, {res['wall_s']:.0f} s",
                   flush=True)
-            stem.with_suffix(".json").write_text(json.dumps({"commit": commit, "fits": results,
-                                                             "wall_s": time.perf_counter() - t_all}, indent=1) + "\n")
-            # written after every fit, so that a run cut short leaves the fits it finished
-            stem.with_suffix(".md").write_text(report(results, a, commit, time.perf_counter() - t_all))
-    print(report(results, a, commit, time.perf_counter() - t_all))
+            # written after every fit (with the kept ones), so that a run cut short leaves what it finished
+            stem.with_suffix(".json").write_text(json.dumps({"fits": results}, indent=1) + "\n")
+            stem.with_suffix(".md").write_text(report(results, a))
+    print(report(results, a))
     print(f"wrote {stem.with_suffix('.md').relative_to(ROOT)}")
+
+
+def _fits(d: dict) -> list:
+    """The fits of a stored .json, each with its commit (a file of one commit names it once, at the top)."""
+    return [{"commit": d.get("commit"), **f} if "commit" not in f else f for f in d["fits"]]
 
 
 if __name__ == "__main__":
