@@ -185,7 +185,7 @@ def main() -> None:
             res["commit"] = commit
             results.append(res)
             failed = [x["unknown"] for x in res["checks"] if not x["agrees"]]
-            print(f"{c} seed {s}: {len(res['checks'])} checked, profiled {failed or '-'}, {res['wall_s']:.0f} s",
+            print(f"{c} seed {s}: {len(res['checks'])} checked, failed {failed or '-'}, {res['wall_s']:.0f} s",
                   flush=True)
             # written after every fit (with the kept ones), so that a run cut short leaves what it finished
             stem.with_suffix(".json").write_text(json.dumps({"fits": results}, indent=1) + "\n")
