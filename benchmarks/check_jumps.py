@@ -48,11 +48,8 @@ def jumps_at(r: dict, fit: dict) -> list:
     from cvfit import profile as P
     from cvfit import uncertainty as U
 
-    pat, params, pr, ic = PT.problem_of(r)
-    names = list(E.unknown_names(params, pr))
+    pat, params, pr, ic, names, theta, z = PT.at_stored(r)
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
-    theta = np.array([r["estimate"][n] for n in names])
-    z = (theta - lo) / (hi - lo)
     _, unc = E.at_estimate(pat, pr, names, theta, z, ic)
     at_est = valves(E.valve_checks(pat, pr, z))
     rows = []

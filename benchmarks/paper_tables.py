@@ -162,6 +162,19 @@ def problem_of(r: dict, pats: dict | None = None):
     return pats[f], params, pr, ic
 
 
+def at_stored(r: dict, pats: dict | None = None):
+    """Stored fit ``r`` rebuilt at its estimate: :func:`problem_of`'s (patient, parameters,
+    Problem, InitialState), then the unknowns' names, the estimate ``theta`` and its scaled point
+    ``z = (theta - lower) / (upper - lower)``."""
+    from cvfit import estimate as E
+
+    pat, params, pr, ic = problem_of(r, pats)
+    names = list(E.unknown_names(params, pr))
+    lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
+    theta = np.array([r["estimate"][n] for n in names])
+    return pat, params, pr, ic, names, theta, (theta - lo) / (hi - lo)
+
+
 def run_cell(task: dict) -> dict:
     from cvfit import estimate as E
     from cvfit import registry as reg
@@ -253,11 +266,8 @@ def reprofile_cell(task: dict) -> dict:
     task = {k: v for k, v in task.items() if k != "stored"}
     t_all = time.perf_counter()
     method = parse_method(r["method"])[0]
-    pat, params, pr, ic = problem_of(r)
-    names = list(E.unknown_names(params, pr))
+    pat, params, pr, ic, names, theta, z = at_stored(r)
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
-    theta = np.array([r["estimate"][n] for n in names])
-    z = (theta - lo) / (hi - lo)
     # a plain solve at the fit's tolerance: it differs from the stored (sensitivity-solve) cost
     # by up to ~1e-2 relative (cvfit.estimate.PLAIN_TOL_FACTOR); a check of the rebuilt point only
     rebuilt = float(E.cost(jnp.asarray(z), pr))

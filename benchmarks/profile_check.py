@@ -49,11 +49,8 @@ def check_fit(r: dict) -> dict:
     from cvfit import profile as P
     from cvfit import uncertainty as U
 
-    pat, params, pr, ic = PT.problem_of(r)
-    names = list(E.unknown_names(params, pr))
+    pat, params, pr, ic, names, theta, z = PT.at_stored(r)
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
-    theta = np.array([r["estimate"][n] for n in names])
-    z = (theta - lo) / (hi - lo)
     t0 = time.perf_counter()
     _, unc = E.at_estimate(pat, pr, names, theta, z, ic)
     rows = []

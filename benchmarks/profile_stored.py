@@ -114,11 +114,8 @@ def main() -> None:
     t_all = time.perf_counter()
     for s in seeds:
         r = stored[s]
-        pat, params, pr, ic = PT.problem_of(r)
-        names = E.unknown_names(params, pr)
+        pat, params, pr, ic, names, theta, z = PT.at_stored(r)
         lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
-        theta = np.array([r["estimate"][n] for n in names])
-        z = (theta - lo) / (hi - lo)
         c = float(E.cost(jnp.asarray(z), pr))
         _, unc = E.at_estimate(pat, pr, names, theta, z, ic)
         at_bound = [n for n, zz in zip(names, z) if min(zz, 1 - zz) < 1e-3]

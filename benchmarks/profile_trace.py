@@ -60,11 +60,7 @@ def main() -> None:
     if not recs:
         raise SystemExit(f"no stored fit under the current rules for {a.case} {a.dataset} {a.method} seed {a.seed}")
     r = recs[-1]
-    pat, params, pr, ic = PT.problem_of(r)
-    names = list(E.unknown_names(params, pr))
-    lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
-    theta = np.array([r["estimate"][n] for n in names])
-    z = (theta - lo) / (hi - lo)
+    pat, params, pr, ic, names, theta, z = PT.at_stored(r)
     _, unc = E.at_estimate(pat, pr, names, theta, z, ic)
     i = names.index(a.unknown)
     cost = r["cost"]
