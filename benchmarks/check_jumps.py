@@ -67,13 +67,10 @@ def jumps_at(r: dict, fit: dict) -> list:
                                         P.PROFILE_INWARD)
             ph = P.held(pr, i, v)
             vc = E.valve_checks(pat, ph, zv)
-            todo = [c for c in vc if c["repairable"] and c["atrium"] != x["unknown"] and c["misfit_sd"] is not None
-                    and abs(c["misfit_sd"]) > E.VALVE_T0_LIMIT]
+            # the estimate's repair (cvfit.estimate.valve_repair_start), but never through the held unknown
+            _, zr = E.valve_repair_start(ph, zv, [c for c in vc if c["atrium"] != x["unknown"]])
             repaired = after = None
-            if todo:
-                zr = zv
-                for c in todo:
-                    zr = E.valve_repaired(ph, zr, c)
+            if zr is not None:
                 zf, cf, _ = F.profile_point_fit(ph, zr)
                 repaired = cf - r["cost"] if np.isfinite(cf) else float("inf")
                 after = valves(E.valve_checks(pat, ph, np.asarray(zf)))

@@ -56,7 +56,10 @@ inputs' part), where a cost quadratic in the unknown rises by ``chi2_{1, 0.95}``
 rise falls outside :data:`CHECK_BAND` times it, the linearised interval is not the cost's
 shape and the unknown is profiled too -- except at an end whose rise exceeds
 :data:`PROFILE_STOP` (or whose fit fails): a jump, not a curve, which the refit from the
-estimate did not follow (the cost at the truth can lie far below it). Such an end stays the
+estimate did not follow (the cost at the truth can lie far below it; on the stored lm D2 / D3
+fits 133 of 168 and 128 of 128 jumped ends are the point's refit shutting the tricuspid at
+t = 0, and where the held unknown is not V_ra a valve repair and one refit bring the rise to
+3.75-4.18 at 80 of 81 and 68 of 68 -- ``benchmarks/results/check_jumps_D*_lm.md``). Such an end stays the
 linearised one (flagged); the other end is the profile's if its rise left the band. On aortic
 stenosis D3 seed 3 (lm from `mid`) six right-heart unknowns rose by 389-395 at one end, and
 E_rv_d's profile, cut at that jump, ended at 0.09998 (truth 0.1) where the linearised interval
@@ -65,7 +68,8 @@ the profile point at 0.1 (+389) was no minimum. On lm's 30 D1 fits, C_SAT's line
 interval (narrower than +-50 %, so ``wide`` leaves it) missed the truth in 6, and its profile
 interval held it in each (``benchmarks/results/profile_stored_*_D1_lm.md``): on healthy seed 8
 the cost rose by 0.80, not 3.84, at the linearised interval's upper end
-(``benchmarks/results/profile_check_D1_lm.md``: what ``check`` changes at 14 stored D1 fits).
+(``benchmarks/results/profile_check_D*_lm.md``: what ``check`` changes at the 30 stored lm fits
+of each dataset).
 ``all`` profiles every unknown.
 
 A held unknown is given equal lower and upper bounds, so that ``theta_i = v`` whatever its
