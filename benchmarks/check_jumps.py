@@ -5,14 +5,14 @@
 For each fit in ``benchmarks/results/profile_check_<dataset>_<method>.json`` (written by
 ``profile_check.py``) and each end of a check whose rise exceeded ``PROFILE_STOP`` (a *jump*: that
 end stays linearised), the stored fit is rebuilt (``paper_tables.problem_of``), the check point
-fitted again as the check fits it (:func:`cvfit.profile.point_rise`, the unknown held at its
-data-only linearised end), and at that point:
+fitted again as the check fitted it before the thirty-eighth round (:func:`cvfit.profile.point_rise`
+without its ``repair`` hook, the unknown held at its data-only linearised end), and at that point:
 
 - the atrioventricular valves at t = 0 (:func:`cvfit.estimate.valve_checks`: the model's first
   mitral / tricuspid flow against the first Doppler sample, in noise SDs) -- and at the estimate;
 - where one misses by more than ``VALVE_T0_LIMIT`` SDs and its atrium's V(0) is an unknown other
-  than the held one: the point refitted from a valve repair (:func:`cvfit.estimate.valve_repaired`,
-  what ``--valve-check repair`` does to an estimate) and its rise.
+  than the held one: the point refitted from a valve repair (:func:`cvfit.estimate.valve_repair_point`,
+  what ``--valve-check repair`` does to an estimate, and now to each profile and check point) and its rise.
 
 A jump whose repaired rise is near 3.84 is the refit's failure to reopen a valve, not the cost's
 shape: the cost's true profile there is smooth. Writes ``benchmarks/results/check_jumps_<dataset>_<method>.md``.
@@ -67,8 +67,8 @@ def jumps_at(r: dict, fit: dict) -> list:
                                         P.PROFILE_INWARD)
             ph = P.held(pr, i, v)
             vc = E.valve_checks(pat, ph, zv)
-            # the estimate's repair (cvfit.estimate.valve_repair_start), but never through the held unknown
-            _, zr = E.valve_repair_start(ph, zv, [c for c in vc if c["atrium"] != x["unknown"]])
+            # the estimate's repair, never through the held unknown (what the point fits now do themselves)
+            zr = E.valve_repair_point(pat, ph, zv, i)
             repaired = after = None
             if zr is not None:
                 zf, cf, _ = F.profile_point_fit(ph, zr)

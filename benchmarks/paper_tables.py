@@ -134,7 +134,7 @@ def profile_summary(pf: dict | None) -> dict | None:
     """What a stored fit keeps of ``cvfit estimate``'s JSON ``profile`` record (None: nothing profiled)."""
     return None if not pf or not pf.get("rounds") else {
         "profiled": pf["profiled"], "fits": pf["fits"], "seconds": pf["seconds"], "final": pf["final"],
-        **{k: pf[k] for k in ("gates", "inward_fits") if k in pf},
+        **{k: pf[k] for k in ("gates", "inward_fits", "repair_fits") if k in pf},
         "lower_minima": [x["lower_minimum"] for x in pf["rounds"] if x["lower_minimum"]],
         "cost_before": pf["rounds"][0]["cost"],
         # the `check` rule's tests at the reported estimate: name -> rises at the two ends, kept

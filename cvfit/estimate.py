@@ -23,6 +23,7 @@ adaptive solver.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import equinox as eqx
@@ -749,6 +750,20 @@ def valve_repair_start(pr: Problem, z, checks: list[dict]):
     return todo, z
 
 
+def valve_repair_point(patient: Patient, pr: Problem, z, i: int):
+    """The valve repair of a profile or check point (:func:`cvfit.profile.point_rise`), where
+    ``pr`` holds unknown ``i``: :func:`valve_repair_start`'s start at the point's end ``z``, the
+    held unknown's own atrium left out (its V(0) is the value held), or None where no valve
+    calls for it. On the stored lm D2 / D3 fits the ``check`` rule's point fits from the
+    estimate shut the tricuspid at t = 0 at 133 of 168 and 128 of 128 ends where the cost
+    jumped (rises 310-418); from this start, those not held at V_ra rose 3.75-4.18 and
+    3.82-3.89 (``benchmarks/results/check_jumps_D*_lm.md``)."""
+    k = pr.lower.shape[0]
+    checks = [c for c in valve_checks(patient, pr, z)
+              if not (c["repairable"] and k - len(pr.volumes) + pr.volumes.index(c["atrium"]) == i)]
+    return valve_repair_start(pr, z, checks)[1]
+
+
 #: Coordinate scan after the fit (``--scan``, docs/model.md 22e). The cost has cliffs where a
 #: valve opens or closes across a sample time: one flow sample jumps between ~0 and the
 #: opening flow. A fit can stop on a plateau beside one: on healthy D2 seed 6, lm and adam-lbfgs
@@ -931,13 +946,15 @@ def check_profile_rule(rule: str, names, weights: str):
 
 
 def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: InitialState, rule, method: str,
-             batch: str = "parallel") -> dict:
+             batch: str = "parallel", valve_check: str = "repair") -> dict:
     """Profile-likelihood intervals (:mod:`cvfit.profile`) of the unknowns ``rule`` picks at the
     estimate ``z`` (noise weights only). Where a profile finds a point below the estimate's cost
     by :data:`cvfit.profile.PROFILE_GAIN`, the method's last stage refits every unknown from
     there, the estimate moves to it (its intervals computed again) and the profiles start over,
     at most :data:`cvfit.profile.PROFILE_ROUNDS` times; the valve check, scan and release are
-    not run again. Returns a dict: ``record`` (the JSON ``profile``: None when nothing was
+    not run again. Under ``valve_check`` ``repair`` each profile or check point whose fit ends
+    with an atrioventricular valve wrong at t = 0 is fitted again from a valve repair
+    (:func:`valve_repair_point`), the lower cost kept. Returns a dict: ``record`` (the JSON ``profile``: None when nothing was
     profiled), ``final`` (name -> Profile of the reported estimate), ``checks`` (name -> Check of
     the ``check`` rule's tests there, :func:`cvfit.profile.check_unknown`: an unknown whose
     check fails is profiled too), ``moved`` and, if so, the
@@ -954,7 +971,8 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
             out["record"] = {"rule": rule, "profiled": [], "skipped": "range weights: the cost is no chi-square"}
         return out
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
-    rounds, solves, fits, gates, inward_fits = [], 0, 0, 0, 0
+    repair = functools.partial(valve_repair_point, patient) if valve_check == "repair" else None
+    rounds, solves, fits, gates, inward_fits, repair_fits = [], 0, 0, 0, 0, 0
     for rnd in range(P.PROFILE_ROUNDS + 1):
         theta = lo + z * (hi - lo)
         wide = ~np.isfinite(unc.sd) | (uncertainty.Z95 * unc.sd > uncertainty.REL_WIDTH * np.abs(theta))
@@ -966,23 +984,25 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
         for kind, i in [("profile", j) for j in todo] + [("check", j) for j in to_check]:
             if kind == "check":
                 sd_data = float(np.sqrt(max(unc.sd[i] ** 2 - unc.sd_inputs[i] ** 2, 0.0)))
-                ck = P.check_unknown(pr, z, cost, i, uncertainty.Z95 * sd_data, names[i], batch)
+                ck = P.check_unknown(pr, z, cost, i, uncertainty.Z95 * sd_data, names[i], batch, repair=repair)
                 checks[names[i]] = ck
                 out["profile_s"] += ck.seconds
                 solves, fits = solves + ck.solves, fits + ck.fits
                 gates, inward_fits = gates + ck.gates, inward_fits + ck.inward_fits
+                repair_fits += ck.repair_fits
                 if ck.better is not None:
                     better = (i, ck.better)
                     break
                 if not ck.profile:  # it agrees, or an end off the band is a jump: linearised (flagged)
                     continue
-            pf = P.profile_unknown(pr, z, cost, i, (unc.ci_low[i], unc.ci_high[i]), names[i], batch)
+            pf = P.profile_unknown(pr, z, cost, i, (unc.ci_low[i], unc.ci_high[i]), names[i], batch, repair=repair)
             done[names[i]] = pf
             out["profile_s"] += pf.seconds
             solves += pf.lower.solves + pf.upper.solves
             fits += pf.lower.fits + pf.upper.fits
             gates += pf.lower.gates + pf.upper.gates
             inward_fits += pf.lower.inward_fits + pf.upper.inward_fits
+            repair_fits += pf.lower.repair_fits + pf.upper.repair_fits
             if pf.better is not None:
                 better = (i, pf.better)
                 break  # the others are profiled from the lower minimum
@@ -1015,7 +1035,8 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
     out["record"] = {
         "rule": rule if isinstance(rule, str) else ",".join(rule), "threshold": P.PROFILE_DELTA,
         "profiled": list(out["final"]), "rounds": rounds, "fits": fits, "model_solves": solves,
-        "gates": gates, "inward_fits": inward_fits, "seconds": out["profile_s"],
+        "gates": gates, "inward_fits": inward_fits, "valve_repair": repair is not None, "repair_fits": repair_fits,
+        "seconds": out["profile_s"],
         "checked": list(out["checks"]), "final": final,
         "note": None if final else ("the last round's profile found a lower minimum: the estimate moved there and "
                                     "its intervals are the linearised ones"),
@@ -1325,7 +1346,7 @@ def _estimate_once(patient: Patient, params, method: str, start: str = "nominal"
     ys, unc = at_estimate(patient, pr, names, theta, z, ic)
     at_estimate_time = time.perf_counter() - t_s
     # the profiles of the unknowns the rule picks; a lower minimum one finds is refitted from
-    prof = profiles(patient, pr, names, z, final_cost, ys, unc, ic, profile_rule, method, batch)
+    prof = profiles(patient, pr, names, z, final_cost, ys, unc, ic, profile_rule, method, batch, valve_check)
     if prof["moved"]:
         z, final_cost, ys, unc = prof["z"], prof["cost"], prof["ys"], prof["unc"]
         theta = lo + z * (hi - lo)

@@ -138,6 +138,7 @@ class Side(NamedTuple):
     better: tuple | None  # (value, cost, z) of a point below the estimate's cost by PROFILE_GAIN
     gates: int = 0  # gradient gates evaluated (PROFILE_INWARD: a fit ended near a bound)
     inward_fits: int = 0  # points fitted a second time, from the inward start
+    repair_fits: int = 0  # points fitted again from a valve repair (an atrioventricular valve wrong at t = 0)
 
 
 class Check(NamedTuple):
@@ -154,6 +155,7 @@ class Check(NamedTuple):
     seconds: float
     gates: int = 0
     inward_fits: int = 0
+    repair_fits: int = 0
 
     @property
     def agrees(self) -> bool:
@@ -183,7 +185,7 @@ class Check(NamedTuple):
         return {"points": [[float(v), None if not np.isfinite(d) else float(d)] for v, d in zip(self.values, self.rises)],
                 "expected_rise": PROFILE_DELTA, "band": [CHECK_BAND[0] * PROFILE_DELTA, CHECK_BAND[1] * PROFILE_DELTA],
                 "agrees": self.agrees, "jump": list(self.jumps), "profiled": self.profile, "fits": self.fits,
-                "model_solves": self.solves, "seconds": self.seconds}
+                "model_solves": self.solves, "repair_fits": self.repair_fits, "seconds": self.seconds}
 
 
 class Profile(NamedTuple):
@@ -213,6 +215,7 @@ class Profile(NamedTuple):
             "model_solves": self.lower.solves + self.upper.solves,
             "gates": self.lower.gates + self.upper.gates,
             "inward_fits": self.lower.inward_fits + self.upper.inward_fits,
+            "repair_fits": self.lower.repair_fits + self.upper.repair_fits,
             "seconds": self.seconds,
         }
 
@@ -252,11 +255,14 @@ def _uncoord(x, positive: bool):
     return float(np.exp(x)) if positive else float(x)
 
 
-def point_rise(pr, i: int, v: float, zw, cost: float, fit_point, gradient, inward: float):
+def point_rise(pr, i: int, v: float, zw, cost: float, fit_point, gradient, inward: float, repair=None):
     """One profile point, ``theta_i = v``: the others fitted from ``zw`` by ``fit_point`` (again
     from the inward start where :data:`PROFILE_INWARD`'s rule asks, the lower cost kept; module
-    docstring). Returns (rise of its cost above ``cost`` -- inf if the fits failed --, its
-    scaled point, model solves, gradient gates evaluated, second fits)."""
+    docstring); then, where ``repair(pr_held, z, i)`` returns a start (an atrioventricular valve
+    wrong at t = 0 at the point's end, its atrium's V(0) set from the valve law:
+    :func:`cvfit.estimate.valve_repair_point`), once more from it, the lower cost kept. Returns
+    (rise of its cost above ``cost`` -- inf if the fits failed --, its scaled point, model
+    solves, gradient gates evaluated, inward second fits, repair fits)."""
     ph = held(pr, i, v)
     zv, c, n = fit_point(ph, zw)
     zv = np.asarray(zv, dtype=float)
@@ -275,7 +281,14 @@ def point_rise(pr, i: int, v: float, zw, cost: float, fit_point, gradient, inwar
         n += m
         if cg < c or not np.isfinite(c):
             zv, c = np.asarray(zg, dtype=float), cg
-    return (c - cost if np.isfinite(c) else float("inf")), zv, n, gates, int(zi is not None)
+    zr = repair(ph, zv, i) if repair is not None and np.isfinite(c) else None
+    if zr is not None:  # a valve shut (or open) at t = 0 that the data say is not
+        zg, cg, m = fit_point(ph, zr)
+        n += m
+        if cg < c:
+            zv, c = np.asarray(zg, dtype=float), cg
+    return ((c - cost if np.isfinite(c) else float("inf")), zv, n, gates, int(zi is not None),
+            int(zr is not None))
 
 
 def _hooks(fit_point, gradient, inward):
@@ -300,14 +313,16 @@ def _both(f, items, batch: str) -> list:
 
 def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
                     batch: str = "parallel", threshold: float = PROFILE_DELTA, fit_point=None,
-                    inward: float | None = None, gradient=None) -> Profile:
+                    inward: float | None = None, gradient=None, repair=None) -> Profile:
     """The profile of unknown ``i`` of problem ``pr`` (bounds as built, not held) at the scaled
     estimate ``z`` of cost ``cost``; ``linear_interval`` (lo, hi): the linearised 95 % interval,
     where each side's first point goes. ``fit_point(pr_held, z0) -> (z, cost, model solves)``
     fits the others with unknown ``i`` held (default :func:`cvfit.fit.profile_point_fit`);
     ``gradient(pr_held, z) -> (d cost / d z, model solves)`` gates the second fit (default
     :func:`cvfit.fit.profile_point_gradient`); ``inward``: default :data:`PROFILE_INWARD` (0:
-    each point fitted once). See the module docstring."""
+    each point fitted once); ``repair(pr_held, z, i) -> z0 | None``: a start to fit a point
+    again from, where its end has a valve wrong at t = 0 (None: never; :func:`point_rise`). See
+    the module docstring."""
     fit_point, gradient, inward = _hooks(fit_point, gradient, inward)
     lo_b, hi_b = float(pr.lower[i]), float(pr.upper[i])
     z = np.asarray(z, dtype=float)
@@ -317,7 +332,7 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
     gain = PROFILE_GAIN * cost
 
     def fit_at(v, zw):
-        return point_rise(pr, i, v, zw, cost, fit_point, gradient, inward)
+        return point_rise(pr, i, v, zw, cost, fit_point, gradient, inward, repair)
 
     def side(sign: int) -> Side:
         first = float(np.clip(linear_interval[0] if sign < 0 else linear_interval[1], lo_b, hi_b))
@@ -325,14 +340,14 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
         seq = sorted({v for v in [first, *map(float, grid)] if sign * (v - theta) > 1e-9 * abs(theta)},
                      key=lambda v: sign * (v - theta))
         vals, rises, zs = [theta], [0.0], [z]
-        fits = solves = gates = second = 0
+        fits = solves = gates = second = repairs = 0
         better = None
 
         def probe(v, zw):
             """One profile point: fitted from ``zw``, recorded, kept if it is a lower minimum."""
-            nonlocal fits, solves, gates, second, better
-            d, zv, n, ng, n2 = fit_at(v, zw)
-            fits, solves, gates, second = fits + 1, solves + n, gates + ng, second + n2
+            nonlocal fits, solves, gates, second, repairs, better
+            d, zv, n, ng, n2, nr = fit_at(v, zw)
+            fits, solves, gates, second, repairs = fits + 1, solves + n, gates + ng, second + n2, repairs + nr
             vals.append(v), rises.append(d), zs.append(zv)
             if np.isfinite(d) and d < -gain and (better is None or d < better[1] - cost):
                 better = (v, cost + d, zv)
@@ -350,7 +365,7 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
         dip = any(not (np.isfinite(d) and d <= threshold) for d in rises[:jo])
         if jo == len(rises) - 1:  # below the threshold up to the bound (the grid's last point)
             return Side(vals[1:], rises[1:], lo_b if sign < 0 else hi_b, False, dip, fits, solves, better, gates,
-                        second)
+                        second, repairs)
         a, b = jo, jo + 1
         va, da, za = vals[a], rises[a], zs[a]
         vb, db = vals[b], rises[b]
@@ -387,7 +402,7 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
         end = at(fraction(last=True))
         order = np.argsort([sign * (v - theta) for v in vals[1:]])
         return Side([vals[1:][j] for j in order], [rises[1:][j] for j in order], float(end), True, dip, fits,
-                    solves, better, gates, second)
+                    solves, better, gates, second, repairs)
 
     t0 = time.perf_counter()
     lower, upper = _both(side, (-1, +1), batch)
@@ -395,26 +410,28 @@ def profile_unknown(pr, z, cost: float, i: int, linear_interval, name: str = "",
 
 
 def check_unknown(pr, z, cost: float, i: int, half_width: float, name: str = "", batch: str = "parallel",
-                  fit_point=None, gradient=None, inward: float | None = None) -> Check:
+                  fit_point=None, gradient=None, inward: float | None = None, repair=None) -> Check:
     """The ``check`` rule's test of unknown ``i``'s linearised interval at the scaled estimate
     ``z`` of cost ``cost``: the others fitted with ``theta_i`` held at ``theta_i -+ half_width``
     (clipped to the bounds; ``half_width`` = 1.96 x the SD due to the data alone, so that a cost
     quadratic in the unknown rises by :data:`PROFILE_DELTA` there), each point as a profile's
-    (:func:`point_rise`), the two at once unless ``batch`` is ``sequential``. A point below the
-    estimate's cost by :data:`PROFILE_GAIN` (relative) is a lower minimum (``better``)."""
+    (:func:`point_rise`, ``repair`` as there), the two at once unless ``batch`` is ``sequential``.
+    A point below the estimate's cost by :data:`PROFILE_GAIN` (relative) is a lower minimum
+    (``better``)."""
     fit_point, gradient, inward = _hooks(fit_point, gradient, inward)
     lo_b, hi_b = float(pr.lower[i]), float(pr.upper[i])
     z = np.asarray(z, dtype=float)
     theta = lo_b + z[i] * (hi_b - lo_b)
     vals = (float(np.clip(theta - half_width, lo_b, hi_b)), float(np.clip(theta + half_width, lo_b, hi_b)))
     t0 = time.perf_counter()
-    res = _both(lambda v: point_rise(pr, i, v, z, cost, fit_point, gradient, inward), vals, batch)
+    res = _both(lambda v: point_rise(pr, i, v, z, cost, fit_point, gradient, inward, repair), vals, batch)
     better = None
     for v, (d, zv, *_rest) in zip(vals, res):
         if np.isfinite(d) and d < -PROFILE_GAIN * cost and (better is None or cost + d < better[1]):
             better = (v, cost + d, zv)
-    return Check(name, vals, tuple(float(r[0]) for r in res), 2 + sum(r[4] for r in res), sum(r[2] for r in res),
-                 better, time.perf_counter() - t0, sum(r[3] for r in res), sum(r[4] for r in res))
+    return Check(name, vals, tuple(float(r[0]) for r in res), 2 + sum(r[4] + r[5] for r in res),
+                 sum(r[2] for r in res), better, time.perf_counter() - t0, sum(r[3] for r in res),
+                 sum(r[4] for r in res), sum(r[5] for r in res))
 
 
 def check_profile(rule: str, names) -> tuple[str, ...] | str:

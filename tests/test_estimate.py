@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import subprocess
 import sys
@@ -122,6 +123,36 @@ def test_valve_repair_takes_a_fit_out_of_the_closed_tricuspid_minimum(noisy_d2, 
     print_estimate(r)  # ... and reports the repair
     err = " ".join(capsys.readouterr().err.split())
     assert "t = 0 valve repair (ti)" in err and "adopted" in err and "! t = 0" not in err
+
+
+def test_a_profile_point_refit_that_keeps_the_tricuspid_shut_is_repaired(noisy_d2, lm_mid_no_repair):
+    """The fit of `lm_mid_no_repair` ends with the tricuspid shut at t = 0 (cost 0.1059, a local
+    minimum). A profile point fitted from there (E_rv_d held at its estimate) stays in it: rise
+    ~0. With the point repair (:func:`valve_repair_point`, what ``--valve-check repair`` gives the
+    profiles and checks) it is fitted again from V_ra(0) set by the valve law and falls below the
+    estimate's cost (the estimate's own repair reaches 0.0663), its t = 0 tricuspid flow within
+    noise. Held at V_ra itself, the repair has nothing to set: no start."""
+    from cvfit import profile as P
+
+    r0 = lm_mid_no_repair
+    pr, _ = E.build_problem(noisy_d2, PARAMS, weights="range")
+    names = list(r0["estimated"])
+    lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
+    z = (np.array([x["estimate"] for x in r0["parameters"]]) - lo) / (hi - lo)
+    i = names.index("E_rv_d")
+    v = float(lo[i] + z[i] * (hi[i] - lo[i]))
+    repair = functools.partial(E.valve_repair_point, noisy_d2)
+    d0, _, _, _, _, n0 = P.point_rise(pr, i, v, z, r0["cost"], F.profile_point_fit, F.profile_point_gradient, 0.0)
+    assert n0 == 0 and abs(d0) < 1e-3 * r0["cost"], d0
+    d1, z1, _, _, _, n1 = P.point_rise(pr, i, v, z, r0["cost"], F.profile_point_fit, F.profile_point_gradient, 0.0,
+                                       repair)
+    assert n1 == 1 and r0["cost"] + d1 < r0["cost_at_truth"] < r0["cost"], (d1, r0["cost_at_truth"])
+    ph = P.held(pr, i, v)
+    ti = _check(noisy_d2, ph, np.asarray(z1), "ti")
+    assert abs(ti["misfit_sd"]) < E.VALVE_T0_LIMIT, ti
+    j = names.index("V_ra")
+    assert E.valve_repair_point(noisy_d2, ph, z, i) is not None
+    assert E.valve_repair_point(noisy_d2, P.held(pr, j, float(lo[j] + z[j] * (hi[j] - lo[j]))), z, j) is None
 
 
 def test_gradient_and_jacobian_match_finite_differences(noisy_d2):

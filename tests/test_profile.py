@@ -389,12 +389,15 @@ def test_the_check_rule_profiles_the_unknowns_whose_check_fails(monkeypatch):
     profiled, checked = [], {}
     side = P.Side([0.0], [5.0], 0.0, True, False, 1, 1, None)
 
-    def fake_profile(pr, z, cost, i, lin, name="", batch="parallel"):
-        profiled.append(name)
+    repairs = []
+
+    def fake_profile(pr, z, cost, i, lin, name="", batch="parallel", repair=None):
+        profiled.append(name), repairs.append(repair)
         return P.Profile(name, side, side, 0.5)
 
-    def fake_check(pr, z, cost, i, hw, name="", batch="parallel"):
+    def fake_check(pr, z, cost, i, hw, name="", batch="parallel", repair=None):
         checked[name] = hw
+        repairs.append(repair)
         rises = {"b": (3.8, 3.8), "c": (0.8, 0.8), "d": (3.9, 390.0)}[name]
         return P.Check(name, (-hw, hw), rises, 2, 2, None, 0.25)
 
@@ -406,6 +409,9 @@ def test_the_check_rule_profiles_the_unknowns_whose_check_fails(monkeypatch):
                         np.eye(4), [[], [], [], []], "stated", np.array([0.0, 0.06, 0.0, 0.0]))
     out = E.profiles(None, pr, names, np.full(4, 0.5), 100.0, None, unc, None, "check", "lm")
     assert profiled == ["a", "c"] and list(out["checks"]) == ["b", "c", "d"]  # d: a jump, kept linearised
+    # the default --valve-check repair hands every point fit the valve repair (cvfit.estimate.valve_repair_point)
+    assert all(r.func is E.valve_repair_point for r in repairs) and len(repairs) == 5
+    assert out["record"]["valve_repair"] is True and out["record"]["repair_fits"] == 0
     assert checked["b"] == pytest.approx(U.Z95 * 0.08) and checked["c"] == pytest.approx(U.Z95 * 0.2)
     rec = out["record"]
     assert rec["profiled"] == ["a", "c"] and rec["checked"] == ["b", "c", "d"] and rec["fits"] == 2 + 2 + 2 + 2 + 2
@@ -421,6 +427,58 @@ def test_the_check_rule_profiles_the_unknowns_whose_check_fails(monkeypatch):
     assert row["ci95"] == [4.5, 5.2] and row["linearised_ends"] == ["upper"] and "upper end linearised" in row["flags"][0]
     assert row["linearised_check"]["jump"] == [False, True]
     # `wide` checks nothing
-    profiled.clear(), checked.clear()
+    profiled.clear(), checked.clear(), repairs.clear()
     out = E.profiles(None, pr, names, np.full(4, 0.5), 100.0, None, unc, None, "wide", "lm")
     assert profiled == ["a"] and not checked and out["record"]["checked"] == [] and check_lines(out["record"]) == []
+    # --valve-check report: the points are fitted once (no repair)
+    repairs.clear()
+    out = E.profiles(None, pr, names, np.full(4, 0.5), 100.0, None, unc, None, "wide", "lm", valve_check="report")
+    assert repairs == [None] and out["record"]["valve_repair"] is False
+
+
+def _stuck_fit(res):
+    """A ``fit_point`` that does not move: the cost of ``res`` at its start (a fit stuck where it
+    began, as a point fit that shut a valve stays shut)."""
+    def fit_point(box, z0):
+        lo, hi = np.asarray(box.lower), np.asarray(box.upper)
+        return np.asarray(z0, dtype=float), float(np.sum(res(lo + np.asarray(z0) * (hi - lo)) ** 2)), 1
+
+    return fit_point
+
+
+def test_a_point_fit_is_fitted_again_from_the_valve_repair_and_the_lower_cost_kept():
+    """point_rise with a ``repair`` hook: where the hook gives a start the point is fitted again
+    from it and the lower cost kept (counted in ``repair_fits``); where the start's fit is higher
+    the first fit stands; a hook returning None, or none, adds no fit; the held unknown is passed."""
+    res, theta_hat, cov, box, lo, hi = _linear_problem()
+    z = (theta_hat - lo) / (hi - lo)
+    cost = float(np.sum(res(theta_hat) ** 2))
+    fit = _stuck_fit(res)
+    v = theta_hat[0] + 0.1
+    seen = []
+
+    def to(target):
+        def repair(ph, zv, i):
+            seen.append((i, float(ph.lower[i]), float(ph.upper[i])))
+            return None if target is None else (target - lo) / (hi - lo)
+        return repair
+
+    d0, z0, n0, _, _, r0 = P.point_rise(box, 0, v, z, cost, fit, None, 0.0)
+    assert r0 == 0 and n0 == 1 and d0 > 0
+    better = theta_hat.copy()
+    better[0] = v
+    better[1:] = theta_hat[1:] - cov[1:, 0] / cov[0, 0] * (theta_hat[0] - v)  # the others' conditional optimum
+    d1, z1, n1, _, _, r1 = P.point_rise(box, 0, v, z, cost, fit, None, 0.0, to(better))
+    assert r1 == 1 and n1 == 2 and d1 < d0 and seen[-1] == (0, v, v)
+    np.testing.assert_allclose(z1, (better - lo) / (hi - lo))
+    np.testing.assert_allclose(d1, 0.1 ** 2 / cov[0, 0], rtol=1e-8)  # the exact profile's rise
+    worse = theta_hat + 1.0
+    d2, z2, n2, _, _, r2 = P.point_rise(box, 0, v, z, cost, fit, None, 0.0, to(worse))
+    assert r2 == 1 and n2 == 2 and d2 == d0 and np.array_equal(z2, z0)
+    d3, _, n3, _, _, r3 = P.point_rise(box, 0, v, z, cost, fit, None, 0.0, to(None))
+    assert r3 == 0 and n3 == 1 and d3 == d0
+    # through a profile and a check: the repair fits are counted
+    pf = P.profile_unknown(box, z, cost, 0, (v - 0.2, v), fit_point=fit, inward=0.0, repair=to(None), batch="sequential")
+    assert pf.lower.repair_fits == pf.upper.repair_fits == 0 and pf.to_json()["repair_fits"] == 0
+    ck = P.check_unknown(box, z, cost, 0, 0.1, fit_point=fit, inward=0.0, repair=to(better), batch="sequential")
+    assert ck.repair_fits == 2 and ck.fits == 4 and ck.to_json()["repair_fits"] == 2
