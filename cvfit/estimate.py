@@ -689,7 +689,7 @@ def valve_checks(patient: Patient, pr: Problem, z) -> list[dict]:
     dp = av_pressure_differences(p, x0)
     r = None
     out = []
-    for chan, valve, up, _ in todo:
+    for chan, valve, up, down in todo:
         c = patient.channels[chan]
         q_model = float(F[_VALVES.index(valve)])
         sd = c.noise_sd
@@ -705,17 +705,19 @@ def valve_checks(patient: Patient, pr: Problem, z) -> list[dict]:
                     "measured": float(c.values[0]),
                     "noise_sd": sd, "noise_sd_from": how,
                     "misfit_sd": (q_model - float(c.values[0])) / sd if sd > 0 else None,
-                    "atrium": f"V_{up}", "repairable": f"V_{up}" in pr.volumes})
+                    "atrium": f"V_{up}", "ventricle": f"V_{down}", "repairable": f"V_{up}" in pr.volumes})
     return out
 
 
-def valve_repaired(pr: Problem, z, check: dict) -> np.ndarray:
+def valve_repaired(pr: Problem, z, check: dict, through: str = "atrium") -> np.ndarray:
     """``z`` with the atrium's V(0) set so that the valve law at t = 0 gives the measured flow
     ``q``: ``P_a(0) = P_v(0) + dP``, ``dP = (q / (CQ AR_max))^2`` for ``q >= 0``, ``-(q / (CQ
     AR_min))^2`` for a leaking valve (AR_min > 0), and for a competent one (no backward flow)
     the present pressure difference mirrored to the closed side; then ``V_a(0) = V_a0 + (P_a(0)
-    - P_0) / e_a(0)`` (eq. 1, linear in V_a), clipped to its bounds. (The exact square root is
-    inverted; the model's regularised one differs by < (delta / dP)^2 / 4.)"""
+    - P_0) / e_a(0)`` (eq. 1, linear in V_a), clipped to its bounds. ``through="ventricle"``
+    sets the ventricle's V(0) instead, ``P_v(0) = P_a(0) - dP`` (a profile point that holds the
+    atrium's V(0): :func:`valve_repair_point`). (The exact square root is inverted; the model's
+    regularised one differs by < (delta / dP)^2 / 4.)"""
     z = np.array(z, dtype=float)
     p, x0 = point(jnp.asarray(z), pr)
     P_ch, _ = model.pressures_and_flows(0.0, x0, p)
@@ -731,8 +733,11 @@ def valve_repaired(pr: Problem, z, check: dict) -> np.ndarray:
         dp = -((q / (cq * P(f"AR_{valve}_min"))) ** 2)
     else:
         dp = -abs(av_pressure_differences(p, x0)[valve])
-    V = P(f"V_{up}0") + (float(P_ch[iv]) + dp - P("P_0")) / e[ia]
-    j = pr.lower.shape[0] - len(pr.volumes) + pr.volumes.index(check["atrium"])  # volumes come last in z
+    if through == "atrium":
+        V, name = P(f"V_{up}0") + (float(P_ch[iv]) + dp - P("P_0")) / e[ia], check["atrium"]
+    else:
+        V, name = P(f"V_{down}0") + (float(P_ch[ia]) - dp - P("P_0")) / e[iv], f"V_{down}"
+    j = pr.lower.shape[0] - len(pr.volumes) + pr.volumes.index(name)  # volumes come last in z
     lo, hi = float(pr.lower[j]), float(pr.upper[j])
     z[j] = np.clip((V - lo) / (hi - lo), Z_EPS, 1 - Z_EPS)
     return z
@@ -752,16 +757,26 @@ def valve_repair_start(pr: Problem, z, checks: list[dict]):
 
 def valve_repair_point(patient: Patient, pr: Problem, z, i: int):
     """The valve repair of a profile or check point (:func:`cvfit.profile.point_rise`), where
-    ``pr`` holds unknown ``i``: :func:`valve_repair_start`'s start at the point's end ``z``, the
-    held unknown's own atrium left out (its V(0) is the value held), or None where no valve
-    calls for it. On the stored lm D2 / D3 fits the ``check`` rule's point fits from the
-    estimate shut the tricuspid at t = 0 at 133 of 168 and 128 of 128 ends where the cost
-    jumped (rises 310-418); from this start, those not held at V_ra rose 3.75-4.18 and
-    3.82-3.89 (``benchmarks/results/check_jumps_D*_lm.md``)."""
+    ``pr`` holds unknown ``i``: ``z`` with each atrioventricular valve whose t = 0 flow misses
+    its channel's first sample by more than :data:`VALVE_T0_LIMIT` noise SDs (:func:`valve_checks`)
+    repaired by :func:`valve_repaired` -- through its atrium's V(0), or, where that is the held
+    unknown, its ventricle's (the valve law fixes their pressure difference, not which of the two
+    moves) -- or None where no valve calls for it or neither V(0) is a free unknown. On the
+    stored lm D2 / D3 fits the ``check`` rule's point fits from the estimate shut the tricuspid at
+    t = 0 at 133 of 168 and 128 of 128 ends where the cost jumped (rises 310-418); from the
+    atrium's repair, those not held at V_ra rose 3.75-4.18 and 3.82-3.89
+    (``benchmarks/results/check_jumps_D*_lm.md``); held at V_ra, healthy D2 seed 0's two ends
+    rose 332.3 / 351.1 without a repair and 3.87 / 3.83 from V_rv's."""
     k = pr.lower.shape[0]
-    checks = [c for c in valve_checks(patient, pr, z)
-              if not (c["repairable"] and k - len(pr.volumes) + pr.volumes.index(c["atrium"]) == i)]
-    return valve_repair_start(pr, z, checks)[1]
+    free = lambda name: name in pr.volumes and k - len(pr.volumes) + pr.volumes.index(name) != i  # noqa: E731
+    out = None
+    for c in valve_checks(patient, pr, z):
+        if c["misfit_sd"] is None or abs(c["misfit_sd"]) <= VALVE_T0_LIMIT:
+            continue
+        through = "atrium" if free(c["atrium"]) else "ventricle" if free(c["ventricle"]) else None
+        if through is not None:
+            out = valve_repaired(pr, z if out is None else out, c, through)
+    return out
 
 
 #: Coordinate scan after the fit (``--scan``, docs/model.md 22e). The cost has cliffs where a

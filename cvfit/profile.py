@@ -57,10 +57,18 @@ rise falls outside :data:`CHECK_BAND` times it, the linearised interval is not t
 shape and the unknown is profiled too -- except at an end whose rise exceeds
 :data:`PROFILE_STOP` (or whose fit fails): a jump, not a curve, which the refit from the
 estimate did not follow (the cost at the truth can lie far below it; on the stored lm D2 / D3
-fits 133 of 168 and 128 of 128 jumped ends are the point's refit shutting the tricuspid at
-t = 0, and where the held unknown is not V_ra a valve repair and one refit bring the rise to
+fits 133 of 168 and 128 of 128 jumped ends were the point's refit shutting the tricuspid at
+t = 0, and where the held unknown is not V_ra a valve repair and one refit brought the rise to
 3.75-4.18 at 80 of 81 and 68 of 68 -- ``benchmarks/results/check_jumps_D*_lm.md``). Such an end stays the
-linearised one (flagged); the other end is the profile's if its rise left the band. On aortic
+linearised one (flagged); the other end is the profile's if its rise left the band.
+
+**A valve wrong at t = 0** (``repair``, :func:`point_rise`). So under ``cvfit estimate``'s
+default ``--valve-check repair`` every profile and check point whose fit ends with an
+atrioventricular valve's t = 0 flow more than 4 noise SDs off its first Doppler sample is
+fitted again from that valve repaired (:func:`cvfit.estimate.valve_repair_point`: its atrium's
+V(0) set from the valve law, or its ventricle's where the atrium's is the held unknown), the
+lower cost kept (``repair_fits``). It costs one check of the valves (no solve) a point, and a
+fit where a valve is wrong; D1 (no flow channels) never calls it. On aortic
 stenosis D3 seed 3 (lm from `mid`) six right-heart unknowns rose by 389-395 at one end, and
 E_rv_d's profile, cut at that jump, ended at 0.09998 (truth 0.1) where the linearised interval
 (0.0986, 0.1004) held it, while the cost at the truth is only 19.3 above the estimate's -- so

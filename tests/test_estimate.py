@@ -131,7 +131,8 @@ def test_a_profile_point_refit_that_keeps_the_tricuspid_shut_is_repaired(noisy_d
     ~0. With the point repair (:func:`valve_repair_point`, what ``--valve-check repair`` gives the
     profiles and checks) it is fitted again from V_ra(0) set by the valve law and falls below the
     estimate's cost (the estimate's own repair reaches 0.0663), its t = 0 tricuspid flow within
-    noise. Held at V_ra itself, the repair has nothing to set: no start."""
+    noise. Held at V_ra itself, the repair goes through V_rv(0) instead, and gives the same flow;
+    where the valves are right there is nothing to repair."""
     from cvfit import profile as P
 
     r0 = lm_mid_no_repair
@@ -150,9 +151,16 @@ def test_a_profile_point_refit_that_keeps_the_tricuspid_shut_is_repaired(noisy_d
     ph = P.held(pr, i, v)
     ti = _check(noisy_d2, ph, np.asarray(z1), "ti")
     assert abs(ti["misfit_sd"]) < E.VALVE_T0_LIMIT, ti
-    j = names.index("V_ra")
-    assert E.valve_repair_point(noisy_d2, ph, z, i) is not None
-    assert E.valve_repair_point(noisy_d2, P.held(pr, j, float(lo[j] + z[j] * (hi[j] - lo[j]))), z, j) is None
+    assert E.valve_repair_point(noisy_d2, ph, np.asarray(z1), i) is None  # nothing left to repair
+    j, jv = names.index("V_ra"), names.index("V_rv")
+    z_a = E.valve_repair_point(noisy_d2, ph, z, i)  # through the atrium: V_ra(0) alone moves
+    assert np.flatnonzero(z_a != z).tolist() == [j]
+    pj = P.held(pr, j, float(lo[j] + z[j] * (hi[j] - lo[j])))
+    z_v = E.valve_repair_point(noisy_d2, pj, z, j)  # V_ra held: through the ventricle, V_rv(0) alone moves
+    assert np.flatnonzero(z_v != z).tolist() == [jv]
+    for zz, pp in ((z_a, ph), (z_v, pj)):
+        ti = _check(noisy_d2, pp, zz, "ti")
+        assert abs(ti["model_flow"] - ti["measured"]) < 0.1 * ti["noise_sd"], ti
 
 
 def test_gradient_and_jacobian_match_finite_differences(noisy_d2):
