@@ -16,6 +16,12 @@ Prints and writes ``benchmarks/results/profile_check_<dataset>_<method>.md`` (+ 
 failed check (rises at the two ends, the linearised and the profile interval, whether each holds
 the truth), how often each unknown's reported interval holds the truth under `wide` (stored) and
 under `check`, and the time the checks and their profiles take a fit.
+
+The point fits get ``cvfit estimate``'s valve repair (:func:`cvfit.estimate.valve_repair_point`,
+since the thirty-eighth round; results ``..._point-repair.md``); ``--point-repair off`` fits them
+as before it (``profile_check_<dataset>_<method>.md``). ``--wide-again`` also runs the stored
+fit's `wide` profiles again under the current code, their intervals beside the stored ones
+(``--wide-only``: those alone, no checks): whether the stored tables are what the code gives now.
 """
 
 from __future__ import annotations
@@ -118,7 +124,7 @@ def report(results: list, a) -> str:
         commits[res["commit"]] = commits.get(res["commit"], 0) + 1
     by_commit = ", ".join(f"{c} ({k} fits)" for c, k in commits.items())
     flags = (("" if a.point_repair == "on" else " --point-repair off") + (" --wide-again" if a.wide_again else "")
-             + (" --wide-only" if a.wide_only else ""))
+             + (" --wide-only" if a.wide_only else "") + (" --skip-missing" if a.skip_missing else ""))
     L = [f"# `--profile check` at the stored `wide` fits: {a.dataset} {a.method}", "",
          f"Command: `python benchmarks/profile_check.py --cases {a.cases} --dataset {a.dataset} --method {a.method} "
          f"--seeds {a.seeds}{flags}` (`--resume` keeps the fits already in the .json and runs the rest) · "
@@ -204,10 +210,12 @@ def main() -> None:
                          "results: profile_check_<dataset>_<method>.md, without the _point-repair suffix)")
     ap.add_argument("--wide-again", action="store_true",
                     help="run the stored fit's `wide` profiles again too (their intervals beside the stored ones)")
+    ap.add_argument("--skip-missing", action="store_true",
+                    help="leave out the (case, seed)s with no stored fit under the current rules instead of stopping")
     ap.add_argument("--wide-only", action="store_true",
                     help="with --wide-again: run only the `wide` profiles again, no checks")
     a = ap.parse_args()
-    stem = ROOT / "benchmarks" / "results" / (f"profile_check_{a.dataset}_{a.method}"
+    stem = ROOT / "benchmarks" / "results" / (f"profile_check_{a.dataset}_{a.method.replace('/', '-')}"
                                               + ("_point-repair" if a.point_repair == "on" else "")
                                               + ("_wide-only" if a.wide_only else "_wide-again" if a.wide_again else ""))
     if a.report_only:
@@ -225,7 +233,9 @@ def main() -> None:
                 and r.get("seed") in seeds and PT.covered(r, RULES)):
             stored[(r["case"], r["seed"])] = r
     missing = [(c, s) for c in cases for s in seeds if (c, s) not in stored]
-    if missing:
+    if missing and a.skip_missing:
+        print(f"no stored fit under the current rules for {missing}: left out", flush=True)
+    elif missing:
         raise SystemExit(f"no stored fit under the current rules for {missing} ({a.dataset} {a.method})")
     done = {}
     if a.resume and stem.with_suffix(".json").exists():
@@ -233,6 +243,8 @@ def main() -> None:
     results = []
     for c in cases:
         for s in seeds:
+            if (c, s) not in stored:
+                continue
             if (c, s) in done:
                 results.append(done[(c, s)])
                 continue
