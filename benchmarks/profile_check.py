@@ -176,9 +176,11 @@ def report(results: list, a) -> str:
                      f"({x['stored'][0]:.5g}, {x['stored'][1]:.5g}) | ({x['again'][0]:.5g}, {x['again'][1]:.5g}) | "
                      f"{x['repair_fits']} | {x['fits']} |")
         rel = [max(abs(u - w) / max(abs(w), 1e-300) for u, w in zip(x["again"], x["stored"])) for _, x in again]
+        wid = [max(abs(u - w) for u, w in zip(x["again"], x["stored"])) / (x["stored"][1] - x["stored"][0])
+               for _, x in again]
         same = sum(d <= 1e-3 for d in rel)
         L += ["", f"{same} of {len(again)} intervals within 1e-3 (relative, each end) of the stored ones (largest "
-              f"difference {max(rel):.2g}); repair refits in "
+              f"difference {max(rel):.2g}; of the stored interval's width, {100 * max(wid):.2f} %); repair refits in "
               f"{sum(1 for _, x in again if x['repair_fits'])} of {len(again)} profiles; "
               f"{np.mean([res['wide_again_s'] for res in results]):.1f} s a fit."]
     L += ["", "## How often the reported 95 % interval holds the truth", "",
