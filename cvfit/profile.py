@@ -60,15 +60,7 @@ estimate did not follow (the cost at the truth can lie far below it; on the stor
 fits 133 of 168 and 128 of 128 jumped ends were the point's refit shutting the tricuspid at
 t = 0, and where the held unknown is not V_ra a valve repair and one refit brought the rise to
 3.75-4.18 at 80 of 81 and 68 of 68 -- ``benchmarks/results/check_jumps_D*_lm.md``). Such an end stays the
-linearised one (flagged); the other end is the profile's if its rise left the band.
-
-**A valve wrong at t = 0** (``repair``, :func:`point_rise`). So under ``cvfit estimate``'s
-default ``--valve-check repair`` every profile and check point whose fit ends with an
-atrioventricular valve's t = 0 flow more than 4 noise SDs off its first Doppler sample is
-fitted again from that valve repaired (:func:`cvfit.estimate.valve_repair_point`: its atrium's
-V(0) set from the valve law, or its ventricle's where the atrium's is the held unknown), the
-lower cost kept (``repair_fits``). It costs one check of the valves (no solve) a point, and a
-fit where a valve is wrong; D1 (no flow channels) never calls it. On aortic
+linearised one (flagged); the other end is the profile's if its rise left the band. On aortic
 stenosis D3 seed 3 (lm from `mid`) six right-heart unknowns rose by 389-395 at one end, and
 E_rv_d's profile, cut at that jump, ended at 0.09998 (truth 0.1) where the linearised interval
 (0.0986, 0.1004) held it, while the cost at the truth is only 19.3 above the estimate's -- so
@@ -79,6 +71,17 @@ the cost rose by 0.80, not 3.84, at the linearised interval's upper end
 (``benchmarks/results/profile_check_D*_lm.md``: what ``check`` changes at the 30 stored lm fits
 of each dataset).
 ``all`` profiles every unknown.
+
+**A valve wrong at t = 0** (``repair``, :func:`point_rise`). So under ``cvfit estimate``'s
+default ``--valve-check repair`` every profile and check point whose fit ends with an
+atrioventricular valve's t = 0 flow more than 4 noise SDs off its first Doppler sample is
+fitted again from that valve repaired (:func:`cvfit.estimate.valve_repair_point`: its atrium's
+V(0) set from the valve law, or its ventricle's where the atrium's is the held unknown), the
+lower cost kept (``repair_fits``). It costs one check of the valves (no solve) a point, and a
+fit where a valve is wrong; D1 (no flow channels) never calls it. On the 30 stored lm fits of
+D2 / D3 it takes the failed checks from 115 to 32 and from 89 to 5; the jumps left are V_lv's
+on D2, on healthy seed 0 a cliff of the cost itself, where the linearised end kept is the wider
+(``benchmarks/results/profile_check_D*_lm_point-repair_wide-again.md``, docs/model.md 32d).
 
 A held unknown is given equal lower and upper bounds, so that ``theta_i = v`` whatever its
 scaled value: the profile's fits have the estimate's shapes and run its compiled programs.
@@ -267,8 +270,9 @@ def point_rise(pr, i: int, v: float, zw, cost: float, fit_point, gradient, inwar
     """One profile point, ``theta_i = v``: the others fitted from ``zw`` by ``fit_point`` (again
     from the inward start where :data:`PROFILE_INWARD`'s rule asks, the lower cost kept; module
     docstring); then, where ``repair(pr_held, z, i)`` returns a start (an atrioventricular valve
-    wrong at t = 0 at the point's end, its atrium's V(0) set from the valve law:
-    :func:`cvfit.estimate.valve_repair_point`), once more from it, the lower cost kept. Returns
+    wrong at t = 0 at the point's end, its atrium's V(0) -- or, the atrium's held, its
+    ventricle's -- set from the valve law: :func:`cvfit.estimate.valve_repair_point`), once more
+    from it, the lower cost kept. Returns
     (rise of its cost above ``cost`` -- inf if the fits failed --, its scaled point, model
     solves, gradient gates evaluated, inward second fits, repair fits)."""
     ph = held(pr, i, v)
