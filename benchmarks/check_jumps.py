@@ -10,9 +10,12 @@ without its ``repair`` hook, the unknown held at its data-only linearised end), 
 
 - the atrioventricular valves at t = 0 (:func:`cvfit.estimate.valve_checks`: the model's first
   mitral / tricuspid flow against the first Doppler sample, in noise SDs) -- and at the estimate;
-- where one misses by more than ``VALVE_T0_LIMIT`` SDs and its atrium's V(0) is an unknown other
-  than the held one: the point refitted from a valve repair (:func:`cvfit.estimate.valve_repair_point`,
-  what ``--valve-check repair`` does to an estimate, and now to each profile and check point) and its rise.
+- where one misses by more than ``VALVE_T0_LIMIT`` SDs: the point refitted from a valve repair
+  (:func:`cvfit.estimate.valve_repair_point`, what ``--valve-check repair`` does to an estimate, and
+  since the thirty-eighth round to each profile and check point) and its rise. The repair goes
+  through the atrium's V(0), or, since that round, the ventricle's where the atrium's is the held
+  unknown; the committed ``check_jumps_D2_lm`` / ``D3_lm`` results (3e67113) are from before, the
+  atrium only (V_ra's ends there: not repairable).
 
 A jump whose repaired rise is near 3.84 is the refit's failure to reopen a valve, not the cost's
 shape: the cost's true profile there is smooth. Writes ``benchmarks/results/check_jumps_<dataset>_<method>.md``.
@@ -120,7 +123,7 @@ def main() -> None:
                  f"({x['stored_rise']:.2f}) | {x['valves']} | {x['valves_at_estimate']} | {rep} | {x['valves_after_repair'] or '-'} |")
     n_rep = [x for x in rows if x["repaired_rise"] is not None]
     L += ["", f"{len(rows)} jumped ends; a valve off by more than 4 SDs at {sum((x['worst_valve_sd'] or 0) > 4 for x in rows)}; "
-          f"repairable (the atrium's V(0) not the held unknown) at {len(n_rep)}, of which the repaired rise is within "
+          f"repairable (a free V(0) on the valve's side) at {len(n_rep)}, of which the repaired rise is within "
           f"1.92-7.68 at {sum(1.92 <= x['repaired_rise'] <= 7.68 for x in n_rep)} and below 16 at "
           f"{sum(x['repaired_rise'] < 16 for x in n_rep)}."]
     out = ROOT / "benchmarks" / "results" / f"check_jumps_{a.dataset}_{a.method}"
