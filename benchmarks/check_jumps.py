@@ -14,7 +14,7 @@ without its ``repair`` hook, the unknown held at its data-only linearised end), 
   (:func:`cvfit.estimate.valve_repair_point`, what ``--valve-check repair`` does to an estimate, and
   since the thirty-eighth round to each profile and check point) and its rise. The repair goes
   through the atrium's V(0), or, since that round, the ventricle's where the atrium's is the held
-  unknown; the committed ``check_jumps_D2_lm`` / ``D3_lm`` results (3e67113) are from before, the
+  unknown; the committed ``check_jumps_D2_lm`` / ``D3_lm`` results (b5857e3, c6fa404) are from before, the
   atrium only (V_ra's ends there: not repairable).
 
 A jump whose repaired rise is near 3.84 is the refit's failure to reopen a valve, not the cost's
