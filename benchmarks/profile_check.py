@@ -69,11 +69,16 @@ def check_fit(r: dict, point_repair: bool = True, wide_again: bool = False, wide
     rows, wide = [], []
     t_checks = t_prof = t_wide = 0.0
     for i, n in enumerate(names):
-        if r["interval"][n] == "profile" and wide_again:
+        def profiled(ci95):
+            """Unknown i profiled as cvfit estimate profiles it, and its output row from ``ci95``."""
             pf = P.profile_unknown(pr, z, r["cost"], i, (unc.ci_low[i], unc.ci_high[i]), n, repair=repair)
-            t_wide += pf.seconds
-            out = {"estimate": float(theta[i]), "ci95": [float(unc.ci_low[i]), float(unc.ci_high[i])], "flags": []}
+            out = {"estimate": float(theta[i]), "ci95": list(ci95), "flags": []}
             E._profiled_row(out, pf, float(lo[i]), float(hi[i]), float(unc.sd_inputs[i]))
+            return pf, out
+
+        if r["interval"][n] == "profile" and wide_again:
+            pf, out = profiled([float(unc.ci_low[i]), float(unc.ci_high[i])])
+            t_wide += pf.seconds
             wide.append({"unknown": n, "stored": list(r["ci95"][n]), "again": out["ci95"],
                          "repair_fits": pf.lower.repair_fits + pf.upper.repair_fits,
                          "fits": pf.lower.fits + pf.upper.fits, "seconds": pf.seconds,
@@ -87,10 +92,8 @@ def check_fit(r: dict, point_repair: bool = True, wide_again: bool = False, wide
                "repair_fits": ck.repair_fits, "linearised": r["ci95"][n],
                "truth": r["truth"][n], "better": None if ck.better is None else [ck.better[0], ck.better[1]]}
         if ck.profile and ck.better is None:
-            pf = P.profile_unknown(pr, z, r["cost"], i, (unc.ci_low[i], unc.ci_high[i]), n, repair=repair)
+            pf, out = profiled(r["ci95"][n])
             t_prof += pf.seconds
-            out = {"estimate": float(theta[i]), "ci95": list(r["ci95"][n]), "flags": []}
-            E._profiled_row(out, pf, float(lo[i]), float(hi[i]), float(unc.sd_inputs[i]))
             profile_only = list(out["ci95"])
             E._checked_row(out, ck)  # an end where the cost jumped stays linearised
             row.update(profile=profile_only, reported=out["ci95"], profile_fits=pf.lower.fits + pf.upper.fits,
@@ -215,7 +218,7 @@ def main() -> None:
     ap.add_argument("--skip-missing", action="store_true",
                     help="leave out the (case, seed)s with no stored fit under the current rules instead of stopping")
     ap.add_argument("--wide-only", action="store_true",
-                    help="with --wide-again: run only the `wide` profiles again, no checks")
+                    help="run only the `wide` profiles again (implies --wide-again), no checks")
     a = ap.parse_args()
     stem = ROOT / "benchmarks" / "results" / (f"profile_check_{a.dataset}_{a.method.replace('/', '-')}"
                                               + ("_point-repair" if a.point_repair == "on" else "")

@@ -743,40 +743,38 @@ def valve_repaired(pr: Problem, z, check: dict, through: str = "atrium") -> np.n
     return z
 
 
-def valve_repair_start(pr: Problem, z, checks: list[dict]):
-    """The checks (:func:`valve_checks`) that call for the repair -- repairable, misfit above
-    :data:`VALVE_T0_LIMIT` -- and ``z`` with each of their atria's V(0) set by
-    :func:`valve_repaired` (None when there are none)."""
-    todo = [c for c in checks if c["repairable"] and c["misfit_sd"] is not None and abs(c["misfit_sd"]) > VALVE_T0_LIMIT]
-    if not todo:
-        return todo, None
-    for c in todo:
-        z = valve_repaired(pr, z, c)
-    return todo, z
+def valve_repair_start(pr: Problem, z, checks: list[dict], held: int | None = None):
+    """The checks (:func:`valve_checks`) that call for the repair -- misfit above
+    :data:`VALVE_T0_LIMIT`, and a V(0) to set -- and ``z`` with each of them repaired by
+    :func:`valve_repaired` (None when there are none): through the atrium's V(0) where it is an
+    unknown (``repairable``). ``held``: the index of the unknown a profile or check point holds
+    (:func:`valve_repair_point`); its V(0) is never set, and where it is the atrium's the
+    ventricle's is set instead (the valve law fixes their pressure difference, not which of the
+    two moves)."""
+    k = pr.lower.shape[0]
+    free = lambda name: name in pr.volumes and k - len(pr.volumes) + pr.volumes.index(name) != held  # noqa: E731
+    todo = []
+    for c in checks:
+        if c["misfit_sd"] is None or abs(c["misfit_sd"]) <= VALVE_T0_LIMIT:
+            continue
+        through = "atrium" if free(c["atrium"]) else "ventricle" if held is not None and free(c["ventricle"]) else None
+        if through is not None:
+            todo.append(c)
+            z = valve_repaired(pr, z, c, through)
+    return todo, (z if todo else None)
 
 
 def valve_repair_point(patient: Patient, pr: Problem, z, i: int):
     """The valve repair of a profile or check point (:func:`cvfit.profile.point_rise`), where
-    ``pr`` holds unknown ``i``: ``z`` with each atrioventricular valve whose t = 0 flow misses
-    its channel's first sample by more than :data:`VALVE_T0_LIMIT` noise SDs (:func:`valve_checks`)
-    repaired by :func:`valve_repaired` -- through its atrium's V(0), or, where that is the held
-    unknown, its ventricle's (the valve law fixes their pressure difference, not which of the two
-    moves) -- or None where no valve calls for it or neither V(0) is a free unknown. On the
-    stored lm D2 / D3 fits the ``check`` rule's point fits from the estimate shut the tricuspid at
-    t = 0 at 133 of 168 and 128 of 128 ends where the cost jumped (rises 310-418); from the
-    atrium's repair, those not held at V_ra rose 3.75-4.18 and 3.82-3.89
-    (``benchmarks/results/check_jumps_D*_lm.md``); held at V_ra, healthy D2 seed 0's two ends
-    rose 332.3 / 351.1 without a repair and 3.87 / 3.83 from V_rv's."""
-    k = pr.lower.shape[0]
-    free = lambda name: name in pr.volumes and k - len(pr.volumes) + pr.volumes.index(name) != i  # noqa: E731
-    out = None
-    for c in valve_checks(patient, pr, z):
-        if c["misfit_sd"] is None or abs(c["misfit_sd"]) <= VALVE_T0_LIMIT:
-            continue
-        through = "atrium" if free(c["atrium"]) else "ventricle" if free(c["ventricle"]) else None
-        if through is not None:
-            out = valve_repaired(pr, z if out is None else out, c, through)
-    return out
+    ``pr`` holds unknown ``i``: :func:`valve_repair_start`'s start at the point's end ``z`` with
+    ``held=i`` (through the atrium's V(0), or the ventricle's where the atrium's is held), None
+    where no valve calls for it or neither V(0) is a free unknown. On the stored lm D2 / D3 fits
+    the ``check`` rule's point fits from the estimate shut the tricuspid at t = 0 at 133 of 168
+    and 128 of 128 ends where the cost jumped (rises 310-418); from the atrium's repair, those not
+    held at V_ra rose 3.75-4.18 and 3.82-3.89 (``benchmarks/results/check_jumps_D*_lm.md``); held
+    at V_ra, healthy D2 seed 0's two ends rose 332.3 / 351.1 without a repair and 3.87 / 3.83 from
+    V_rv's (``profile_check_D2_lm_point-repair_wide-again.json``)."""
+    return valve_repair_start(pr, z, valve_checks(patient, pr, z), held=i)[1]
 
 
 #: Coordinate scan after the fit (``--scan``, docs/model.md 22e). The cost has cliffs where a
