@@ -45,7 +45,7 @@ _, scr = E.screen_starts(pr, Z0, 2, None, "parallel")
 z = E.start_point(pr, params, "mid", 0)
 _, hist, ph = F._adam(pr, np.atleast_2d(z), F.ADAM_ITERS, jax.value_and_grad(E.cost), "Adam", None, early_stop=True)
 print(json.dumps({"screen": [float(c) for c in scr.history[-1]], "adam_iterations": len(hist),
-                  "adam_last": float(hist[-1][0]), "adam_stopped": ph.stopped[0]}))
+                  "adam_last": float(hist[-1][0]), "adam_stopped": ph.stopped_by[0]}))
 """
 
 
