@@ -965,7 +965,9 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
     by :data:`cvfit.profile.PROFILE_GAIN`, the method's last stage refits every unknown from
     there, the estimate moves to it (its intervals computed again) and the profiles start over,
     at most :data:`cvfit.profile.PROFILE_ROUNDS` times; the valve check, scan and release are
-    not run again. Under ``valve_check`` ``repair`` each profile or check point whose fit ends
+    not run again. Where the refit does not end below the estimate's cost, the estimate stays and
+    the unknowns not yet profiled (or checked) are, from it, in a further round record at the same
+    cost (before 0.1.0's fortieth round they were left linearised). Under ``valve_check`` ``repair`` each profile or check point whose fit ends
     with an atrioventricular valve wrong at t = 0 is fitted again from a valve repair
     (:func:`valve_repair_point`), the lower cost kept. Returns a dict: ``record`` (the JSON ``profile``: None when nothing was
     profiled), ``final`` (name -> Profile of the reported estimate), ``checks`` (name -> Check of
@@ -986,13 +988,20 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
     repair = functools.partial(valve_repair_point, patient) if valve_check == "repair" else None
     rounds, solves, fits, gates, inward_fits, repair_fits = [], 0, 0, 0, 0, 0
-    for rnd in range(P.PROFILE_ROUNDS + 1):
+    # profiles and checks kept at the current estimate from a round whose lower minimum's refit
+    # was not adopted: the next round (same estimate) does the rest
+    kept, kept_checks, moves = {}, {}, 0
+    while True:
         theta = lo + z * (hi - lo)
         wide = ~np.isfinite(unc.sd) | (uncertainty.Z95 * unc.sd > uncertainty.REL_WIDTH * np.abs(theta))
-        todo = P.selected(rule, list(names), wide, unc.bound_active)
+        todo = [j for j in P.selected(rule, list(names), wide, unc.bound_active) if names[j] not in kept]
         # `check`: every other unknown with a finite SD is checked at its linearised ends, and
         # profiled where the cost does not rise there as a quadratic would (but not across a jump)
-        to_check = [] if rule != "check" else [j for j in range(len(names)) if j not in todo and np.isfinite(unc.sd[j])]
+        to_check = [] if rule != "check" else [j for j in range(len(names)) if j not in todo and names[j] not in kept
+                                               and names[j] not in kept_checks and np.isfinite(unc.sd[j])]
+        if kept and not todo and not to_check:
+            out["final"], out["checks"] = kept, kept_checks
+            break
         done, checks, better = {}, {}, None
         for kind, i in [("profile", j) for j in todo] + [("check", j) for j in to_check]:
             if kind == "check":
@@ -1020,11 +1029,11 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
                 better = (i, pf.better)
                 break  # the others are profiled from the lower minimum
         rec = {"cost": cost, "profiled": list(done), "lower_minimum": None}
-        if rule == "check":
-            rec["checked"] = {n: ck.to_json() for n, ck in checks.items()}
+        if rule == "check":  # every check at this estimate, those of a round before at the same estimate too
+            rec["checked"] = {n: ck.to_json() for n, ck in {**kept_checks, **checks}.items()}
         rounds.append(rec)
         if better is None:
-            out["final"], out["checks"] = done, checks
+            out["final"], out["checks"] = {**kept, **done}, {**kept_checks, **checks}
             break
         i, (v, c, zv) = better
         zs = np.array(zv, dtype=float)
@@ -1034,9 +1043,11 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
         out["phases"] += list(rr.phases)
         rec["lower_minimum"] = {"unknown": names[i], "value": float(v), "profile_cost": float(c),
                                 "refit_cost": _finite_or_none(c_new), "adopted": bool(c_new < cost)}
-        if not c_new < cost:  # (a descent from below the estimate's cost: not seen) the profiles stand
-            out["final"], out["checks"] = done, checks
-            break
+        if not c_new < cost:  # (a descent from below the estimate's cost: not seen) the profiles stand,
+            kept.update(done)  # and the unknowns not yet profiled are, at the same estimate
+            kept_checks.update(checks)
+            continue
+        kept, kept_checks, moves = {}, {}, moves + 1
         z, cost = np.asarray(rr.z[0], dtype=float), c_new
         out.update(moved=True, z=z, cost=cost, stopped_by=stop)
         out["histories"].append(rr.history[:, 0])
@@ -1044,6 +1055,8 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
         ys, unc = at_estimate(patient, pr, names, lo + z * (hi - lo), z, ic)
         out["at_estimate_s"] += time.perf_counter() - t_s
         out.update(ys=ys, unc=unc)
+        if moves > P.PROFILE_ROUNDS:
+            break
     final = rounds[-1]["lower_minimum"] is None or not rounds[-1]["lower_minimum"]["adopted"]
     out["record"] = {
         "rule": rule if isinstance(rule, str) else ",".join(rule), "threshold": P.PROFILE_DELTA,

@@ -29,7 +29,8 @@ is the last bracket's secant root (its middle at a cliff). The two sides run at 
 `mid`, noise weights) the fit ended with C_AS at 0.0129 (truth 0.08) and cost 842.36, and the
 profile reached 829.2 at C_AS = 0.093, the refit from there 829.08 (C_AS 0.0916;
 ``tests/test_estimate.py``). The estimate then refits every unknown from that point and
-profiles again (:data:`PROFILE_ROUNDS`).
+profiles again (:data:`PROFILE_ROUNDS`); where that refit ends above the estimate's cost, the
+estimate stays and the unknowns not yet profiled are profiled from it.
 
 **Unknowns at a bound** (:data:`PROFILE_INWARD`). The fits run on ``u = logit(z)``, where
 ``dz/du = z (1 - z)``: an unknown the estimate left at a bound hardly moves in a profile

@@ -436,6 +436,67 @@ def test_the_check_rule_profiles_the_unknowns_whose_check_fails(monkeypatch):
     assert repairs == [None] and out["record"]["valve_repair"] is False
 
 
+def test_a_lower_minimum_the_refit_leaves_does_not_stop_the_other_profiles(monkeypatch):
+    """cvfit.estimate.profiles under `wide`: where the first unknown's profile finds a point below
+    the estimate's cost and the method's refit from it ends above the estimate's cost (not
+    adopted), the estimate stays and the other wide unknowns are profiled from it, in a second
+    round at the same cost (they were left linearised before: aortic stenosis D2 seed 1, adam
+    and fd-adam, R_AS after V_lv0's lower minimum, CHANGELOG fortieth round)."""
+    from types import SimpleNamespace
+
+    from cvfit import estimate as E
+    from cvfit import uncertainty as U
+
+    names = ["a", "b", "c"]
+    profiled, refits = [], []
+    plain = P.Side([0.0], [5.0], 0.0, True, False, 1, 1, None)
+    below = P.Side([0.0], [-30.0], 0.0, True, False, 1, 1, (1.0, 70.0, np.full(3, 0.4)))
+
+    def fake_profile(pr, z, cost, i, lin, name="", batch="parallel", repair=None):
+        profiled.append(name)
+        return P.Profile(name, below if name == "a" else plain, plain, 0.5)
+
+    def fake_refit(pr, zs, method, progress, batch):
+        refits.append(np.array(zs))
+        rr = SimpleNamespace(phases=[], z=np.array([zs]), history=np.zeros((1, 1)))
+        return rr, (refit_cost if refit_cost is not None else 100.0 - 10 * len(refits)), 7, "converged"
+
+    monkeypatch.setattr(P, "profile_unknown", fake_profile)
+    monkeypatch.setattr(E, "refit_last_stage", fake_refit)
+    pr = SimpleNamespace(lower=np.zeros(3), upper=np.full(3, 10.0), weights="noise")
+    sd = np.array([np.inf, np.inf, 0.01])  # a and b wide, c not
+    unc = U.Uncertainty(sd, np.array([0.0, 0.0, 4.98]), np.array([10.0, 10.0, 5.02]), np.zeros(3, bool),
+                        np.eye(3), [[], [], []], "stated", np.zeros(3))
+    refit_cost = 120.0  # above the estimate's 100: not adopted
+    out = E.profiles(None, pr, names, np.full(3, 0.5), 100.0, None, unc, None, "wide", "adam")
+    assert profiled == ["a", "b"] and len(refits) == 1 and refits[0][0] == pytest.approx(0.1)
+    rec = out["record"]
+    assert list(out["final"]) == ["a", "b"] and rec["profiled"] == ["a", "b"] and rec["final"] and not out["moved"]
+    assert [x["profiled"] for x in rec["rounds"]] == [["a"], ["b"]] and [x["cost"] for x in rec["rounds"]] == [100.0] * 2
+    lm = rec["rounds"][0]["lower_minimum"]
+    assert lm["unknown"] == "a" and lm["profile_cost"] == 70.0 and lm["refit_cost"] == 120.0 and not lm["adopted"]
+    assert rec["rounds"][1]["lower_minimum"] is None
+    # the last unknown's lower minimum not adopted: nothing left, the record ends there
+    profiled.clear(), refits.clear()
+    sd = np.array([0.01, np.inf, 0.01])
+    unc = unc._replace(sd=sd)
+    out = E.profiles(None, pr, names, np.full(3, 0.5), 100.0, None, unc, None, "wide", "adam")
+    assert profiled == ["b"] and not refits and len(out["record"]["rounds"]) == 1
+    profiled.clear()
+    sd = np.array([np.inf, 0.01, 0.01])
+    out = E.profiles(None, pr, names, np.full(3, 0.5), 100.0, None, unc._replace(sd=sd), None, "wide", "adam")
+    assert profiled == ["a"] and len(refits) == 1 and len(out["record"]["rounds"]) == 1 and out["record"]["final"]
+    # adopted: the estimate moves, and every wide unknown is profiled again from it (at most PROFILE_ROUNDS moves)
+    profiled.clear(), refits.clear()
+    refit_cost = None  # 90, 80, 70: each below the estimate's cost
+    unc = unc._replace(sd=np.array([np.inf, np.inf, 0.01]))
+    monkeypatch.setattr(E, "at_estimate", lambda patient, pr, names, theta, z, ic: (None, unc))
+    out = E.profiles(None, pr, names, np.full(3, 0.5), 100.0, None, unc, None, "wide", "adam")
+    assert out["moved"] and len(refits) == P.PROFILE_ROUNDS + 1 and not out["record"]["final"]
+    assert len(out["record"]["rounds"]) == P.PROFILE_ROUNDS + 1 and out["cost"] == 100.0 - 10 * (P.PROFILE_ROUNDS + 1)
+    assert all(x["lower_minimum"]["adopted"] for x in out["record"]["rounds"])
+
+
 def _stuck_fit(res):
     """A ``fit_point`` that does not move: the cost of ``res`` at its start (a fit stuck where it
     began, as a point fit that shut a valve stays shut)."""
