@@ -966,8 +966,8 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
     there, the estimate moves to it (its intervals computed again) and the profiles start over,
     at most :data:`cvfit.profile.PROFILE_ROUNDS` times; the valve check, scan and release are
     not run again. Where the refit does not end below the estimate's cost, the estimate stays and
-    the unknowns not yet profiled (or checked) are, from it, in a further round record at the same
-    cost (before 0.1.0's fortieth round they were left linearised). Under ``valve_check``
+    the unknowns not yet profiled (or checked) are profiled (or checked) from it, in a further
+    round record at the same cost (before 0.1.0's fortieth round they were left linearised). Under ``valve_check``
     ``repair`` each profile or check point whose fit ends with an atrioventricular valve wrong at
     t = 0 is fitted again from a valve repair
     (:func:`valve_repair_point`), the lower cost kept. Returns a dict: ``record`` (the JSON ``profile``: None when nothing was

@@ -486,7 +486,7 @@ def test_a_lower_minimum_the_refit_leaves_does_not_stop_the_other_profiles(monke
     sd = np.array([np.inf, 0.01, 0.01])
     out = E.profiles(None, pr, names, np.full(3, 0.5), 100.0, None, unc._replace(sd=sd), None, "wide", "adam")
     assert profiled == ["a"] and len(refits) == 1 and len(out["record"]["rounds"]) == 1 and out["record"]["final"]
-    # adopted: the estimate moves, and every wide unknown is profiled again from it (at most PROFILE_ROUNDS moves)
+    # adopted: the estimate moves and every wide unknown is profiled again from it, at most PROFILE_ROUNDS + 1 moves
     profiled.clear(), refits.clear()
     refit_cost = None  # 90, 80, 70: each below the estimate's cost
     unc = unc._replace(sd=np.array([np.inf, np.inf, 0.01]))
