@@ -291,7 +291,8 @@ def reprofile_cell(task: dict) -> dict:
     new_s = pf["seconds"] if pf else 0.0
     prof_sum = profile_summary(pf)
     stages = dict(r.get("time_by_stage_s") or {}, profiles=new_s)
-    return {**r, **{k: task.get(k) for k in ("profile", "profile_inward", "profile_gate")}, "ci95": ci95, "interval": interval,
+    return {**r, **{k: task.get(k) for k in ("profile", "profile_inward", "profile_gate", "profile_release")},
+            "ci95": ci95, "interval": interval,
             "profile_summary": prof_sum, "wall_s": r["wall_s"] - old_s + new_s, "time_by_stage_s": stages,
             "reprofile": {"commit": task["commit"], "command": task["command"], "workers": task["workers"],
                           "fit_commit": r["commit"], "rule_before": profile_rule(r),
@@ -396,17 +397,40 @@ def scan_rule(t: dict) -> int:
 PROFILE_GATE = "gradient"
 
 
+#: What follows the method's refit from a profile's lower minimum where it climbed out (stored as
+#: ``profile_release``): since the changelog's forty-first round, Levenberg-Marquardt from the
+#: profile point for adam and fd-adam (:data:`cvfit.estimate.RELEASE_METHODS`).
+PROFILE_RELEASE = "lm"
+
+
+def release_unseen(t: dict) -> bool:
+    """Whether stored fit ``t`` (no ``profile_release``) may differ under :data:`PROFILE_RELEASE`:
+    an adam or fd-adam fit with a profile's lower minimum its refit did not keep, or with a
+    goodness-of-fit rescue (the fits the rescue compared, the first from ``--start`` among them,
+    are not stored: any of them may have had one, and the rescue may then not have run)."""
+    from cvfit.estimate import RELEASE_METHODS
+
+    if t.get("profile_release") is not None or parse_method(t["method"])[0] not in RELEASE_METHODS:
+        return False
+    lows = (t.get("profile_summary") or {}).get("lower_minima", [])
+    return bool(any(not x["adopted"] for x in lows) or (t.get("rescue") or {}).get("attempts"))
+
+
 def profile_rule(t: dict) -> str:
     """The profile rule fit ``t`` ran (or runs) under (``cvfit estimate --profile``); fits stored
     before it existed had none; under range weights every rule profiles nothing (``none``). Since
     the changelog's seventeenth round a profile point whose start has an unknown near a bound is
     also fitted from a start with it moved inward (``cvfit.profile.PROFILE_INWARD``, stored as
     ``profile_inward``): ``wide, inward 0.02``; fits stored before it have the plain rule. Since
-    the eighteenth, that second fit is gated (:data:`PROFILE_GATE`): ``wide, inward 0.02 gradient``."""
+    the eighteenth, that second fit is gated (:data:`PROFILE_GATE`): ``wide, inward 0.02 gradient``.
+    Since the forty-first, adam / fd-adam fits are released from a lower minimum their refit
+    climbed out of (:data:`PROFILE_RELEASE`); a stored fit it may change (:func:`release_unseen`)
+    has ``..., no release``."""
     if weights_rule(t) != "noise" or t.get("profile", "none") == "none":
         return "none"
     z, g = t.get("profile_inward"), t.get("profile_gate")
-    return t["profile"] if z is None else f"{t['profile']}, inward {z:g}" + ("" if g is None else f" {g}")
+    rule = t["profile"] if z is None else f"{t['profile']}, inward {z:g}" + ("" if g is None else f" {g}")
+    return rule + (", no release" if release_unseen(t) else "")
 
 
 def current_profile_rule(a) -> str:
@@ -414,7 +438,7 @@ def current_profile_rule(a) -> str:
     from cvfit.profile import PROFILE_INWARD
 
     return profile_rule({"weights": a.weights, "profile": a.profile, "profile_inward": PROFILE_INWARD,
-                         "profile_gate": PROFILE_GATE})
+                         "profile_gate": PROFILE_GATE, "profile_release": PROFILE_RELEASE})
 
 
 def same_rules(r: dict, a) -> bool:
@@ -1467,7 +1491,7 @@ def main() -> None:
                       "flows": a.initial_flows, "volumes": a.initial_volumes, "p_pat": a.initial_p_pat,
                       "p_sat": a.initial_p_sat, "weights": a.weights, "commit": commit, "command": cmd, "workers": a.workers, "valve_check": a.valve_check,
                       "scan": a.scan, "profile": a.profile, "profile_inward": P.PROFILE_INWARD,
-                      "profile_gate": PROFILE_GATE,
+                      "profile_gate": PROFILE_GATE, "profile_release": PROFILE_RELEASE,
                       **({} if current_lbfgs_rule(m) is None else {"lbfgs_max": F.LBFGS_MAX, "lbfgs_polish": "lm"}),
                       **({} if current_fd_rule(m) is None else {"fd_step": F.FD_STEP, "fd_cost": F.FD_COST.__name__})})
 

@@ -958,6 +958,16 @@ def check_profile_rule(rule: str, names, weights: str):
     return r
 
 
+#: Methods whose refit from a profile's lower minimum (:func:`refit_last_stage`) is followed, where
+#: it ends at or above the estimate's cost, by a Levenberg-Marquardt fit from the profile point
+#: (:func:`profiles`). Adam at the study's learning rate (0.005 a step in scaled units) does not
+#: stay in the minimum a profile finds: in the 24 stored adam / fd-adam D2 / D3 fits where a
+#: profile found one (costs 419-890, within 0.1 % of adam-lbfgs's lowest fit of the file in 23),
+#: its refit climbed back above the estimate's cost (benchmarks/results/paper_tables.md, "Profile
+#: lower minima the refit did not keep"). adam-lbfgs's L-BFGS and lm's LM only step down.
+RELEASE_METHODS = ("adam", "fd-adam")
+
+
 def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: InitialState, rule, method: str,
              batch: str = "parallel", valve_check: str = "repair") -> dict:
     """Profile-likelihood intervals (:mod:`cvfit.profile`) of the unknowns ``rule`` picks at the
@@ -965,7 +975,12 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
     by :data:`cvfit.profile.PROFILE_GAIN`, the method's last stage refits every unknown from
     there, the estimate moves to it (its intervals computed again) and the profiles start over,
     at most :data:`cvfit.profile.PROFILE_ROUNDS` times; the valve check, scan and release are
-    not run again. Where the refit does not end below the estimate's cost, the estimate stays and
+    not run again. Where that refit does not end below the estimate's cost and the method is one
+    of :data:`RELEASE_METHODS` (Adam's fixed step climbs out of the narrow minimum), Levenberg-
+    Marquardt refits every unknown from the profile point (:func:`cvfit.fit.release_fit`; it
+    never ends above the point's cost, so below the estimate's) and the estimate moves to it
+    (``lower_minimum.adopted_fit``: ``refit`` or ``release``; before 0.1.0's forty-first round
+    the estimate stayed). Where neither ends below, the estimate stays and
     the unknowns not yet profiled (or checked) are profiled (or checked) from it, in a further
     round record at the same cost (before 0.1.0's fortieth round they were left linearised). Under ``valve_check``
     ``repair`` each profile or check point whose fit ends with an atrioventricular valve wrong at
@@ -978,6 +993,7 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
     refits, ``profile_s`` and ``at_estimate_s`` (the intervals computed again)."""
     import time
 
+    from . import fit as F
     from . import profile as P
 
     out = {"record": None, "final": {}, "checks": {}, "moved": False, "phases": [], "histories": [], "profile_s": 0.0,
@@ -1042,16 +1058,30 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
         rr, c_new, n, stop = refit_last_stage(pr, zs, method, None, batch)
         solves += n
         out["phases"] += list(rr.phases)
+        z_new, hist_new, c_refit, release = np.asarray(rr.z[0], dtype=float), rr.history[:, 0], c_new, None
+        by = "refit" if c_new < cost else None
+        if by is None and method in RELEASE_METHODS:
+            # Adam at the study's fixed step climbs out of the lower minimum (docs/model.md 32d):
+            # Levenberg-Marquardt from the profile point, which never ends above its start
+            zl, hl, ph = F.release_fit(pr, zs)
+            c_l = float(np.asarray(hl[-1])[0]) if hl else float("inf")
+            solves += int(np.sum(ph.evaluations))
+            out["phases"].append(ph)
+            release = c_l
+            if c_l < cost:
+                z_new, hist_new, c_new, stop = np.asarray(zl[0], dtype=float), np.asarray(hl)[:, 0], c_l, ph.stopped_by[0]
+                by = "release"
         rec["lower_minimum"] = {"unknown": names[i], "value": float(v), "profile_cost": float(c),
-                                "refit_cost": _finite_or_none(c_new), "adopted": bool(c_new < cost)}
-        if not c_new < cost:  # (a descent from below the estimate's cost: not seen) the profiles stand,
+                                "refit_cost": _finite_or_none(c_refit), "release_cost": None if release is None else _finite_or_none(release),
+                                "adopted": by is not None, "adopted_fit": by}
+        if by is None:  # neither fit ended below the estimate's cost: the profiles stand,
             kept.update(done)  # and the unknowns not yet profiled are, at the same estimate
             kept_checks.update(checks)
             continue
         kept, kept_checks, moves = {}, {}, moves + 1
-        z, cost = np.asarray(rr.z[0], dtype=float), c_new
+        z, cost = z_new, c_new
         out.update(moved=True, z=z, cost=cost, stopped_by=stop)
-        out["histories"].append(rr.history[:, 0])
+        out["histories"].append(hist_new)
         t_s = time.perf_counter()
         ys, unc = at_estimate(patient, pr, names, lo + z * (hi - lo), z, ic)
         out["at_estimate_s"] += time.perf_counter() - t_s

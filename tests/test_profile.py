@@ -461,8 +461,17 @@ def test_a_lower_minimum_the_refit_leaves_does_not_stop_the_other_profiles(monke
         rr = SimpleNamespace(phases=[], z=np.array([zs]), history=np.zeros((1, 1)))
         return rr, (refit_cost if refit_cost is not None else 100.0 - 10 * len(refits)), 7, "converged"
 
+    from cvfit import fit as F
+
+    releases = []
+
+    def fake_release(pr, zs):  # Levenberg-Marquardt from the profile point: ends above too
+        releases.append(np.array(zs))
+        return np.array([zs]), [np.array([130.0])], F.Phase("Levenberg-Marquardt", [3], [4], ["converged"], 0.0, 0.0)
+
     monkeypatch.setattr(P, "profile_unknown", fake_profile)
     monkeypatch.setattr(E, "refit_last_stage", fake_refit)
+    monkeypatch.setattr(F, "release_fit", fake_release)
     pr = SimpleNamespace(lower=np.zeros(3), upper=np.full(3, 10.0), weights="noise")
     sd = np.array([np.inf, np.inf, 0.01])  # a and b wide, c not
     unc = U.Uncertainty(sd, np.array([0.0, 0.0, 4.98]), np.array([10.0, 10.0, 5.02]), np.zeros(3, bool),
@@ -470,11 +479,13 @@ def test_a_lower_minimum_the_refit_leaves_does_not_stop_the_other_profiles(monke
     refit_cost = 120.0  # above the estimate's 100: not adopted
     out = E.profiles(None, pr, names, np.full(3, 0.5), 100.0, None, unc, None, "wide", "adam")
     assert profiled == ["a", "b"] and len(refits) == 1 and refits[0][0] == pytest.approx(0.1)
+    assert len(releases) == 1 and np.allclose(releases[0], refits[0])
     rec = out["record"]
     assert list(out["final"]) == ["a", "b"] and rec["profiled"] == ["a", "b"] and rec["final"] and not out["moved"]
     assert [x["profiled"] for x in rec["rounds"]] == [["a"], ["b"]] and [x["cost"] for x in rec["rounds"]] == [100.0] * 2
     lm = rec["rounds"][0]["lower_minimum"]
     assert lm["unknown"] == "a" and lm["profile_cost"] == 70.0 and lm["refit_cost"] == 120.0 and not lm["adopted"]
+    assert lm["release_cost"] == 130.0 and lm["adopted_fit"] is None
     assert rec["rounds"][1]["lower_minimum"] is None
     # the last unknown's lower minimum not adopted: nothing left, the record ends there
     profiled.clear(), refits.clear()
@@ -543,3 +554,71 @@ def test_a_point_fit_is_fitted_again_from_the_valve_repair_and_the_lower_cost_ke
     assert pf.lower.repair_fits == pf.upper.repair_fits == 0 and pf.to_json()["repair_fits"] == 0
     ck = P.check_unknown(box, z, cost, 0, 0.1, fit_point=fit, inward=0.0, repair=to(better), batch="sequential")
     assert ck.repair_fits == 2 and ck.fits == 4 and ck.to_json()["repair_fits"] == 2
+
+
+def test_a_lower_minimum_adam_climbs_out_of_is_kept_by_levenberg_marquardt_from_the_point(monkeypatch):
+    """cvfit.estimate.profiles: where the method's refit from a profile's lower minimum ends above
+    the estimate's cost and the method is adam or fd-adam, Levenberg-Marquardt from the profile
+    point (cvfit.fit.release_fit) refits every unknown, and where it ends below the estimate's
+    cost the estimate moves there (``adopted_fit`` = ``release``; the 24 stored adam / fd-adam
+    D2 / D3 fits whose refit climbed out, CHANGELOG forty-first round). lm and adam-lbfgs get no
+    such fit (theirs only step down); a refit that ends below is adopted as before, no release."""
+    from types import SimpleNamespace
+
+    from cvfit import estimate as E
+    from cvfit import fit as F
+    from cvfit import uncertainty as U
+
+    names = ["a", "b"]
+    plain = P.Side([0.0], [5.0], 0.0, True, False, 1, 1, None)
+    below = P.Side([0.0], [-30.0], 0.0, True, False, 1, 1, (1.0, 70.0, np.full(2, 0.4)))
+    refits, releases = [], []
+
+    def fake_profile(pr, z, cost, i, lin, name="", batch="parallel", repair=None):
+        # a lower minimum only from the first estimate (cost 100)
+        return P.Profile(name, below if name == "a" and cost == 100.0 else plain, plain, 0.5)
+
+    def fake_refit(pr, zs, method, progress, batch):
+        refits.append(method)
+        return (SimpleNamespace(phases=[], z=np.array([np.full(2, 0.9)]), history=np.array([[70.0], [refit_cost]])),
+                refit_cost, 7, "no progress")
+
+    def fake_release(pr, zs):
+        releases.append(np.array(zs))
+        z = np.array(zs)
+        z[1] = 0.3
+        return (np.array([z]), [np.array([69.0]), np.array([68.5])],
+                F.Phase("Levenberg-Marquardt", [2], [3], ["converged (optimistix)"], 0.0, 0.0))
+
+    monkeypatch.setattr(P, "profile_unknown", fake_profile)
+    monkeypatch.setattr(E, "refit_last_stage", fake_refit)
+    monkeypatch.setattr(F, "release_fit", fake_release)
+    pr = SimpleNamespace(lower=np.zeros(2), upper=np.full(2, 10.0), weights="noise")
+    unc = U.Uncertainty(np.array([np.inf, 0.01]), np.array([0.0, 4.98]), np.array([10.0, 5.02]), np.zeros(2, bool),
+                        np.eye(2), [[], []], "stated", np.zeros(2))
+    monkeypatch.setattr(E, "at_estimate", lambda patient, pr, names, theta, z, ic: (None, unc))
+    refit_cost = 120.0  # Adam climbed out
+    for method in ("adam", "fd-adam"):
+        refits.clear(), releases.clear()
+        out = E.profiles(None, pr, names, np.full(2, 0.5), 100.0, None, unc, None, "wide", method)
+        assert refits == [method] and len(releases) == 1
+        assert releases[0] == pytest.approx([0.1, 0.4])  # the profile point, the held unknown at its value
+        assert out["moved"] and out["cost"] == 68.5 and out["z"] == pytest.approx([0.1, 0.3])
+        assert out["stopped_by"] == "converged (optimistix)" and list(out["histories"][0]) == [69.0, 68.5]
+        assert [ph.name for ph in out["phases"]] == ["Levenberg-Marquardt"]
+        lm = out["record"]["rounds"][0]["lower_minimum"]
+        assert lm["adopted"] and lm["adopted_fit"] == "release" and lm["refit_cost"] == 120.0 and lm["release_cost"] == 68.5
+        # the profiles ran again at the new estimate and found nothing lower: final there
+        assert out["record"]["final"] and [x["cost"] for x in out["record"]["rounds"]] == [100.0, 68.5]
+    for method in ("lm", "adam-lbfgs"):
+        refits.clear(), releases.clear()
+        out = E.profiles(None, pr, names, np.full(2, 0.5), 100.0, None, unc, None, "wide", method)
+        assert refits == [method] and not releases and not out["moved"]
+        lm = out["record"]["rounds"][0]["lower_minimum"]
+        assert not lm["adopted"] and lm["release_cost"] is None and lm["adopted_fit"] is None
+    refit_cost = 80.0  # the method's own refit ends below: adopted, no release
+    refits.clear(), releases.clear()
+    out = E.profiles(None, pr, names, np.full(2, 0.5), 100.0, None, unc, None, "wide", "adam")
+    assert refits == ["adam"] and not releases and out["moved"] and out["cost"] == 80.0
+    assert out["z"] == pytest.approx([0.9, 0.9])
+    assert out["record"]["rounds"][0]["lower_minimum"]["adopted_fit"] == "refit"
