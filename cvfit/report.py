@@ -130,13 +130,18 @@ def lower_minimum_lines(pf: dict, method: str) -> list[str]:
     adopted ended at or above the estimate's cost, so above the profile point's own: the
     method's last stage left the lower minimum (Adam at the study's fixed learning rate does:
     ``docs/model.md`` §32d), and the reported estimate is not the lowest cost the run saw: a
-    bold line says so, and for adam / fd-adam names the methods that descend there."""
+    bold line says so, and for adam / fd-adam names the methods that descend there. For adam /
+    fd-adam, where the refit climbed out, the Levenberg-Marquardt fit from the profile point
+    (``release_cost``, :func:`cvfit.estimate.profiles`) is named, and is what was adopted."""
     out = []
     for rnd in pf.get("rounds", []):
         lm = rnd.get("lower_minimum")
         if lm is None:
             continue
         after = "a failed solve" if lm["refit_cost"] is None else f"{lm['refit_cost']:.5g}"
+        if lm.get("release_cost", None) is not None or lm.get("adopted_fit") == "release":
+            rel = "a failed solve" if lm["release_cost"] is None else f"{lm['release_cost']:.5g}"
+            after += f"; Levenberg-Marquardt from the point: {rel}"
         out.append(f"profile of {lm['unknown']}: at {lm['value']:.4g} the cost is {lm['profile_cost']:.5g}, below the "
                    f"estimate's {rnd['cost']:.5g}; refitted from there: {after}, "
                    f"{'adopted' if lm['adopted'] else 'not adopted (higher cost)'}")

@@ -342,6 +342,12 @@ def test_the_report_says_when_a_refit_left_the_profiles_lower_minimum():
     kept = lower_minimum_lines(rounds(477.9, True), "adam-lbfgs")
     assert len(kept) == 1 and kept[0].endswith("adopted")
     assert lower_minimum_lines({"rounds": [{"cost": 1.0, "lower_minimum": None}]}, "lm") == []
+    # adam's refit climbed out and Levenberg-Marquardt from the point was adopted: named, no warning
+    rel = rounds(873.8, True)
+    rel["rounds"][0]["lower_minimum"].update(release_cost=477.91, adopted_fit="release")
+    released = lower_minimum_lines(rel, "adam")
+    assert len(released) == 1 and "refitted from there: 873.8; Levenberg-Marquardt from the point: 477.91, adopted" \
+        in released[0]
 
 
 @pytest.mark.parametrize("scale, agrees, jump", [(1.0, True, False), (1.2, True, False), (0.6, False, False),
