@@ -130,6 +130,15 @@ def parse_method(spec: str) -> tuple[str, int, int]:
     return m, starts, int(k) if k else starts
 
 
+def _lowest_other(r: dict, rs) -> float | None:
+    """The lowest cost of the adam-lbfgs / lm fits among ``rs`` of stored fit ``r``'s file (case,
+    dataset, seed) under the same weights; None if there is none."""
+    cs = [y["cost"] for y in rs if y["method"].split("/")[0] in ("adam-lbfgs", "lm")
+          and (y["case"], y["dataset"], y["seed"]) == (r["case"], r["dataset"], r["seed"])
+          and weights_rule(y) == weights_rule(r)]
+    return min(cs) if cs else None
+
+
 def profile_summary(pf: dict | None) -> dict | None:
     """What a stored fit keeps of ``cvfit estimate``'s JSON ``profile`` record (None: nothing profiled)."""
     return None if not pf or not pf.get("rounds") else {
@@ -1344,11 +1353,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     left = [(r, m) for r in sel(subset="paper") for m in (r.get("profile_summary") or {}).get("lower_minima") or []
             if not m["adopted"]]
     if left:
-        def lowest(r):  # the lowest adam-lbfgs / lm cost on the same file under the same weights
-            cs = [y["cost"] for y in sel(subset="paper") if y["method"].split("/")[0] in ("adam-lbfgs", "lm")
-                  and (y["case"], y["dataset"], y["seed"]) == (r["case"], r["dataset"], r["seed"])
-                  and weights_rule(y) == weights_rule(r)]
-            return min(cs) if cs else None
+        def lowest(r):
+            return _lowest_other(r, sel(subset="paper"))
         L += ["## Profile lower minima the refit did not keep", "",
               "Fits whose profiles found a point below the estimate's cost from which the method's last stage, "
               "refitting every unknown, ended at or above the estimate's cost (not adopted: the estimate stays the "
@@ -1362,6 +1368,30 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
             L.append(f"| {r['case']} | {r['dataset']} | {r['method']} | {r['seed']} | {m['unknown']} | {m['value']:.4g} | "
                      f"{m['profile_cost']:.2f} | {r['cost']:.2f} | {rc} | " + ("-" if b is None else f"{b:.2f}") + " | "
                      + ("-" if b is None else f"{100 * (m['profile_cost'] / b - 1):+.3f} %") + " |")
+        L.append("")
+
+    # lower minima adam / fd-adam's refit climbed out of, kept by Levenberg-Marquardt from the point
+    kept = [(r, j, m) for r in sel(subset="paper")
+            for j, m in enumerate((r.get("profile_summary") or {}).get("lower_minima") or [])
+            if m.get("adopted_fit") == "release"]
+    if kept:
+        L += ["## Profile lower minima kept by Levenberg–Marquardt from the point", "",
+              "adam / fd-adam fits (since the forty-first round, `cvfit.estimate.RELEASE_METHODS`) whose profiles found "
+              "a point below the estimate's cost, from which the method's last stage climbed back out (`refit's cost`), "
+              "and Levenberg–Marquardt of every unknown from the point ended lower (`LM's cost`): the estimate moved "
+              "there. `estimate's cost` = before the move (the first lower minimum of the fit; `-` for a later one); "
+              "`final` = the fit's reported cost; `lowest adam-lbfgs / lm` as in the section above.", "",
+              "| case | dataset | method | seed | unknown | at | profile point's cost | estimate's cost | refit's cost "
+              "| LM's cost | final | lowest adam-lbfgs / lm | final / it − 1 | MAPE |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r, j, m in sorted(kept, key=lambda x: (x[0]["method"], x[0]["case"], x[0]["dataset"], x[0]["seed"], x[1])):
+            b = _lowest_other(r, sel(subset="paper"))
+            rc = "failed" if m["refit_cost"] is None else f"{m['refit_cost']:.2f}"
+            before = f"{r['profile_summary']['cost_before']:.2f}" if j == 0 else "-"
+            L.append(f"| {r['case']} | {r['dataset']} | {r['method']} | {r['seed']} | {m['unknown']} | {m['value']:.4g} | "
+                     f"{m['profile_cost']:.2f} | {before} | {rc} | {m['release_cost']:.2f} | {r['cost']:.2f} | "
+                     + ("-" if b is None else f"{b:.2f}") + " | "
+                     + ("-" if b is None else f"{100 * (r['cost'] / b - 1):+.3f} %") + f" | {r['mape_table4']:.2f} |")
         L.append("")
 
     # bar summary

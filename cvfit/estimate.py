@@ -961,10 +961,11 @@ def check_profile_rule(rule: str, names, weights: str):
 #: Methods whose refit from a profile's lower minimum (:func:`refit_last_stage`) is followed, where
 #: it ends at or above the estimate's cost, by a Levenberg-Marquardt fit from the profile point
 #: (:func:`profiles`). Adam at the study's learning rate (0.005 a step in scaled units) does not
-#: stay in the minimum a profile finds: in the 24 stored adam / fd-adam D2 / D3 fits where a
-#: profile found one (costs 419-890, within 0.1 % of adam-lbfgs's lowest fit of the file in 23),
-#: its refit climbed back above the estimate's cost (benchmarks/results/paper_tables.md, "Profile
-#: lower minima the refit did not keep"). adam-lbfgs's L-BFGS and lm's LM only step down.
+#: stay in the minimum a profile finds: in the 25 stored adam / fd-adam fits where a profile
+#: found one (317-434 below the estimate's cost in 23, within 0.1 % of the lowest adam-lbfgs / lm
+#: fit of the file in 24), its refit climbed back above the estimate's cost
+#: (benchmarks/results/paper_tables.md, "Profile lower minima the refit did not keep"; docs/model.md
+#: §32d). adam-lbfgs's L-BFGS and lm's LM only step down.
 RELEASE_METHODS = ("adam", "fd-adam")
 
 
