@@ -407,22 +407,31 @@ PROFILE_GATE = "gradient"
 
 
 #: What follows the method's refit from a profile's lower minimum where it climbed out (stored as
-#: ``profile_release``): since the changelog's forty-first round, Levenberg-Marquardt from the
-#: profile point for adam and fd-adam (:data:`cvfit.estimate.RELEASE_METHODS`).
-PROFILE_RELEASE = "lm"
+#: ``profile_release``): since the changelog's forty-first round, for adam and fd-adam
+#: (:data:`cvfit.estimate.RELEASE_METHODS`), Levenberg-Marquardt from the profile point where the
+#: refit ends above the point's cost, the lower of the two kept. ``lm`` (0b4d812, stored by its
+#: reruns): only where the refit ended at or above the estimate's cost.
+PROFILE_RELEASE = "lm, refit above the point"
 
 
 def release_unseen(t: dict) -> bool:
-    """Whether stored fit ``t`` (no ``profile_release``) may differ under :data:`PROFILE_RELEASE`:
-    an adam or fd-adam fit with a profile's lower minimum its refit did not keep, or with a
+    """Whether stored fit ``t`` may differ under :data:`PROFILE_RELEASE`: an adam or fd-adam fit
+    stored under an older release rule (none: ``profile_release`` absent; or ``lm``) with a
     goodness-of-fit rescue (the fits the rescue compared, the first from ``--start`` among them,
-    are not stored: any of them may have had one, and the rescue may then not have run)."""
+    are not stored: any of them may have had a lower minimum, and the rescue may then not have
+    run), or with a lower minimum the older rule treated otherwise: none, one its refit did not
+    keep; ``lm``, one its refit kept though it ended above the profile point's cost."""
     from cvfit.estimate import RELEASE_METHODS
 
-    if t.get("profile_release") is not None or parse_method(t["method"])[0] not in RELEASE_METHODS:
+    rel = t.get("profile_release")
+    if rel == PROFILE_RELEASE or parse_method(t["method"])[0] not in RELEASE_METHODS:
         return False
     lows = (t.get("profile_summary") or {}).get("lower_minima", [])
-    return bool(any(not x["adopted"] for x in lows) or (t.get("rescue") or {}).get("attempts"))
+    if (t.get("rescue") or {}).get("attempts"):
+        return True
+    if rel is None:
+        return any(not x["adopted"] for x in lows)
+    return any(x.get("adopted_fit") == "refit" and not (x["refit_cost"] or np.inf) <= x["profile_cost"] for x in lows)
 
 
 def profile_rule(t: dict) -> str:
@@ -434,12 +443,12 @@ def profile_rule(t: dict) -> str:
     the eighteenth, that second fit is gated (:data:`PROFILE_GATE`): ``wide, inward 0.02 gradient``.
     Since the forty-first, adam / fd-adam fits are released from a lower minimum their refit
     climbed out of (:data:`PROFILE_RELEASE`); a stored fit it may change (:func:`release_unseen`)
-    has ``..., no release``."""
+    has ``..., release none`` (or ``..., release lm``, the rule of 0b4d812)."""
     if weights_rule(t) != "noise" or t.get("profile", "none") == "none":
         return "none"
     z, g = t.get("profile_inward"), t.get("profile_gate")
     rule = t["profile"] if z is None else f"{t['profile']}, inward {z:g}" + ("" if g is None else f" {g}")
-    return rule + (", no release" if release_unseen(t) else "")
+    return rule + (f", release {t.get('profile_release') or 'none'}" if release_unseen(t) else "")
 
 
 def current_profile_rule(a) -> str:

@@ -959,8 +959,8 @@ def check_profile_rule(rule: str, names, weights: str):
 
 
 #: Methods whose refit from a profile's lower minimum (:func:`refit_last_stage`) is followed, where
-#: it ends at or above the estimate's cost, by a Levenberg-Marquardt fit from the profile point
-#: (:func:`profiles`). Adam at the study's learning rate (0.005 a step in scaled units) does not
+#: it ends above the profile point's cost, by a Levenberg-Marquardt fit from the profile point,
+#: the lower of the two kept (:func:`profiles`). Adam at the study's learning rate (0.005 a step in scaled units) does not
 #: stay in the minimum a profile finds: in the 25 stored adam / fd-adam fits where a profile
 #: found one (317-434 below the estimate's cost in 23, within 0.1 % of the lowest adam-lbfgs / lm
 #: fit of the file in 24), its refit climbed back above the estimate's cost
@@ -976,12 +976,12 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
     by :data:`cvfit.profile.PROFILE_GAIN`, the method's last stage refits every unknown from
     there, the estimate moves to it (its intervals computed again) and the profiles start over,
     at most :data:`cvfit.profile.PROFILE_ROUNDS` times; the valve check, scan and release are
-    not run again. Where that refit does not end below the estimate's cost and the method is one
-    of :data:`RELEASE_METHODS` (Adam's fixed step climbs out of the narrow minimum), Levenberg-
-    Marquardt refits every unknown from the profile point (:func:`cvfit.fit.release_fit`; it
-    never ends above the point's cost, so below the estimate's) and the estimate moves to it
-    (``lower_minimum.adopted_fit``: ``refit`` or ``release``; before 0.1.0's forty-first round
-    the estimate stayed). Where neither ends below, the estimate stays and
+    not run again. Where that refit ends above the profile point's cost (it climbed out: Adam's
+    fixed step does) and the method is one of :data:`RELEASE_METHODS`, Levenberg-Marquardt
+    refits every unknown from the profile point too (:func:`cvfit.fit.release_fit`; it never
+    ends above the point's cost, so below the estimate's), and the lower of the two fits is the
+    one the estimate moves to (``lower_minimum.adopted_fit``: ``refit`` or ``release``; before
+    0.1.0's forty-first round only the refit ran). Where neither ends below, the estimate stays and
     the unknowns not yet profiled (or checked) are profiled (or checked) from it, in a further
     round record at the same cost (before 0.1.0's fortieth round they were left linearised). Under ``valve_check``
     ``repair`` each profile or check point whose fit ends with an atrioventricular valve wrong at
@@ -1061,15 +1061,16 @@ def profiles(patient: Patient, pr: Problem, names, z, cost: float, ys, unc, ic: 
         out["phases"] += list(rr.phases)
         z_new, hist_new, c_refit, release = np.asarray(rr.z[0], dtype=float), rr.history[:, 0], c_new, None
         by = "refit" if c_new < cost else None
-        if by is None and method in RELEASE_METHODS:
-            # Adam at the study's fixed step climbs out of the lower minimum (docs/model.md 32d):
-            # Levenberg-Marquardt from the profile point, which never ends above its start
+        if method in RELEASE_METHODS and not c_new <= c:
+            # the refit ended above the point it started from: Adam at the study's fixed step
+            # climbs out of the lower minimum (docs/model.md 32d). Levenberg-Marquardt from the
+            # profile point, which never ends above its start; the lower of the two is kept
             zl, hl, ph = F.release_fit(pr, zs)
             c_l = float(np.asarray(hl[-1])[0]) if hl else float("inf")
             solves += int(np.sum(ph.evaluations))
             out["phases"].append(ph)
             release = c_l
-            if c_l < cost:
+            if c_l < cost and not c_l >= c_new:
                 z_new, hist_new, c_new, stop = np.asarray(zl[0], dtype=float), np.asarray(hl)[:, 0], c_l, ph.stopped_by[0]
                 by = "release"
         rec["lower_minimum"] = {"unknown": names[i], "value": float(v), "profile_cost": float(c),

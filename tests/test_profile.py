@@ -564,11 +564,12 @@ def test_a_point_fit_is_fitted_again_from_the_valve_repair_and_the_lower_cost_ke
 
 def test_a_lower_minimum_adam_climbs_out_of_is_kept_by_levenberg_marquardt_from_the_point(monkeypatch):
     """cvfit.estimate.profiles: where the method's refit from a profile's lower minimum ends above
-    the estimate's cost and the method is adam or fd-adam, Levenberg-Marquardt from the profile
-    point (cvfit.fit.release_fit) refits every unknown, and where it ends below the estimate's
-    cost the estimate moves there (``adopted_fit`` = ``release``; the 24 stored adam / fd-adam
-    D2 / D3 fits whose refit climbed out, CHANGELOG forty-first round). lm and adam-lbfgs get no
-    such fit (theirs only step down); a refit that ends below is adopted as before, no release."""
+    the profile point's cost (it climbed out) and the method is adam or fd-adam, Levenberg-
+    Marquardt from the profile point (cvfit.fit.release_fit) refits every unknown too, and the
+    estimate moves to the lower of the two where it is below the estimate's cost (``adopted_fit``
+    = ``release`` or ``refit``; the 25 stored adam / fd-adam fits whose refit climbed out,
+    CHANGELOG forty-first round). lm and adam-lbfgs get no such fit (theirs only step down); a
+    refit that ends at or below the point's cost is adopted as before, no release."""
     from types import SimpleNamespace
 
     from cvfit import estimate as E
@@ -589,11 +590,13 @@ def test_a_lower_minimum_adam_climbs_out_of_is_kept_by_levenberg_marquardt_from_
         return (SimpleNamespace(phases=[], z=np.array([np.full(2, 0.9)]), history=np.array([[70.0], [refit_cost]])),
                 refit_cost, 7, "no progress")
 
+    release_cost = [68.5]
+
     def fake_release(pr, zs):
         releases.append(np.array(zs))
         z = np.array(zs)
         z[1] = 0.3
-        return (np.array([z]), [np.array([69.0]), np.array([68.5])],
+        return (np.array([z]), [np.array([69.0]), np.array([release_cost[0]])],
                 F.Phase("Levenberg-Marquardt", [2], [3], ["converged (optimistix)"], 0.0, 0.0))
 
     monkeypatch.setattr(P, "profile_unknown", fake_profile)
@@ -622,9 +625,22 @@ def test_a_lower_minimum_adam_climbs_out_of_is_kept_by_levenberg_marquardt_from_
         assert refits == [method] and not releases and not out["moved"]
         lm = out["record"]["rounds"][0]["lower_minimum"]
         assert not lm["adopted"] and lm["release_cost"] is None and lm["adopted_fit"] is None
-    refit_cost = 80.0  # the method's own refit ends below: adopted, no release
+    refit_cost = 80.0  # below the estimate's cost but above the point's 70: it climbed out, LM's 68.5 is lower
     refits.clear(), releases.clear()
     out = E.profiles(None, pr, names, np.full(2, 0.5), 100.0, None, unc, None, "wide", "adam")
-    assert refits == ["adam"] and not releases and out["moved"] and out["cost"] == 80.0
+    assert refits == ["adam"] and len(releases) == 1 and out["moved"] and out["cost"] == 68.5
+    assert out["record"]["rounds"][0]["lower_minimum"]["adopted_fit"] == "release"
+    refit_cost = 65.0  # the method's own refit ends at or below the point's cost: adopted, no release
+    refits.clear(), releases.clear()
+    out = E.profiles(None, pr, names, np.full(2, 0.5), 100.0, None, unc, None, "wide", "adam")
+    assert refits == ["adam"] and not releases and out["moved"] and out["cost"] == 65.0
     assert out["z"] == pytest.approx([0.9, 0.9])
-    assert out["record"]["rounds"][0]["lower_minimum"]["adopted_fit"] == "refit"
+    lm = out["record"]["rounds"][0]["lower_minimum"]
+    assert lm["adopted_fit"] == "refit" and lm["release_cost"] is None
+    # both ran and LM ended above the refit (not seen: LM never ends above its start): the refit is kept
+    refit_cost, release_cost[0] = 72.0, 75.0
+    refits.clear(), releases.clear()
+    out = E.profiles(None, pr, names, np.full(2, 0.5), 100.0, None, unc, None, "wide", "adam")
+    assert len(releases) == 1 and out["cost"] == 72.0 and out["z"] == pytest.approx([0.9, 0.9])
+    lm = out["record"]["rounds"][0]["lower_minimum"]
+    assert lm["adopted_fit"] == "refit" and lm["release_cost"] == 75.0
