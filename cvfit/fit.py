@@ -416,11 +416,10 @@ def release_fit(pr: Problem, z0):
     """Levenberg-Marquardt of every unknown from one point ``z0`` to its own test (the ``lm``
     method's compiled step, up to :data:`LM_MAX` steps; a trust-region method, it never ends
     above its start): the fit from a profile's lower minimum where the method's own refit
-    climbed out of it (:func:`cvfit.estimate.profiles`). Returns (z (1, k), history, Phase)."""
-    Z, hist, ph, _ = _least_squares(pr, np.atleast_2d(np.asarray(z0, dtype=float)),
-                                    optx.LevenbergMarquardt(rtol=QN_RTOL, atol=QN_ATOL), "Levenberg-Marquardt",
-                                    None, LM_MAX)
-    return Z, hist, ph
+    climbed out of it (:func:`cvfit.estimate.profiles`): adam-lbfgs's polish (:func:`_polish`)
+    from that point. Returns (z (1, k), history, Phase)."""
+    Z, hist, ph = _polish(pr, np.atleast_2d(np.asarray(z0, dtype=float)), None)
+    return Z, hist, ph._replace(name="Levenberg-Marquardt")
 
 
 @jax.jit
