@@ -4,9 +4,11 @@
 
 For each seed, the fit stored in ``benchmarks/results/paper_tables.cells.jsonl`` under the current
 rules (``paper_tables.py``'s defaults: noise weights, `--profile wide`, …; its ``covered``) is
-rebuilt from its estimate (its cost recomputed and printed beside the stored one), its
-linearised intervals are computed again (:func:`cvfit.estimate.at_estimate`), and each named
-unknown is profiled as ``cvfit estimate --profile NAME`` would profile it
+rebuilt from its estimate (its cost recomputed by a plain solve at 1/100 of the fit's tolerance,
+:func:`cvfit.estimate.accurate_cost`, and printed beside the stored one), its linearised
+intervals are computed again (:func:`cvfit.estimate.at_estimate`), and each named unknown is
+profiled as ``cvfit estimate --profile NAME`` would profile it, its rises measured from the
+stored fit's own cost as ``cvfit estimate``'s are from the fit's
 (:func:`cvfit.profile.profile_unknown`, the interval widened by the measured inputs held in the
 fit as the report widens it; no refit). Prints and writes
 ``benchmarks/results/profile_stored_<case>_<dataset>_<method>.md``: the linearised and the
@@ -116,7 +118,12 @@ def main() -> None:
         r = stored[s]
         pat, params, pr, ic, names, theta, z = PT.at_stored(r)
         lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
-        c = float(E.cost(jnp.asarray(z), pr))
+        # the rises are measured from the fit's own cost, as cvfit estimate measures them (the
+        # profile points' costs come from fits too); a plain solve at the fit's tolerance is off
+        # by up to ~1 % at these estimates (cvfit.estimate.PLAIN_TOL_FACTOR), which moved the
+        # baseline by up to 8.4 here before this script used the stored cost
+        c = float(r["cost"])
+        c_rebuilt = float(E.accurate_cost(jnp.asarray(z), pr))
         _, unc = E.at_estimate(pat, pr, names, theta, z, ic)
         at_bound = [n for n, zz in zip(names, z) if min(zz, 1 - zz) < 1e-3]
         for u in unknowns:
@@ -133,7 +140,7 @@ def main() -> None:
             prof = tuple(row["ci95"])
             corr = ", ".join(f"{names[j]} {unc.correlation[i, j]:+.2f}" for j in range(len(names))
                              if j != i and np.isfinite(unc.correlation[i, j]) and abs(unc.correlation[i, j]) > 0.5)
-            line = (f"| {s} | {u} | {r['cost']:.4f} | {c:.4f} | {theta[i]:.4g} | {tv:.4g} | ({lin[0]:.4g}, {lin[1]:.4g}) | "
+            line = (f"| {s} | {u} | {r['cost']:.4f} | {c_rebuilt:.4f} | {theta[i]:.4g} | {tv:.4g} | ({lin[0]:.4g}, {lin[1]:.4g}) | "
                    f"{'yes' if lin[0] <= tv <= lin[1] else 'no'} | ({prof[0]:.4g}, {prof[1]:.4g}) | "
                    f"{'yes' if prof[0] <= tv <= prof[1] else 'no'} | {pf.lower.fits + pf.upper.fits} | {dt:.1f} | "
                    f"{', '.join(at_bound) or '-'} | {corr or '-'} |")
