@@ -66,6 +66,17 @@ def near_bounds(zlim: float) -> None:
     print("parameters:", ", ".join(f"{n} {c}" for n, c in names.most_common()))
 
 
+def stored_under(r: dict, release: str | None) -> bool:
+    """Whether stored fit ``r`` is one this script profiles: under the current rules
+    (``paper_tables.covered``), or, with ``release`` (``none`` / ``lm``), an adam / fd-adam fit
+    stored under that older release rule and otherwise the current ones."""
+    if release is None:
+        return PT.covered(r, RULES)
+    rel = {"none": None, "lm": "lm"}[release]
+    return (r.get("profile_release") == rel and PT.release_unseen(r)
+            and PT.covered({**r, "profile_release": PT.PROFILE_RELEASE}, RULES))
+
+
 def main() -> None:
     import jax.numpy as jnp
 
@@ -86,6 +97,10 @@ def main() -> None:
                     help="only count, per (case, dataset, method), the stored noise-weighted `--profile wide` fits "
                          "with one of eq. 28's twelve parameters within Z (scaled) of a bound at the estimate "
                          "(where --inward Z acts first) and print them")
+    ap.add_argument("--release", default=None, choices=("none", "lm"),
+                    help="profile the adam / fd-adam fits stored under an older release rule "
+                         "(paper_tables.release_unseen: none, before the forty-first round; lm, 0b4d812's) "
+                         "instead of the current ones; writes ..._release-<rule>.md")
     a = ap.parse_args()
     if a.near_bounds is not None:
         near_bounds(a.near_bounds)
@@ -99,14 +114,14 @@ def main() -> None:
     for line in STORE.read_text().splitlines():
         r = json.loads(line)
         if (r["case"], r["dataset"], r["method"], r.get("subset")) == (a.case, a.dataset, a.method, "paper") \
-                and r.get("seed") in seeds and PT.covered(r, RULES):
+                and r.get("seed") in seeds and stored_under(r, a.release):
             stored[r["seed"]] = r
     missing = [s for s in seeds if s not in stored]
     if missing:
-        raise SystemExit(f"no stored fit under the current rules for seeds {missing} of {a.case} {a.dataset} {a.method}")
+        raise SystemExit(f"no stored fit under {'the current rules' if a.release is None else 'release rule ' + a.release} for seeds {missing} of {a.case} {a.dataset} {a.method}")
     L = [f"# Profiles at stored fits: {a.case} {a.dataset} {a.method}", "",
          f"Command: `python benchmarks/profile_stored.py --case {a.case} --dataset {a.dataset} --method {a.method} "
-         f"--seeds {a.seeds} --unknowns {a.unknowns}{'' if a.inward is None else f' --inward {a.inward:g}'}` · commit {commit} · {platform.machine()} {os.cpu_count()} "
+         f"--seeds {a.seeds} --unknowns {a.unknowns}{'' if a.inward is None else f' --inward {a.inward:g}'}{'' if a.release is None else f' --release {a.release}'}` · commit {commit} · {platform.machine()} {os.cpu_count()} "
          "cores. Method: the script's docstring (each stored estimate rebuilt, the named unknowns profiled as "
          "`cvfit estimate --profile NAME` would, no refit).", "",
          "| seed | unknown | stored cost | rebuilt cost | estimate | truth | linearised 95 % | holds | profile 95 % | "
@@ -153,7 +168,7 @@ def main() -> None:
                           + ("" if better is None else f"; a point below the estimate's cost at {better[0]:.4g}"))
     L += ["", "Profile points, value (rise of the cost above the estimate's; an interval ends where the rise "
           f"crosses {P.PROFILE_DELTA:.3f}):", "", *points, "", f"Wall time {time.perf_counter() - t_all:.0f} s."]
-    tag = "" if inward == P.PROFILE_INWARD else f"_inward-{inward:g}"
+    tag = ("" if inward == P.PROFILE_INWARD else f"_inward-{inward:g}") + ("" if a.release is None else f"_release-{a.release}")
     out = ROOT / "benchmarks" / "results" / f"profile_stored_{a.case}_{a.dataset}_{a.method}{tag}.md"
     out.write_text("\n".join(L) + "\n")
     print(f"wrote {out.relative_to(ROOT)}")
