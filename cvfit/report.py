@@ -154,6 +154,21 @@ def lower_minimum_lines(pf: dict, method: str) -> list[str]:
     return out
 
 
+def goodness_lines(gof: dict | None, method: str) -> list[str]:
+    """The report's warning where the fit fails the goodness-of-fit test (JSON
+    ``goodness_of_fit``, ``docs/model.md`` §32c): the possible causes, and for adam / fd-adam,
+    whose fixed learning rate stops in the shut-tricuspid minimum on D2/D3 files where the
+    methods ending in L-BFGS or Levenberg-Marquardt reach the noise floor (``paper_tables.md``,
+    "Why a cell misses"), those methods."""
+    if gof is None or gof["passed"]:
+        return []
+    hint = ("; adam and fd-adam, at the study's fixed learning rate, stop in such minima where --method "
+            "adam-lbfgs or lm descends further" if method in ("adam", "fd-adam") else "")
+    return ["[bold]! goodness of fit:[/] the cost is above what the stated noise allows: a local minimum, noise_sd "
+            "understated, or a model that does not describe these data; the intervals assume none of these "
+            f"(check each channel's noise_sd; a wider search: --rescue-starts 64{hint})"]
+
+
 def check_lines(pf: dict) -> list[str]:
     """The report's line on the ``check`` rule's tests at the reported estimate (JSON
     ``profile.rounds[-1].checked``): how many linearised intervals were kept, and each unknown
@@ -287,10 +302,8 @@ def print_estimate(res: dict) -> None:
         c.print(f"rescue: the --start fit (cost {rs['trigger']['cost']:.5g}, p = {rs['trigger']['p_value']:.2g}) failed the "
                 f"test; {rs['starts_screened']} Latin-hypercube starts screened, fitted from {tried}; reported: "
                 f"{rs['reported']}", highlight=False)
-    if gof is not None and not gof["passed"]:
-        c.print("[bold]! goodness of fit:[/] the cost is above what the stated noise allows: a local minimum, noise_sd "
-                "understated, or a model that does not describe these data; the intervals assume none of these "
-                "(check each channel's noise_sd; a wider search: --rescue-starts 64)", highlight=False)
+    for line in goodness_lines(gof, res["method"]):
+        c.print(line, highlight=False)
     if tm.get("by_stage"):
         c.print("time by stage (compile + run): " + ", ".join(f"{k} {v:.1f} s" for k, v in tm["by_stage"].items() if v > 0),
                 highlight=False)

@@ -946,6 +946,21 @@ def test_report_says_what_the_rescue_tried(monkeypatch, noisy_d2, lm_mid_no_repa
     assert "(failed: limit 0.001)" in err and "! goodness of fit: the cost is above what the stated noise allows" in err
 
 
+def test_a_failed_goodness_of_fit_names_the_descending_methods_after_adam_only():
+    """The failed test's warning; after adam / fd-adam (fixed learning rate) it names the methods
+    that descend further, after the others it does not advise the method that was used."""
+    from cvfit.report import goodness_lines
+
+    failed, passed = U.goodness_of_fit(1217.9, 895, 15), U.goodness_of_fit(880.0, 895, 15)
+    for m in ("adam", "fd-adam"):
+        (line,) = goodness_lines(failed, m)
+        assert "the cost is above what the stated noise allows" in line and "--method adam-lbfgs or lm" in line
+    for m in ("adam-lbfgs", "lm"):
+        (line,) = goodness_lines(failed, m)
+        assert "--rescue-starts 64" in line and "--method" not in line
+    assert goodness_lines(passed, "adam") == [] and goodness_lines(None, "adam") == []
+
+
 @pytest.mark.parametrize("costs,weights,rescue_starts,attempts,reported", [
     # every fit fails: at most RESCUE_FITS, the lowest cost reported
     ({0: 800.0, 1: 700.0, 2: 900.0, 3: 650.0, 4: 750.0, 5: 600.0, 6: 620.0}, "noise", 6, [3, 4, 6, 1], 6),
