@@ -124,6 +124,12 @@ class estimate_progress:
         return False
 
 
+#: The methods whose last stage is Adam at the study's fixed learning rate, which stops in local
+#: minima (the shut-tricuspid one on D2/D3) that the methods ending in L-BFGS or Levenberg-Marquardt
+#: descend from: the report names those methods after these (docs/model.md §32c, §32d).
+FIXED_RATE_METHODS = ("adam", "fd-adam")
+
+
 def lower_minimum_lines(pf: dict, method: str) -> list[str]:
     """The report's lines on the profiles' lower minima (JSON ``profile.rounds[].lower_minimum``):
     each point below the estimate's cost and what the method's refit from it gave. A refit not
@@ -147,7 +153,7 @@ def lower_minimum_lines(pf: dict, method: str) -> list[str]:
                    f"{'adopted' if lm['adopted'] else 'not adopted (higher cost)'}")
         if not lm["adopted"]:
             hint = ("; a method ending in L-BFGS or Levenberg-Marquardt (--method adam-lbfgs, lm) descends into "
-                    "such minima" if method in ("adam", "fd-adam") else "")
+                    "such minima" if method in FIXED_RATE_METHODS else "")
             out.append(f"[bold]! profile:[/] {method}'s refit did not stay in the lower minimum at "
                        f"{lm['unknown']} = {lm['value']:.4g} (cost {lm['profile_cost']:.5g}): the estimate is not the "
                        f"lowest cost found{hint} (docs/model.md §32d)")
@@ -163,7 +169,7 @@ def goodness_lines(gof: dict | None, method: str) -> list[str]:
     if gof is None or gof["passed"]:
         return []
     hint = ("; adam and fd-adam, at the study's fixed learning rate, stop in such minima where --method "
-            "adam-lbfgs or lm descends further" if method in ("adam", "fd-adam") else "")
+            "adam-lbfgs or lm descends further" if method in FIXED_RATE_METHODS else "")
     return ["[bold]! goodness of fit:[/] the cost is above what the stated noise allows: a local minimum, noise_sd "
             "understated, or a model that does not describe these data; the intervals assume none of these "
             f"(check each channel's noise_sd; a wider search: --rescue-starts 64{hint})"]
