@@ -124,10 +124,15 @@ class estimate_progress:
         return False
 
 
-#: The methods whose last stage is Adam at the study's fixed learning rate, which stops in local
-#: minima (the shut-tricuspid one on D2/D3) that the methods ending in L-BFGS or Levenberg-Marquardt
-#: descend from: the report names those methods after these (docs/model.md §32c, §32d).
-FIXED_RATE_METHODS = ("adam", "fd-adam")
+def _fixed_rate_methods() -> tuple[str, ...]:
+    """The methods whose last stage is Adam at the study's fixed learning rate, which stops in local
+    minima (the shut-tricuspid one on D2/D3) that the methods ending in L-BFGS or Levenberg-Marquardt
+    descend from: the report names those methods after these (docs/model.md §32c, §32d). The set is
+    :data:`cvfit.estimate.RELEASE_METHODS`, imported here, not at the top, so that the commands that
+    print no estimate (``cvfit parameters``) do not load JAX."""
+    from .estimate import RELEASE_METHODS
+
+    return RELEASE_METHODS
 
 
 def lower_minimum_lines(pf: dict, method: str) -> list[str]:
@@ -153,7 +158,7 @@ def lower_minimum_lines(pf: dict, method: str) -> list[str]:
                    f"{'adopted' if lm['adopted'] else 'not adopted (higher cost)'}")
         if not lm["adopted"]:
             hint = ("; a method ending in L-BFGS or Levenberg-Marquardt (--method adam-lbfgs, lm) descends into "
-                    "such minima" if method in FIXED_RATE_METHODS else "")
+                    "such minima" if method in _fixed_rate_methods() else "")
             out.append(f"[bold]! profile:[/] {method}'s refit did not stay in the lower minimum at "
                        f"{lm['unknown']} = {lm['value']:.4g} (cost {lm['profile_cost']:.5g}): the estimate is not the "
                        f"lowest cost found{hint} (docs/model.md §32d)")
@@ -169,7 +174,7 @@ def goodness_lines(gof: dict | None, method: str) -> list[str]:
     if gof is None or gof["passed"]:
         return []
     hint = ("; adam and fd-adam, at the study's fixed learning rate, stop in such minima where --method "
-            "adam-lbfgs or lm descends further" if method in FIXED_RATE_METHODS else "")
+            "adam-lbfgs or lm descends further" if method in _fixed_rate_methods() else "")
     return ["[bold]! goodness of fit:[/] the cost is above what the stated noise allows: a local minimum, noise_sd "
             "understated, or a model that does not describe these data; the intervals assume none of these "
             f"(check each channel's noise_sd; a wider search: --rescue-starts 64{hint})"]
