@@ -15,6 +15,7 @@ from typing import Annotated, Optional
 import typer
 
 from . import __version__
+from .provenance import provenance
 from .schema import DATASETS, Case, InputError, bundled_cases, json_schema, load_case
 
 app = typer.Typer(
@@ -187,6 +188,7 @@ def sensitivity(
             raise InputError(f"--threshold: must be in (0, 1], got {threshold}")
         check_outputs(out, plot)
         result = run_sensitivity(source_model(source), threshold=threshold, method=method, mode=mode)
+        result["provenance"] = provenance()
         from .report import plot_sensitivity, print_sensitivity
 
         emit(result, out, plot, quiet, plot_sensitivity, print_sensitivity)
@@ -280,19 +282,22 @@ def estimate(
                                     volumes=initial_volumes, p_pat=initial_p_pat, keep=keep,
                                     valve_check=valve_check, scan=scan, p_sat=initial_p_sat,
                                     weights=weights, rescue_starts=rescue_starts, profile=profile)
+        prov = provenance()
+        for r in results:
+            r["provenance"] = prov
         if not several:
             emit(results[0], out, plot, quiet, plot_estimate, print_estimate)
             return
         summary = [summary_row(r) for r in results]
         if out == "-":
-            write_output(dumps({"patients": results, "summary": summary}), "-")
+            write_output(dumps({"patients": results, "summary": summary, "provenance": prov}), "-")
         else:
             stems = [Path(f).stem for f in patients]
             if len(set(stems)) != len(stems):
                 stems = [f"{i:03d}_{s}" for i, s in enumerate(stems)]
             for stem, r in zip(stems, results):
                 write_output(dumps(r), str(Path(out) / f"{stem}.json"))
-            write_output(dumps({"summary": summary}), str(Path(out) / "summary.json"))
+            write_output(dumps({"summary": summary, "provenance": prov}), str(Path(out) / "summary.json"))
         if not quiet:
             print_summary(summary)
 

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+import cvfit
 from cvfit import estimate as E
 from cvfit import fit as F
 from cvfit import model
@@ -661,6 +662,7 @@ def test_pipe_synth_into_estimate(tmp_path):
     assert r.returncode == 0, r.stderr
     res = json.loads(out.read_text())
     assert res["patient"] == "healthy-D2-seed0" and res["method"] == "lm"
+    assert res["provenance"]["cvfit"] == cvfit.__version__ and res["provenance"]["packages"]["jax"] == jax.__version__
     assert set(res["elastances"]) == {"E_lv_s", "E_lv_d"}
     kinds = [row["kind"] for row in res["parameters"]]
     assert kinds == ["parameter"] * 12 + ["initial pressure"] * 4 + ["initial volume"] * 4, kinds
@@ -1000,6 +1002,8 @@ def test_several_patients_write_one_result_each_and_a_summary(tmp_path):
     assert sorted(p.name for p in outdir.iterdir()) == ["aortic_stenosis.json", "healthy.json", "summary.json"]
     summary = json.loads((outdir / "summary.json").read_text())["summary"]
     assert [s["patient"] for s in summary] == ["healthy-D2-seed2", "aortic_stenosis-D2-seed2"]
+    prov = json.loads((outdir / "summary.json").read_text())["provenance"]
+    assert prov["cvfit"] == cvfit.__version__ and json.loads((outdir / "healthy.json").read_text())["provenance"] == prov
     assert all(s["E_lv_s_ci95"][0] <= s["E_lv_s"] <= s["E_lv_s_ci95"][1] for s in summary)
     second = json.loads((outdir / "aortic_stenosis.json").read_text())
     assert second["timing_s"]["compile"] < 0.5  # same shapes: the first patient's programs are reused

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+import cvfit
 from cvfit import sensitivity as S
 from cvfit.cli import app
 
@@ -98,6 +99,7 @@ def test_command_json_plot_and_patient_input(tmp_path):
     assert abs(sum(row["SP_P_ad"] for row in res["parameters"]) - 100) < 1e-9
     assert res["subset_share_P_percent"] >= 99 and res["subset_share_V_percent"] >= 99
     assert res["estimate_initial_pressures"] == ["P_PVN", "P_SVN", "P_PS"]
+    assert res["provenance"]["cvfit"] == cvfit.__version__ and res["provenance"]["x64"] is True
     # the AR_mi_min of the patient's truth is used: regurgitation shows in the analysis point
     assert all(row["name"] != "AR_mi_min" for row in res["parameters"])
 
