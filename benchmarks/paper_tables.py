@@ -187,9 +187,11 @@ def at_stored(r: dict, pats: dict | None = None):
 def run_cell(task: dict) -> dict:
     from cvfit import estimate as E
     from cvfit import registry as reg
+    from cvfit.provenance import provenance
     from cvfit.schema import load_case
     from cvfit.synth import synthesize
 
+    prov = provenance()
     method, starts, keep = parse_method(task["method"])
     params = list(reg.PAPER_SUBSET) if task["subset"] == "paper" else list(E.default_parameters())
     seed = task["seed"]
@@ -252,7 +254,9 @@ def run_cell(task: dict) -> dict:
             "interval": {n: rows[n]["interval"] for n in names},
             "goodness_of_fit": r["goodness_of_fit"],
             "rescue": None if r["rescue"] is None else {k: r["rescue"][k] for k in ("trigger", "attempts", "adopted")},
-            "commit": task["commit"]}
+            "commit": task["commit"],
+            # what the last bits depend on (docs/model.md 9b); fits stored before the forty-fifth round lack it
+            "machine": {k: prov[k] for k in ("cpu", "cpu_flags", "cpu_count", "python", "packages")}}
 
 
 def reprofile_cell(task: dict) -> dict:
