@@ -259,6 +259,18 @@ def run_cell(task: dict) -> dict:
             "machine": {k: prov[k] for k in ("cpu", "cpu_flags", "cpu_count", "python", "packages")}}
 
 
+def machines_line(recs: list[dict]) -> str:
+    """Which CPUs the stored fits say they ran on (docs/model.md 9b: the last bits depend on it)."""
+    seen = Counter((m["cpu"], m["cpu_count"], ",".join(m["cpu_flags"] or []))
+                   for r in recs if (m := r.get("machine")))
+    parts = [f"{cpu} ({n} cores; {flags or 'no flags read'}): {k} fit{'s' if k > 1 else ''}"
+             for (cpu, n, flags), k in seen.most_common()]
+    bare = sum(1 for r in recs if not r.get("machine"))
+    if bare:
+        parts.append(f"{bare} fit{'s' if bare > 1 else ''} stored before the forty-fifth round record{'' if bare > 1 else 's'} no machine")
+    return "machines the fits recorded: " + "; ".join(parts)
+
+
 def reprofile_cell(task: dict) -> dict:
     """``task`` (the current rules) from its stored fit ``task["stored"]``, the same but for an
     older profile rule (``--reprofile``): the stored estimate rebuilt (its scaled point from the
@@ -659,7 +671,8 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
     L = ["# The study's tables 4 and 5, reproduced", "",
          "Commands (each stored fit names the one that ran it; the tables cover all of them): "
          + "; ".join(f"`{c}`" for c in cmds) + f" · commit{'s' if len(commits) > 1 else ''} {', '.join(commits)} · "
-         f"{platform.machine()} {os.cpu_count()} cores, fits run {'/'.join(map(str, sorted({workers(r) for r in recs})))} at once (`--workers`) · "
+         f"tables rendered on {platform.machine()} {os.cpu_count()} cores; {machines_line(recs)}; fits run "
+         f"{'/'.join(map(str, sorted({workers(r) for r in recs})))} at once (`--workers`) · "
          f"{datetime.date.today().isoformat()} · this run's wall time {wall_total / 60:.1f} min "
          f"(fits reused from earlier runs of the same cells are not timed again).", "",
          f"Cells: mean ± SD over the noise seeds stored for the cell (seeds {seeds[0]}..{seeds[-1]}; how many "
