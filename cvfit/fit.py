@@ -205,8 +205,11 @@ def over_devices(f: Callable, xs, devices=None):
     (``jax.shard_map``), so on a CPU with one host device per core (``CVFIT_CPU_DEVICES``)
     a batch of adaptive solves runs on all cores, and one row's small steps near a valve event
     do not hold back the rows on other devices. Rows are padded with copies of the first to a
-    multiple of the device count. The result is that of one ``vmap(f)`` over all rows, bit for
-    bit in ``tests/test_devices.py`` and ``benchmarks/fd_devices.py``. With one device it is
+    multiple of the device count. The result is, bit for bit, that of ``vmap(f)`` over each
+    device's share in turn (``tests/test_devices.py``); against one ``vmap(f)`` over all rows
+    it is the same to the last bit where the batch size does not change the vector code (an
+    AVX2 CPU, ``benchmarks/fd_devices.py``) and not where it does (an AVX-512 CPU: fd-adam's
+    2k + 1 costs up to 3.3e-7 relative apart on 2 devices, docs/model.md 9b). With one device it is
     ``vmap(f)``. With the default devices, a bad ``CVFIT_CPU_DEVICES`` (left out of XLA's
     flags at import) raises ValueError naming it."""
     if devices is None:

@@ -33,7 +33,9 @@ SCRIPT = textwrap.dedent("""
     one = jax.jit(lambda a: F.over_devices(f, a, jax.devices()[:1]))(xs)
     np.testing.assert_array_equal(np.asarray(one), want)
 
-    # fd-adam's gradient on 3 devices against the same 2k + 1 solves vmapped on one
+    # fd-adam's gradient on 3 devices against the same 2k + 1 solves vmapped on one device, in
+    # the same shares: each device's share (padded with copies of the first row) is one vmap of
+    # that many rows, bit for bit on any CPU
     pat = synthesize(load_case("healthy"), "D2", seed=0)
     params = list(reg.PAPER_SUBSET)
     pr, _ = E.build_problem(pat, params)
@@ -41,10 +43,18 @@ SCRIPT = textwrap.dedent("""
     c, g = jax.jit(F._fd_value_and_grad)(z, pr)
     k, h = z.shape[0], F.FD_STEP
     pts = jnp.concatenate([z[None], z + h * jnp.eye(k), z - h * jnp.eye(k)])
-    cs = np.asarray(jax.jit(jax.vmap(lambda zz: F.FD_COST(zz, pr)))(pts))
+    n, d = pts.shape[0], 3
+    pad = jnp.concatenate([pts, jnp.repeat(pts[:1], -n % d, axis=0)])
+    m = pad.shape[0] // d
+    v = jax.jit(jax.vmap(lambda zz: F.FD_COST(zz, pr)))
+    cs = np.concatenate([np.asarray(v(pad[i * m:(i + 1) * m])) for i in range(d)])[:n]
     assert np.all(np.isfinite(cs))
-    np.testing.assert_allclose(float(c), cs[0], rtol=1e-12)
-    np.testing.assert_allclose(np.asarray(g), (cs[1:k + 1] - cs[k + 1:]) / (2 * h), rtol=1e-9, atol=1e-12 * np.abs(cs).max())
+    assert float(c) == cs[0]
+    np.testing.assert_array_equal(np.asarray(g), (cs[1:k + 1] - cs[k + 1:]) / (2 * h))
+    # one vmap of all 2k + 1 rows: where the batch size changes the vector code (an AVX-512 CPU:
+    # 1.4e-6 relative at most here, docs/model.md 9b; 0 on an AVX2 one) the adaptive solves carry
+    # the rounding, so only to the solver's accuracy
+    np.testing.assert_allclose(np.asarray(v(pts)), cs, rtol=1e-5)
     print("ok")
 """)
 
