@@ -255,16 +255,18 @@ def run_cell(task: dict) -> dict:
             "goodness_of_fit": r["goodness_of_fit"],
             "rescue": None if r["rescue"] is None else {k: r["rescue"][k] for k in ("trigger", "attempts", "adopted")},
             "commit": task["commit"],
-            # what the last bits depend on (docs/model.md 9b); fits stored before the forty-fifth round lack it
-            "machine": {k: prov[k] for k in ("cpu", "cpu_flags", "cpu_count", "python", "packages")}}
+            # what the last bits depend on (docs/model.md 9b: the CPU, and on an AVX-512 one the
+            # device count, CVFIT_CPU_DEVICES in `environment`); fits stored before the forty-fifth round lack it
+            "machine": {k: prov[k] for k in ("cpu", "cpu_flags", "cpu_count", "python", "packages", "environment")}}
 
 
 def machines_line(recs: list[dict]) -> str:
     """Which CPUs the stored fits say they ran on (docs/model.md 9b: the last bits depend on it)."""
-    seen = Counter((m["cpu"], m["cpu_count"], ",".join(m["cpu_flags"] or []))
+    seen = Counter((m["cpu"], m["cpu_count"], ",".join(m["cpu_flags"] or []),
+                    " ".join(f"{k}={v}" for k, v in sorted((m.get("environment") or {}).items()) if k != "CVFIT_CPU_DEVICES"))
                    for r in recs if (m := r.get("machine")))
-    parts = [f"{cpu} ({n} cores; {flags or 'no flags read'}): {k} fit{'s' if k > 1 else ''}"
-             for (cpu, n, flags), k in seen.most_common()]
+    parts = [f"{cpu} ({n} cores; {flags or 'no flags read'}{'; ' + env if env else ''}): {k} fit{'s' if k > 1 else ''}"
+             for (cpu, n, flags, env), k in seen.most_common()]
     bare = sum(1 for r in recs if not r.get("machine"))
     if bare:
         parts.append(f"{bare} fit{'s' if bare > 1 else ''} stored before the forty-fifth round record{'' if bare > 1 else 's'} no machine")
