@@ -4,7 +4,7 @@ The same patient file and options give the same estimate to the last bit only on
 software and the same kind of CPU: XLA compiles every solve for the host CPU, and the
 instructions it may use change the rounding, which the adaptive ODE solver and the
 optimisers carry on. Measured (docs/model.md 9b): ``cvfit synth healthy -d D2 -s 0`` on one
-AVX2 machine with ``XLA_FLAGS=--xla_cpu_max_isa=AVX`` changes 541 of its 1,105 samples
+AVX2 machine with ``XLA_FLAGS=--xla_cpu_max_isa=AVX`` changes 541 of its 1,095 numbers
 (median 1.3e-8 relative), and the bundled patient files, written on an earlier machine,
 differ from that machine's output in 6 samples in the last digit. So every JSON result of
 ``cvfit estimate`` and ``cvfit sensitivity`` says what produced it (:func:`provenance`),
