@@ -24,6 +24,7 @@ Besides the APEs, each fit records the evidence needed to say *why* a cell misse
   the truth; 0.674 x that is the median APE an unbiased estimator would have with these data.
 - ``--noise-free`` adds one fit per (case, dataset, method) on noise-free data: with no noise the
   truth is the global minimum (cost 0), so a large APE there is a local minimum or a flat valley.
+  The file states the noisy files' noise SDs (:func:`stated_noise`), so the fit runs their rules.
 
 Results per fit are appended to ``benchmarks/results/paper_tables.cells.jsonl`` (so an interrupted
 or extended run resumes; ``--fresh`` starts over); the tables go to ``paper_tables.md`` and
@@ -184,6 +185,18 @@ def at_stored(r: dict, pats: dict | None = None):
     return pat, params, pr, ic, names, theta, (theta - lo) / (hi - lo)
 
 
+def stated_noise(clean, noisy):
+    """Noise-free patient ``clean`` stating the noise SDs of ``noisy`` (the same case and dataset).
+
+    The SDs depend on the noise-free beat only (3 % / 1 % of each channel's mean, 3 % of each
+    scalar), so any seed's file has them. With them the noise-free fit runs the estimator of the
+    noisy files -- noise weights, the chi-square test, the profiles -- and its cost at the truth
+    is the solver's error alone: a large APE there is the optimiser's (a local minimum or a flat
+    valley it stopped in), not the data's."""
+    channels = {n: ch.model_copy(update={"noise_sd": noisy.channels[n].noise_sd}) for n, ch in clean.channels.items()}
+    return clean.model_copy(update={"channels": channels, "scalar_noise_sd": dict(noisy.scalar_noise_sd)})
+
+
 def run_cell(task: dict) -> dict:
     from cvfit import estimate as E
     from cvfit import registry as reg
@@ -196,6 +209,8 @@ def run_cell(task: dict) -> dict:
     params = list(reg.PAPER_SUBSET) if task["subset"] == "paper" else list(E.default_parameters())
     seed = task["seed"]
     pat = synthesize(load_case(task["case"]), task["dataset"], None if seed is None else seed, noise=seed is not None)
+    if seed is None:
+        pat = stated_noise(pat, synthesize(load_case(task["case"]), task["dataset"], 0))
     t = time.perf_counter()
     vol = task.get("volumes", "measured")
     pp = task.get("p_pat", "estimated")
