@@ -1445,6 +1445,13 @@ def tables(recs: list[dict], a, commits: list[str], wall_total: float, supersede
               f"- adam-lbfgs MAPE at or below the study's: {len(met)} of {len(lb)} cells with a study number"
               + (f" ({', '.join(x['case'] + ' ' + x['dataset'] for x in met)})." if met else "."),
               ]
+        for x in lb:  # each miss with the evidence of section "Why a cell misses"
+            if x["mape_mean"] > x["study_mape"]:
+                nf = x["noise_free_mape"]
+                L.append(f"- missed: {x['case']} {x['dataset']}, {x['mape_mean']:.2f} against {x['study_mape']:g}: "
+                         f"{x['cost_at_or_below_truth']} of {x['fits']} fits at or below the truth's cost; an unbiased "
+                         f"estimator's MAPE with these data {x['predicted_mape']:.1f}; "
+                         + ("no noise-free fit" if nf is None else f"the noise-free fit's {nf:.2f}") + ".")
         el = [x for x in res["cells"] if x["method"] == "adam-lbfgs" and x["dataset"] in ELASTANCE_BAR]
         ok = [x for x in el if max(x["E_lv_s_median"], x["E_lv_d_median"]) <= ELASTANCE_BAR[x["dataset"]]]
         L.append(f"- adam-lbfgs LV elastance median APE within the bar (≤ 2 % D2, ≤ 5 % D3): {len(ok)} of {len(el)} cells.")
