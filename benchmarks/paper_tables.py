@@ -192,7 +192,7 @@ def stated_noise(clean, noisy):
     scalar), so any seed's file has them. With them the noise-free fit runs the estimator of the
     noisy files -- noise weights, the chi-square test, the profiles -- and its cost at the truth
     is near 0 (the solver's and the initial-state rules' error; measured 8e-5 on D1, 0.01-0.06 on
-    D2/D3, where the noisy files' costs are 400-1,300): a large APE there is the optimiser's (a
+    D2/D3, where the noisy files' costs at the truth are 417-938): a large APE there is the optimiser's (a
     local minimum or a flat valley it stopped in), not the data's."""
     channels = {n: ch.model_copy(update={"noise_sd": noisy.channels[n].noise_sd}) for n, ch in clean.channels.items()}
     return clean.model_copy(update={"channels": channels, "scalar_noise_sd": dict(noisy.scalar_noise_sd)})
