@@ -46,9 +46,9 @@ def check_outputs(out: str, plot: str | None = None) -> None:
         raise InputError(f"--plot: {plot} must end in .png")
 
 
-def emit(result: dict, out: str, plot: str | None, quiet: bool, plot_fn, print_fn) -> None:
-    """Write the JSON result, then the plot, then the table on stderr."""
-    write_output(dumps(result), out)
+def emit(result, out: str, plot: str | None, quiet: bool, plot_fn, print_fn) -> None:
+    """Write the JSON result (a dict or a pydantic model's dump), then the plot, then the table on stderr."""
+    write_output(dumps(result if isinstance(result, dict) else result.model_dump(mode="json")), out)
     if plot is not None:
         plot_fn(result, plot)
     if not quiet:
@@ -127,11 +127,6 @@ def main(
     ] = None,
 ):
     """cvfit: lumped-parameter circulation model fits from one heartbeat."""
-    from ._jaxconfig import device_error
-
-    err = device_error()  # read at import, before this runs; reported here, before any work
-    if err:
-        _fail(err, 2)
 
 
 @app.command()
@@ -178,7 +173,7 @@ def sensitivity(
     """Sensitivity indices of mean LV pressure and volume (eq. 24-27) and the parameter subset."""
 
     def work():
-        from .sensitivity import run_sensitivity
+        from .indices import run_sensitivity
 
         if method not in ("ad", "fd", "both"):
             raise InputError(f"--method: unknown method {method!r}; choose ad, fd or both")
@@ -196,37 +191,92 @@ def sensitivity(
     _run(work)
 
 
+_FLAGS = {"initial_flows": "--initial-flows", "initial_volumes": "--initial-volumes", "initial_p_pat": "--initial-p-pat",
+          "initial_p_sat": "--initial-p-sat", "valve_check": "--valve-check", "max_iterations": "--max-iterations"}
+
+
+def estimate_config(**options) -> "EstimateConfig":
+    """The CLI's options as an :class:`EstimateConfig`; a bad value is an InputError naming its flag."""
+    from pydantic import ValidationError
+
+    from .estimator import EstimateConfig
+
+    for key in ("params", "profile"):
+        v = options.get(key)
+        if isinstance(v, str) and v not in ("default", "paper", "none", "flagged", "all"):
+            options[key] = tuple(n.strip() for n in v.split(",") if n.strip())
+    try:
+        return EstimateConfig(**options)
+    except ValidationError as e:
+        err = e.errors()[0]
+        field = str(err["loc"][0]) if err["loc"] else ""
+        msg = err["msg"].removeprefix("Value error, ")
+        if not field:  # a cross-field rule names its field itself ("seed: ...")
+            field, _, msg = msg.partition(": ")
+        flag = _FLAGS.get(field, "--" + field.replace("_", "-"))
+        raise InputError(f"{flag}: {msg}") from None
+
+
+def summary_row(r) -> dict:
+    """One line of the several-patients summary."""
+    row = {"patient": r.patient, "cost": r.cost, "seconds": r.timing.total_s, "stopped_by": r.stopped_by,
+           "goodness_of_fit_p": None if r.goodness_of_fit is None else r.goodness_of_fit.p_value,
+           "model_describes_data": r.misfit.described, "mape_percent": r.mape_percent}
+    for n in ("E_lv_s", "E_lv_d"):
+        row[n] = r.elastances[n]
+        x = r.row(n)
+        row[f"{n}_ci95"] = None if x is None else list(x.ci95)
+        row[f"{n}_ape_percent"] = None if x is None else x.ape_percent
+    return row
+
+
+def run_estimates(patients: list, config, names: list | None = None) -> list:
+    """:func:`cvfit.estimate` for each patient, as many at once as the CPU has cores (threads; the
+    compiled programs are shared). Every problem is built -- every file checked -- before the first
+    fit; with several, an error names the file (``names``)."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    from .estimator import estimate
+    from .estimator.pipeline import prepare
+
+    for i, p in enumerate(patients):
+        try:
+            prepare(p, config)
+        except InputError as e:
+            raise InputError(f"{names[i]}: {e}" if names and len(patients) > 1 else str(e)) from None
+    if len(patients) == 1:
+        return [estimate(patients[0], config)]
+    with ThreadPoolExecutor(min(os.cpu_count() or 1, len(patients))) as ex:
+        return list(ex.map(lambda p: estimate(p, config), patients))
+
+
 @app.command()
 def estimate(
-    patients: Annotated[list[str], typer.Argument(help="Patient file(s) (cvfit.patient/1), or - for stdin. Several files share the compiled programs and are fitted as --batch says (parallel: as many at once as the CPU has cores); --out is then a directory.")],
-    method: Annotated[str, typer.Option("--method", "-m", help="adam-lbfgs (50 Adam steps, then L-BFGS), adam (1000 steps), fd-adam (Adam on finite differences, the study's baseline) or lm (Levenberg-Marquardt, then Gauss-Newton where it stalls).")] = "adam-lbfgs",
-    params: Annotated[Optional[str], typer.Option("--params", help="Parameters to estimate: 'default' (the cvfit sensitivity subset), 'paper' (eq. 28) or a comma-separated list. The initial pressures P_PVN, P_SVN, P_PS (and P_PAT with --initial-p-pat estimated) are always estimated.")] = "default",
-    start: Annotated[str, typer.Option("--start", help="Starting point: mid (middle of every bound), nominal (registry values) or random (needs --seed).")] = "mid",
-    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed for --start random and for the extra --starts.")] = None,
-    starts: Annotated[int, typer.Option("--starts", help="Number of starts: --start, then a seeded Latin hypercube, screened as --keep says and run as --batch says; the best is reported.")] = 1,
-    keep: Annotated[Optional[int], typer.Option("--keep", help="With --starts N: every start first takes 12 Levenberg-Marquardt iterations (initial volumes held) and KEEP are then fitted, each from its starting point: the --start point and the KEEP - 1 others with the lowest cost (default 2); KEEP >= N fits every start.")] = None,
-    batch: Annotated[str, typer.Option("--batch", help="How --starts run: parallel (as many at once as the CPU has cores), sequential (one after the other) or vmap (one batched run; for accelerators).")] = "parallel",
-    initial_flows: Annotated[str, typer.Option("--initial-flows", help="Arterial flows Q_SAT, Q_PAT at t = 0: quasi-steady (pressure drop / series resistance at the current estimate) or paper (stroke volume / T, the study's rule).")] = "quasi-steady",
-    initial_volumes: Annotated[str, typer.Option("--initial-volumes", help="Chamber volumes at t = 0: estimated (unknowns started at the measured values and bounded to within 25 % of them, held for a first stage of the fit; a volume known only from a scalar counts as one weighted residual when its SD and every channel's noise_sd are stated, else stays at the scalar) or measured (held at the data's values, the study's rule).")] = "estimated",
-    initial_p_pat: Annotated[str, typer.Option("--initial-p-pat", help="Pulmonary artery pressure at t = 0: tied (= the estimated pulmonary sinus pressure P_PS(0): the valve is closed at end-diastole, as the study sets P_AS(0) = P_SAT(0); 15 unknowns with --params paper, table 4's rows) or estimated (a separate unknown, eq. 28 as written: 16).")] = "tied",
-    initial_p_sat: Annotated[str, typer.Option("--initial-p-sat", help="Arterial pressure at t = 0 (P_SAT(0) = P_AS(0)): estimated (an unknown started at the first P_SAT sample and bounded to within 25 % of it: that sample's noise moves the aortic valve's opening) or measured (held at the first sample, the study's rule).")] = "estimated",
-    weights: Annotated[str, typer.Option("--weights", help="How each channel's residuals are scaled: noise (divided by the channel's noise_sd: the cost is the chi-square and the fit the maximum-likelihood estimate), range (divided by the channel's measured max - min, the study's eq. 20) or auto (noise when every channel states noise_sd, else range).")] = "auto",
-    valve_check: Annotated[str, typer.Option("--valve-check", help="The mitral and tricuspid valves at t = 0 (end-diastole, when they close): each fit's model flow there is checked against the flow channel's first sample. repair: where it misses by more than 4 noise SDs, set the atrium's initial volume so the valve law gives the measured flow, refit from there and keep the lower cost; report: check only.")] = "repair",
-    scan: Annotated[int, typer.Option("--scan", help="After the fit, each unknown in turn is set to SCAN values spread over its bounds, the others held; where one lowers the cost by more than 0.1 %, the method's last stage refits from there and the lower cost is kept (up to 3 rounds); then each unknown left within 1e-3 (scaled) of a bound is refitted from the middle of its bounds, the lower cost kept. An estimate these moved gets the valve check again (up to 3 cycles). 0: no scan, no release.")] = 16,
-    rescue_starts: Annotated[int, typer.Option("--rescue-starts", help="Under noise weights each fit gets the chi-square goodness-of-fit test (p = P(chi2 with n - k degrees of freedom >= cost) >= 1e-3). A fit that fails it with fewer --starts than this is fitted again: this many Latin-hypercube starts are screened as --starts screens them, and the whole estimate runs from the best, then the next, until one passes (at most 4); the lowest cost is reported. 0: no rescue.")] = 16,
-    profile: Annotated[str, typer.Option("--profile", help="Profile-likelihood 95 % intervals (noise weights): each picked unknown is held at values stepping out from the estimate while the others are refitted, and its interval is where the cost stays within 3.84 of the minimum. wide: the unknowns whose linearised interval is wider than +-50 % of the estimate or reaches a bound; check: those, and every other unknown whose cost, refitted at its linearised interval's ends, rises there by less than half or more than twice the 3.84 a quadratic cost would (an end whose rise exceeds 16, a jump of the cost, keeps its linearised end, flagged); all; none; or a comma-separated list of unknowns. A profile point below the estimate's cost is a better fit: the estimate refits from there with the method's last stage, and for adam / fd-adam, where that climbs back out, with Levenberg-Marquardt from the point (at most 2 times; a refit that ends higher is not kept, and the other picked unknowns are profiled at the estimate).")] = "wide",
+    patients: Annotated[list[str], typer.Argument(help="Patient file(s) (cvfit.patient/1), or - for stdin; with several, --out is a directory.")],
+    method: Annotated[str, typer.Option("--method", "-m", help="lm (Levenberg-Marquardt on the sensitivity Jacobian), or the study's adam-lbfgs, adam, fd-adam.")] = "lm",
+    params: Annotated[str, typer.Option("--params", help="Parameters to estimate: default (the cvfit sensitivity subset), paper (eq. 28) or a comma-separated list; the initial pressures are always estimated.")] = "default",
+    start: Annotated[str, typer.Option("--start", help="Starting point: nominal (registry values), data (nominal with E_lv_s read off the beat), mid (middle of the bounds, the study's) or random (needs --seed).")] = "nominal",
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of --start random and of the extra --starts.")] = None,
+    starts: Annotated[int, typer.Option("--starts", help="Number of starts: --start, then a seeded Latin hypercube; the lowest cost is kept.")] = 1,
+    initial_flows: Annotated[str, typer.Option("--initial-flows", help="Arterial flows at t = 0: quasi-steady (at the unknowns) or paper (SV / T).")] = "quasi-steady",
+    initial_volumes: Annotated[str, typer.Option("--initial-volumes", help="Chamber volumes at t = 0: estimated (unknowns within 25 % of the measured values) or measured (held, the study's rule).")] = "estimated",
+    initial_p_pat: Annotated[str, typer.Option("--initial-p-pat", help="Pulmonary artery pressure at t = 0: tied (= P_PS(0)) or estimated.")] = "tied",
+    initial_p_sat: Annotated[str, typer.Option("--initial-p-sat", help="Arterial pressure at t = 0: estimated (within 25 % of the first sample) or measured (held, the study's rule).")] = "estimated",
+    weights: Annotated[str, typer.Option("--weights", help="Residual weights: noise (the channels' noise_sd: chi-square), range (the study's eq. 20) or auto (noise when every channel states one).")] = "auto",
+    valve_check: Annotated[str, typer.Option("--valve-check", help="Mitral and tricuspid flow at t = 0 against the first Doppler sample: repair (refit where more than 4 noise SDs off, keep the lower cost) or report.")] = "repair",
+    profile: Annotated[str, typer.Option("--profile", help="Profile-likelihood intervals: none, flagged (the unknowns the linearised analysis flags), all, or a comma-separated list.")] = "none",
     rtol: Annotated[float, typer.Option("--rtol", help="ODE relative tolerance.")] = 1e-6,
     atol: Annotated[float, typer.Option("--atol", help="ODE absolute tolerance.")] = 1e-6,
-    out: Annotated[str, typer.Option("--out", "-o", help="JSON results file, or - for stdout; with several patients an existing directory (one <id>.json each + summary.json) or -.")] = "-",
-    plot: Annotated[Optional[str], typer.Option("--plot", help="Measured vs fitted channels, inferred LV pressure, the PV loop and the correlation matrix, as PNG (one patient only).")] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table and no progress bar on stderr.")] = False,
+    max_iterations: Annotated[int, typer.Option("--max-iterations", help="Iteration limit of each Levenberg-Marquardt run.")] = 200,
+    out: Annotated[str, typer.Option("--out", "-o", help="JSON result, or - for stdout; with several patients an existing directory (one <id>.json each + summary.json) or -.")] = "-",
+    plot: Annotated[Optional[str], typer.Option("--plot", help="Measured vs fitted channels, inferred LV pressure, PV loop, correlations (PNG; one patient).")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table on stderr.")] = False,
 ):
-    """Estimate LV elastances (and the other parameters) from one measured beat per patient."""
+    """Estimate LV elastances (and the other unknowns) from one measured beat per patient."""
 
     def work():
-        from .estimate import default_parameters, run_estimates
-        from .schema import Patient, load
-        from .solve import SolverOptions
+        from .schema import load_patient
 
         several = len(patients) > 1
         if several:
@@ -234,89 +284,39 @@ def estimate(
                 raise InputError("--plot: only with one patient file")
             if out != "-" and not Path(out).is_dir():
                 raise InputError(f"--out: with several patients, {out} must be an existing directory (or -)")
-            if patients.count("-") > 0:
+            if "-" in patients:
                 raise InputError("PATIENT: - (stdin) can only be given alone")
         else:
             check_outputs(out, plot)
-        if seed is not None and seed < 0:
-            raise InputError(f"--seed: must be >= 0, got {seed}")
-        if starts < 1 or starts > 256:
-            raise InputError(f"--starts: must be in 1..256, got {starts}")
-        from .estimate import (check_flows, check_keep, check_p_pat, check_p_sat, check_rescue, check_scan,
-                               check_valve_check, check_volumes, check_weights)
-
-        check_keep(starts, keep)
-        check_rescue(rescue_starts)
-        check_valve_check(valve_check)
-        check_scan(scan)
-        check_flows(initial_flows)
-        check_volumes(initial_volumes)
-        check_p_pat(initial_p_pat)
-        check_p_sat(initial_p_sat)
-        check_weights(weights)
-        from .fit import BATCHES
-
-        if batch not in BATCHES:
-            raise InputError(f"--batch: unknown mode {batch!r}; choose {', '.join(BATCHES)}")
-        if start == "random" and seed is None:
-            raise InputError("--seed: required with --start random")
-        for name, v in (("--rtol", rtol), ("--atol", atol)):
-            if not 0 < v < 1e-2:
-                raise InputError(f"{name}: must be in (0, 0.01), got {v}")
-        if params in (None, "default"):
-            names = list(default_parameters())
-        elif params == "paper":
-            from .registry import PAPER_SUBSET
-
-            names = list(PAPER_SUBSET)
-        else:
-            names = [n.strip() for n in params.split(",") if n.strip()]
-            if not names:
-                raise InputError("--params: empty parameter list")
-        pats = [load(Patient, f) for f in patients]  # every file validated before any fit
-        from .report import estimate_progress, plot_estimate, print_estimate, print_summary
-
-        with estimate_progress(enabled=not quiet) as prog:
-            results = run_estimates(pats, names, method, batch, prog, start=start, seed=seed,
-                                    opts=SolverOptions(rtol=rtol, atol=atol), starts=starts, flows=initial_flows,
-                                    volumes=initial_volumes, p_pat=initial_p_pat, keep=keep,
-                                    valve_check=valve_check, scan=scan, p_sat=initial_p_sat,
-                                    weights=weights, rescue_starts=rescue_starts, profile=profile)
+        cfg = estimate_config(method=method, params=params, start=start, seed=seed, starts=starts,
+                              initial_flows=initial_flows, initial_volumes=initial_volumes,
+                              initial_p_pat=initial_p_pat, initial_p_sat=initial_p_sat, weights=weights,
+                              valve_check=valve_check, profile=profile, rtol=rtol, atol=atol,
+                              max_iterations=max_iterations)
+        pats = [load_patient(f) for f in patients]
+        results = run_estimates(pats, cfg, list(patients))
         prov = provenance()
-        for r in results:
-            r["provenance"] = prov
+        results = [r.model_copy(update={"provenance": prov}) for r in results]
+        from .report import plot_estimate, print_estimate, print_summary
+
         if not several:
             emit(results[0], out, plot, quiet, plot_estimate, print_estimate)
             return
         summary = [summary_row(r) for r in results]
         if out == "-":
-            write_output(dumps({"patients": results, "summary": summary, "provenance": prov}), "-")
+            write_output(dumps({"patients": [r.model_dump(mode="json") for r in results], "summary": summary,
+                                "provenance": prov}), "-")
         else:
             stems = [Path(f).stem for f in patients]
             if len(set(stems)) != len(stems):
                 stems = [f"{i:03d}_{s}" for i, s in enumerate(stems)]
             for stem, r in zip(stems, results):
-                write_output(dumps(r), str(Path(out) / f"{stem}.json"))
+                write_output(dumps(r.model_dump(mode="json")), str(Path(out) / f"{stem}.json"))
             write_output(dumps({"summary": summary, "provenance": prov}), str(Path(out) / "summary.json"))
         if not quiet:
             print_summary(summary)
 
     _run(work)
-
-
-def summary_row(r: dict) -> dict:
-    """One line of the several-patients summary: the elastances with their intervals."""
-    rows = {x["name"]: x for x in r["parameters"]}
-    row = {"patient": r["patient"], "cost": r["cost"], "mape_percent": r["mape_percent"],
-           "wall_s": r["timing_s"]["total"], "stopped_by": r["stopped_by"],
-           "goodness_of_fit_p": None if r.get("goodness_of_fit") is None else r["goodness_of_fit"]["p_value"],
-           "rescued": r.get("rescue") is not None and r["rescue"]["adopted"]}
-    for n in ("E_lv_s", "E_lv_d"):
-        row[n] = r["elastances"][n]
-        if n in rows:
-            row[f"{n}_ci95"] = rows[n]["ci95"]
-            row[f"{n}_ape_percent"] = rows[n].get("ape_percent")
-    return row
 
 
 def source_model(source: str):
@@ -337,9 +337,9 @@ def source_model(source: str):
 
 @app.command()
 def schema(
-    which: Annotated[str, typer.Argument(help="patient or case")] = "patient",
+    which: Annotated[str, typer.Argument(help="patient, case or result")] = "patient",
 ):
-    """Print the JSON Schema of the patient file (or the case file)."""
+    """Print the JSON Schema of the patient file, the case file or the estimate's result."""
     _run(lambda: write_output(dumps(json_schema(which)), "-"))
 
 

@@ -127,7 +127,6 @@ PROFILE_INWARD = 0.02
 #: ``check``: the unknowns ``wide`` leaves linearised are fitted at the ends of their data-only
 #: linearised interval, where a cost quadratic in the unknown rises by PROFILE_DELTA; a rise
 #: outside CHECK_BAND x PROFILE_DELTA gets the unknown a profile (:func:`check_unknown`).
-PROFILE_RULES = ("wide", "check", "all", "none")
 #: The band of rises (x PROFILE_DELTA) at a linearised interval's ends inside which ``check``
 #: keeps it: for a cost quadratic through the point, the interval's half-width within
 #: 1/sqrt(2)..sqrt(2) of the linearised one. On lm's 30 D1 fits C_SAT's linearised interval
@@ -305,14 +304,15 @@ def point_rise(pr, i: int, v: float, zw, cost: float, fit_point, gradient, inwar
 
 
 def _hooks(fit_point, gradient, inward):
-    """The point fit, gradient gate and inward distance a profile or check uses: cvfit's
-    (:func:`cvfit.fit.profile_point_fit`, :func:`cvfit.fit.profile_point_gradient`,
-    :data:`PROFILE_INWARD`) where not given."""
-    from . import fit as F
+    """The point fit and gradient gate a profile or check uses, and the inward distance
+    (:data:`PROFILE_INWARD` where not given); a gradient is needed only where a point ends near a bound."""
+    if fit_point is None:
+        raise ValueError("a profile needs its fit_point")
 
-    return (F.profile_point_fit if fit_point is None else fit_point,
-            F.profile_point_gradient if gradient is None else gradient,
-            PROFILE_INWARD if inward is None else inward)
+    def no_gradient(pr, z):
+        raise ValueError("this profile's inward rule needs a gradient")
+
+    return fit_point, gradient or no_gradient, PROFILE_INWARD if inward is None else inward
 
 
 def _both(f, items, batch: str) -> list:
@@ -445,31 +445,3 @@ def check_unknown(pr, z, cost: float, i: int, half_width: float, name: str = "",
     return Check(name, vals, tuple(float(r[0]) for r in res), 2 + sum(r[4] + r[5] for r in res),
                  sum(r[2] for r in res), better, time.perf_counter() - t0, sum(r[3] for r in res),
                  sum(r[4] for r in res), sum(r[5] for r in res))
-
-
-def check_profile(rule: str, names) -> tuple[str, ...] | str:
-    """The unknowns ``rule`` names (a rule of :data:`PROFILE_RULES` is returned as is); raises
-    InputError for an unknown name."""
-    from .schema import InputError
-
-    if rule in PROFILE_RULES:
-        return rule
-    picked = tuple(n.strip() for n in rule.split(",") if n.strip())
-    if not picked:
-        raise InputError("--profile: empty list; give wide, check, all, none or unknowns' names")
-    bad = [n for n in picked if n not in names]
-    if bad:
-        raise InputError(f"--profile: {', '.join(bad)} not among the estimated unknowns ({', '.join(names)})")
-    return picked
-
-
-def selected(rule, names, wide, bound_active) -> list[int]:
-    """Indices of the unknowns to profile: ``rule`` from :func:`check_profile`; ``wide`` and
-    ``bound_active`` per unknown, from the linearised intervals."""
-    if rule == "none":
-        return []
-    if rule == "all":
-        return list(range(len(names)))
-    if rule in ("wide", "check"):  # check: the others are checked (check_unknown)
-        return [j for j in range(len(names)) if wide[j] or bound_active[j]]
-    return [names.index(n) for n in rule]

@@ -22,7 +22,7 @@ from importlib import metadata
 from pathlib import Path
 
 PACKAGES = ("jax", "jaxlib", "equinox", "diffrax", "optimistix", "lineax", "optax", "numpy", "scipy")
-ENVIRONMENT = ("XLA_FLAGS", "EQX_ON_ERROR", "CVFIT_CPU_DEVICES")  # settings that change what runs
+ENVIRONMENT = ("XLA_FLAGS", "EQX_ON_ERROR")  # settings that change what runs
 
 
 #: The x86 instruction-set flags that decide what XLA's CPU code may use (its ``--xla_cpu_max_isa`` tiers).

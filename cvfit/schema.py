@@ -265,6 +265,11 @@ def load(model: type[BaseModel], source: str):
     return parse(model, text, name)
 
 
+def load_patient(source: str) -> "Patient":
+    """A patient file by path (``-``: standard input)."""
+    return load(Patient, source)
+
+
 def bundled_cases() -> dict[str, str]:
     """Bundled case name -> JSON text."""
     out = {}
@@ -286,6 +291,10 @@ def load_case(case: str) -> Case:
 
 def json_schema(which: str) -> dict[str, Any]:
     models = {"patient": Patient, "case": Case}
+    if which == "result":
+        from .estimator import EstimateResult
+
+        models["result"] = EstimateResult
     if which not in models:
-        raise InputError(f"schema: unknown format {which!r}; choose one of: {', '.join(models)}")
+        raise InputError(f"schema: unknown format {which!r}; choose one of: patient, case, result")
     return models[which].model_json_schema()

@@ -78,6 +78,19 @@ class SensTrajectory(NamedTuple):
     steps: jax.Array
 
 
+#: diffrax's outcomes cvfit tells apart, in the order of the integer code a solve returns (0: success).
+RESULT_NAMES = ("successful", "max_steps_reached", "dt_min_reached", "singular", "breakdown")
+_RESULT_TEXT = {"max_steps_reached": "the step limit was reached (a stiff or unphysical parameter set)",
+                "dt_min_reached": "the step size fell below its minimum", "singular": "a singular linear solve",
+                "breakdown": "a non-finite state"}
+
+
+def _code(result):
+    """diffrax's result as an integer code of :data:`RESULT_NAMES` (len(RESULT_NAMES): another failure)."""
+    hits = [result == getattr(diffrax.RESULTS, n) for n in RESULT_NAMES]
+    return jnp.select(hits, jnp.arange(len(RESULT_NAMES)), len(RESULT_NAMES))
+
+
 class SolverError(RuntimeError):
     """The ODE solver failed (step limit, non-finite state, non-converged steady state)."""
 
@@ -167,7 +180,7 @@ def beat(x0, p, ts, opts: SolverOptions = SolverOptions()) -> Trajectory:
     sol = _solve(lambda t, x, p_: model.vector_field(t, x, p_), x0, p, T, ts, opts)
     xs = sol.ys[:-1]
     ys = jax.vmap(model.outputs, in_axes=(0, 0, None))(ts, xs, p)
-    return Trajectory(ts, xs, ys, sol.ys[-1], sol.result._value, sol.stats["num_accepted_steps"])
+    return Trajectory(ts, xs, ys, sol.ys[-1], _code(sol.result), sol.stats["num_accepted_steps"])
 
 
 @eqx.filter_jit
@@ -191,17 +204,16 @@ def beat_sensitivities(x0, p, dx0, dp, ts, opts: SolverOptions = SolverOptions()
         return y, jax.vmap(lin)(s, dp)
 
     ys, dys = jax.vmap(out_sens)(ts, xs, S)
-    return SensTrajectory(ts, xs, ys, xs_all[-1], S, dys, S_all[-1], sol.result._value,
+    return SensTrajectory(ts, xs, ys, xs_all[-1], S, dys, S_all[-1], _code(sol.result),
                           sol.stats["num_accepted_steps"])
 
 
 def check(result, what: str = "ODE solve") -> None:
-    """Raise :class:`SolverError` unless ``result`` (a diffrax RESULTS code) is success."""
+    """Raise :class:`SolverError` unless ``result`` (a code of :data:`RESULT_NAMES`) is success."""
     code = int(np.asarray(result))
     if code != 0:
-        msgs = getattr(diffrax.RESULTS, "_index_to_message", [])
-        msg = msgs[code].splitlines()[0] if 0 <= code < len(msgs) else f"diffrax result code {code}"
-        raise SolverError(f"{what} failed: {msg}")
+        name = RESULT_NAMES[code] if code < len(RESULT_NAMES) else None
+        raise SolverError(f"{what} failed: {_RESULT_TEXT.get(name, 'the ODE solver failed')}")
 
 
 class SteadyState(NamedTuple):

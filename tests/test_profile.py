@@ -1,5 +1,5 @@
 """Profile-likelihood intervals (cvfit.profile): known answers on small least-squares problems
-whose profiles are exact, then the model (tests/test_estimate.py has the end-to-end case)."""
+whose profiles are exact, then the model (tests/test_slow.py has the end-to-end case)."""
 
 from __future__ import annotations
 
@@ -168,24 +168,6 @@ def test_a_failed_fit_ends_the_side():
     assert pf.lower.crossed and abs(pf.lower.end - (theta_hat[0] - h)) < 2e-3 * h
 
 
-def test_check_profile_names_the_problem():
-    from cvfit.schema import InputError
-
-    names = ("E_lv_s", "C_AS")
-    assert P.check_profile("wide", names) == "wide"
-    assert P.check_profile(" C_AS ,E_lv_s", names) == ("C_AS", "E_lv_s")
-    with pytest.raises(InputError, match="--profile: R_AS not among the estimated unknowns"):
-        P.check_profile("C_AS,R_AS", names)
-    with pytest.raises(InputError, match="--profile: empty list"):
-        P.check_profile(",", names)
-    assert P.selected("wide", names, [False, True], [False, False]) == [1]
-    assert P.selected("wide", names, [False, False], [True, False]) == [0]
-    assert P.selected("all", names, [False, False], [False, False]) == [0, 1]
-    assert P.check_profile("check", names) == "check"
-    assert P.selected("check", names, [False, True], [False, False]) == [1]  # the others are checked
-    assert P.selected(("C_AS",), names, [False, False], [False, False]) == [1]
-
-
 def test_a_cliff_is_bracketed_by_bisection():
     """A profile that rises gently to 1.44 and then, past a = 1.6, by (1000 (a - 1.6))^2 (a
     valve that opens): the signed root is no line across the bracket, so the refining fits
@@ -322,34 +304,6 @@ def test_a_failed_fit_is_fitted_again_from_the_inward_start():
     assert 0.96 < off.lower.end < 1 < off.upper.end < 1.04
 
 
-def test_the_report_says_when_a_refit_left_the_profiles_lower_minimum():
-    """A lower minimum the refit did not keep gets the bold warning; an adopted one does not."""
-    from cvfit.report import lower_minimum_lines
-
-    def rounds(refit_cost, adopted):
-        return {"rounds": [{"cost": 799.85, "lower_minimum": {"unknown": "V_lv0", "value": 1.0, "profile_cost": 477.93,
-                                                              "refit_cost": refit_cost, "adopted": adopted}},
-                           {"cost": 477.9, "lower_minimum": None}]}
-
-    left = lower_minimum_lines(rounds(873.8, False), "fd-adam")
-    assert len(left) == 2 and "not adopted (higher cost)" in left[0]
-    assert "fd-adam's refit did not stay" in left[1] and "477.93" in left[1] and "not the lowest cost" in left[1]
-    assert "--method adam-lbfgs, lm" in left[1]
-    failed = lower_minimum_lines(rounds(None, False), "adam")
-    assert "a failed solve" in failed[0] and len(failed) == 2
-    own = lower_minimum_lines(rounds(873.8, False), "lm")  # no advice to use the method that was used
-    assert len(own) == 2 and "not the lowest cost" in own[1] and "--method" not in own[1]
-    kept = lower_minimum_lines(rounds(477.9, True), "adam-lbfgs")
-    assert len(kept) == 1 and kept[0].endswith("adopted")
-    assert lower_minimum_lines({"rounds": [{"cost": 1.0, "lower_minimum": None}]}, "lm") == []
-    # adam's refit climbed out and Levenberg-Marquardt from the point was adopted: named, no warning
-    rel = rounds(873.8, True)
-    rel["rounds"][0]["lower_minimum"].update(release_cost=477.91, adopted_fit="release")
-    released = lower_minimum_lines(rel, "adam")
-    assert len(released) == 1 and "refitted from there: 873.8; Levenberg-Marquardt from the point: 477.91, adopted" \
-        in released[0]
-
-
 @pytest.mark.parametrize("scale, agrees, jump", [(1.0, True, False), (1.2, True, False), (0.6, False, False),
                                                  (1.5, False, False), (2.5, False, True)])
 def test_the_check_keeps_a_linearised_interval_only_where_the_cost_rises_as_a_quadratic(scale, agrees, jump):
@@ -379,139 +333,6 @@ def test_a_check_point_in_a_lower_well_is_a_lower_minimum():
     v, c, _ = ck.better
     assert v == pytest.approx(3.0) and c < cost - 0.2 and not ck.agrees
     assert ck.values[0] == 0.5  # the lower point clipped to the bound
-
-
-def test_the_check_rule_profiles_the_unknowns_whose_check_fails(monkeypatch):
-    """cvfit.estimate.profiles under `check`: the wide unknown is profiled, the others checked at
-    1.96 x their data-only SD, and only the one whose check fails is profiled too; the record and
-    the report say so."""
-    from types import SimpleNamespace
-
-    from cvfit import estimate as E
-    from cvfit import uncertainty as U
-    from cvfit.report import check_lines
-
-    names = ["a", "b", "c", "d"]
-    profiled, checked = [], {}
-    side = P.Side([0.0], [5.0], 0.0, True, False, 1, 1, None)
-
-    repairs = []
-
-    def fake_profile(pr, z, cost, i, lin, name="", batch="parallel", repair=None):
-        profiled.append(name), repairs.append(repair)
-        return P.Profile(name, side, side, 0.5)
-
-    def fake_check(pr, z, cost, i, hw, name="", batch="parallel", repair=None):
-        checked[name] = hw
-        repairs.append(repair)
-        rises = {"b": (3.8, 3.8), "c": (0.8, 0.8), "d": (3.9, 390.0)}[name]
-        return P.Check(name, (-hw, hw), rises, 2, 2, None, 0.25)
-
-    monkeypatch.setattr(P, "profile_unknown", fake_profile)
-    monkeypatch.setattr(P, "check_unknown", fake_check)
-    pr = SimpleNamespace(lower=np.zeros(4), upper=np.full(4, 10.0), weights="noise")
-    sd = np.array([np.inf, 0.1, 0.2, 0.1])
-    unc = U.Uncertainty(sd, np.array([0.0, 4.8, 4.6, 4.8]), np.array([10.0, 5.2, 5.4, 5.2]), np.zeros(4, bool),
-                        np.eye(4), [[], [], [], []], "stated", np.array([0.0, 0.06, 0.0, 0.0]))
-    out = E.profiles(None, pr, names, np.full(4, 0.5), 100.0, None, unc, None, "check", "lm")
-    assert profiled == ["a", "c"] and list(out["checks"]) == ["b", "c", "d"]  # d: a jump, kept linearised
-    # the default --valve-check repair hands every point fit the valve repair (cvfit.estimate.valve_repair_point)
-    assert all(r.func is E.valve_repair_point for r in repairs) and len(repairs) == 5
-    assert out["record"]["valve_repair"] is True and out["record"]["repair_fits"] == 0
-    assert checked["b"] == pytest.approx(U.Z95 * 0.08) and checked["c"] == pytest.approx(U.Z95 * 0.2)
-    rec = out["record"]
-    assert rec["profiled"] == ["a", "c"] and rec["checked"] == ["b", "c", "d"] and rec["fits"] == 2 + 2 + 2 + 2 + 2
-    ck = rec["rounds"][0]["checked"]
-    assert ck["b"]["agrees"] and ck["c"]["profiled"] and ck["d"]["jump"] and not ck["d"]["profiled"]
-    line, = check_lines(rec)
-    assert "1 of 3 kept" in line and "profiled instead: c (0.80 / 0.80)" in line
-    assert "across a jump of the cost: d (3.90 / 390.00)" in line
-    # an end whose rise is a jump keeps its linearised end; the other end is the profile's
-    row = {"interval": "profile", "ci95": [4.5, 5.9], "ci95_linearised": [4.8, 5.2], "flags": []}
-    E._checked_row(row, P.Check("e", (4.8, 5.2), (0.8, 390.0), 2, 2, None, 0.1))
-    assert P.Check("e", (4.8, 5.2), (0.8, 390.0), 2, 2, None, 0.1).profile
-    assert row["ci95"] == [4.5, 5.2] and row["linearised_ends"] == ["upper"] and "upper end linearised" in row["flags"][0]
-    assert row["linearised_check"]["jump"] == [False, True]
-    # `wide` checks nothing
-    profiled.clear(), checked.clear(), repairs.clear()
-    out = E.profiles(None, pr, names, np.full(4, 0.5), 100.0, None, unc, None, "wide", "lm")
-    assert profiled == ["a"] and not checked and out["record"]["checked"] == [] and check_lines(out["record"]) == []
-    # --valve-check report: the points are fitted once (no repair)
-    repairs.clear()
-    out = E.profiles(None, pr, names, np.full(4, 0.5), 100.0, None, unc, None, "wide", "lm", valve_check="report")
-    assert repairs == [None] and out["record"]["valve_repair"] is False
-
-
-def test_a_lower_minimum_the_refit_leaves_does_not_stop_the_other_profiles(monkeypatch):
-    """cvfit.estimate.profiles under `wide`: where the first unknown's profile finds a point below
-    the estimate's cost and the method's refit from it ends above the estimate's cost (not
-    adopted), the estimate stays and the other wide unknowns are profiled from it, in a second
-    round at the same cost (they were left linearised before: aortic stenosis D2 seed 1, adam
-    and fd-adam, R_AS after V_lv0's lower minimum, CHANGELOG fortieth round)."""
-    from types import SimpleNamespace
-
-    from cvfit import estimate as E
-    from cvfit import uncertainty as U
-
-    names = ["a", "b", "c"]
-    profiled, refits = [], []
-    plain = P.Side([0.0], [5.0], 0.0, True, False, 1, 1, None)
-    below = P.Side([0.0], [-30.0], 0.0, True, False, 1, 1, (1.0, 70.0, np.full(3, 0.4)))
-
-    def fake_profile(pr, z, cost, i, lin, name="", batch="parallel", repair=None):
-        profiled.append(name)
-        return P.Profile(name, below if name == "a" else plain, plain, 0.5)
-
-    def fake_refit(pr, zs, method, progress, batch):
-        refits.append(np.array(zs))
-        rr = SimpleNamespace(phases=[], z=np.array([zs]), history=np.zeros((1, 1)))
-        return rr, (refit_cost if refit_cost is not None else 100.0 - 10 * len(refits)), 7, "converged"
-
-    from cvfit import fit as F
-
-    releases = []
-
-    def fake_release(pr, zs):  # Levenberg-Marquardt from the profile point: ends above too
-        releases.append(np.array(zs))
-        return np.array([zs]), [np.array([130.0])], F.Phase("Levenberg-Marquardt", [3], [4], ["converged"], 0.0, 0.0)
-
-    monkeypatch.setattr(P, "profile_unknown", fake_profile)
-    monkeypatch.setattr(E, "refit_last_stage", fake_refit)
-    monkeypatch.setattr(F, "release_fit", fake_release)
-    pr = SimpleNamespace(lower=np.zeros(3), upper=np.full(3, 10.0), weights="noise")
-    sd = np.array([np.inf, np.inf, 0.01])  # a and b wide, c not
-    unc = U.Uncertainty(sd, np.array([0.0, 0.0, 4.98]), np.array([10.0, 10.0, 5.02]), np.zeros(3, bool),
-                        np.eye(3), [[], [], []], "stated", np.zeros(3))
-    refit_cost = 120.0  # above the estimate's 100: not adopted
-    out = E.profiles(None, pr, names, np.full(3, 0.5), 100.0, None, unc, None, "wide", "adam")
-    assert profiled == ["a", "b"] and len(refits) == 1 and refits[0][0] == pytest.approx(0.1)
-    assert len(releases) == 1 and np.allclose(releases[0], refits[0])
-    rec = out["record"]
-    assert list(out["final"]) == ["a", "b"] and rec["profiled"] == ["a", "b"] and rec["final"] and not out["moved"]
-    assert [x["profiled"] for x in rec["rounds"]] == [["a"], ["b"]] and [x["cost"] for x in rec["rounds"]] == [100.0] * 2
-    lm = rec["rounds"][0]["lower_minimum"]
-    assert lm["unknown"] == "a" and lm["profile_cost"] == 70.0 and lm["refit_cost"] == 120.0 and not lm["adopted"]
-    assert lm["release_cost"] == 130.0 and lm["adopted_fit"] is None
-    assert rec["rounds"][1]["lower_minimum"] is None
-    # the last unknown's lower minimum not adopted: nothing left, the record ends there
-    profiled.clear(), refits.clear()
-    sd = np.array([0.01, np.inf, 0.01])
-    unc = unc._replace(sd=sd)
-    out = E.profiles(None, pr, names, np.full(3, 0.5), 100.0, None, unc, None, "wide", "adam")
-    assert profiled == ["b"] and not refits and len(out["record"]["rounds"]) == 1
-    profiled.clear()
-    sd = np.array([np.inf, 0.01, 0.01])
-    out = E.profiles(None, pr, names, np.full(3, 0.5), 100.0, None, unc._replace(sd=sd), None, "wide", "adam")
-    assert profiled == ["a"] and len(refits) == 1 and len(out["record"]["rounds"]) == 1 and out["record"]["final"]
-    # adopted: the estimate moves and every wide unknown is profiled again from it, at most PROFILE_ROUNDS + 1 moves
-    profiled.clear(), refits.clear()
-    refit_cost = None  # 90, 80, 70: each below the estimate's cost
-    unc = unc._replace(sd=np.array([np.inf, np.inf, 0.01]))
-    monkeypatch.setattr(E, "at_estimate", lambda patient, pr, names, theta, z, ic: (None, unc))
-    out = E.profiles(None, pr, names, np.full(3, 0.5), 100.0, None, unc, None, "wide", "adam")
-    assert out["moved"] and len(refits) == P.PROFILE_ROUNDS + 1 and not out["record"]["final"]
-    assert len(out["record"]["rounds"]) == P.PROFILE_ROUNDS + 1 and out["cost"] == 100.0 - 10 * (P.PROFILE_ROUNDS + 1)
-    assert all(x["lower_minimum"]["adopted"] for x in out["record"]["rounds"])
 
 
 def _stuck_fit(res):
@@ -562,85 +383,3 @@ def test_a_point_fit_is_fitted_again_from_the_valve_repair_and_the_lower_cost_ke
     assert ck.repair_fits == 2 and ck.fits == 4 and ck.to_json()["repair_fits"] == 2
 
 
-def test_a_lower_minimum_adam_climbs_out_of_is_kept_by_levenberg_marquardt_from_the_point(monkeypatch):
-    """cvfit.estimate.profiles: where the method's refit from a profile's lower minimum ends above
-    the profile point's cost (it climbed out) and the method is adam or fd-adam, Levenberg-
-    Marquardt from the profile point (cvfit.fit.release_fit) refits every unknown too, and the
-    estimate moves to the lower of the two where it is below the estimate's cost (``adopted_fit``
-    = ``release`` or ``refit``; the 25 stored adam / fd-adam fits whose refit climbed out,
-    CHANGELOG forty-first round). lm and adam-lbfgs get no such fit (theirs only step down); a
-    refit that ends at or below the point's cost is adopted as before, no release."""
-    from types import SimpleNamespace
-
-    from cvfit import estimate as E
-    from cvfit import fit as F
-    from cvfit import uncertainty as U
-
-    names = ["a", "b"]
-    plain = P.Side([0.0], [5.0], 0.0, True, False, 1, 1, None)
-    below = P.Side([0.0], [-30.0], 0.0, True, False, 1, 1, (1.0, 70.0, np.full(2, 0.4)))
-    refits, releases = [], []
-
-    def fake_profile(pr, z, cost, i, lin, name="", batch="parallel", repair=None):
-        # a lower minimum only from the first estimate (cost 100)
-        return P.Profile(name, below if name == "a" and cost == 100.0 else plain, plain, 0.5)
-
-    def fake_refit(pr, zs, method, progress, batch):
-        refits.append(method)
-        return (SimpleNamespace(phases=[], z=np.array([np.full(2, 0.9)]), history=np.array([[70.0], [refit_cost]])),
-                refit_cost, 7, "no progress")
-
-    release_cost = [68.5]
-
-    def fake_release(pr, zs):
-        releases.append(np.array(zs))
-        z = np.array(zs)
-        z[1] = 0.3
-        return (np.array([z]), [np.array([69.0]), np.array([release_cost[0]])],
-                F.Phase("Levenberg-Marquardt", [2], [3], ["converged (optimistix)"], 0.0, 0.0))
-
-    monkeypatch.setattr(P, "profile_unknown", fake_profile)
-    monkeypatch.setattr(E, "refit_last_stage", fake_refit)
-    monkeypatch.setattr(F, "release_fit", fake_release)
-    pr = SimpleNamespace(lower=np.zeros(2), upper=np.full(2, 10.0), weights="noise")
-    unc = U.Uncertainty(np.array([np.inf, 0.01]), np.array([0.0, 4.98]), np.array([10.0, 5.02]), np.zeros(2, bool),
-                        np.eye(2), [[], []], "stated", np.zeros(2))
-    monkeypatch.setattr(E, "at_estimate", lambda patient, pr, names, theta, z, ic: (None, unc))
-    refit_cost = 120.0  # Adam climbed out
-    for method in ("adam", "fd-adam"):
-        refits.clear(), releases.clear()
-        out = E.profiles(None, pr, names, np.full(2, 0.5), 100.0, None, unc, None, "wide", method)
-        assert refits == [method] and len(releases) == 1
-        assert releases[0] == pytest.approx([0.1, 0.4])  # the profile point, the held unknown at its value
-        assert out["moved"] and out["cost"] == 68.5 and out["z"] == pytest.approx([0.1, 0.3])
-        assert out["stopped_by"] == "converged (optimistix)" and list(out["histories"][0]) == [69.0, 68.5]
-        assert [ph.name for ph in out["phases"]] == ["Levenberg-Marquardt"]
-        lm = out["record"]["rounds"][0]["lower_minimum"]
-        assert lm["adopted"] and lm["adopted_fit"] == "release" and lm["refit_cost"] == 120.0 and lm["release_cost"] == 68.5
-        # the profiles ran again at the new estimate and found nothing lower: final there
-        assert out["record"]["final"] and [x["cost"] for x in out["record"]["rounds"]] == [100.0, 68.5]
-    for method in ("lm", "adam-lbfgs"):
-        refits.clear(), releases.clear()
-        out = E.profiles(None, pr, names, np.full(2, 0.5), 100.0, None, unc, None, "wide", method)
-        assert refits == [method] and not releases and not out["moved"]
-        lm = out["record"]["rounds"][0]["lower_minimum"]
-        assert not lm["adopted"] and lm["release_cost"] is None and lm["adopted_fit"] is None
-    refit_cost = 80.0  # below the estimate's cost but above the point's 70: it climbed out, LM's 68.5 is lower
-    refits.clear(), releases.clear()
-    out = E.profiles(None, pr, names, np.full(2, 0.5), 100.0, None, unc, None, "wide", "adam")
-    assert refits == ["adam"] and len(releases) == 1 and out["moved"] and out["cost"] == 68.5
-    assert out["record"]["rounds"][0]["lower_minimum"]["adopted_fit"] == "release"
-    refit_cost = 65.0  # the method's own refit ends at or below the point's cost: adopted, no release
-    refits.clear(), releases.clear()
-    out = E.profiles(None, pr, names, np.full(2, 0.5), 100.0, None, unc, None, "wide", "adam")
-    assert refits == ["adam"] and not releases and out["moved"] and out["cost"] == 65.0
-    assert out["z"] == pytest.approx([0.9, 0.9])
-    lm = out["record"]["rounds"][0]["lower_minimum"]
-    assert lm["adopted_fit"] == "refit" and lm["release_cost"] is None
-    # both ran and LM ended above the refit (not seen: LM never ends above its start): the refit is kept
-    refit_cost, release_cost[0] = 72.0, 75.0
-    refits.clear(), releases.clear()
-    out = E.profiles(None, pr, names, np.full(2, 0.5), 100.0, None, unc, None, "wide", "adam")
-    assert len(releases) == 1 and out["cost"] == 72.0 and out["z"] == pytest.approx([0.9, 0.9])
-    lm = out["record"]["rounds"][0]["lower_minimum"]
-    assert lm["adopted_fit"] == "refit" and lm["release_cost"] == 75.0

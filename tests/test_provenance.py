@@ -22,14 +22,12 @@ ROOT = Path(cvfit.__file__).resolve().parent.parent
 
 def test_provenance_names_the_versions_the_machine_and_the_settings(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_max_isa=AVX2")  # read when the block is made, not at import
-    monkeypatch.delenv("CVFIT_CPU_DEVICES", raising=False)
     p = provenance()
     assert p["cvfit"] == cvfit.__version__
     pk = p["packages"]
     assert (pk["jax"], pk["equinox"], pk["diffrax"], pk["optimistix"]) == (
         jax.__version__, equinox.__version__, diffrax.__version__, optimistix.__version__)
     assert p["environment"]["XLA_FLAGS"] == "--xla_cpu_max_isa=AVX2"
-    assert "CVFIT_CPU_DEVICES" not in p["environment"]
     assert p["x64"] is True and p["backend"] == jax.default_backend() and p["devices"] == jax.device_count()
     assert p["cpu"] and p["machine"] and p["cpu_count"] >= 1
     if sys.platform == "linux" and platform.machine() == "x86_64":  # jaxlib's x86 wheels need AVX

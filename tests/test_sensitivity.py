@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 import cvfit
-from cvfit import sensitivity as S
+from cvfit import indices as S
 from cvfit.cli import app
 
 runner = CliRunner()

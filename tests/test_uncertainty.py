@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from cvfit import estimate as E
 from cvfit import uncertainty as U
 from cvfit.schema import Patient
 
@@ -67,18 +66,19 @@ def test_intervals_are_clipped_at_bounds():
 
 def test_series_resistances_are_not_identifiable():
     """R_SAT and R_SAR enter the model only as a sum (eq. 13): estimating both is flagged."""
-    from typer.testing import CliRunner
+    from cvfit.estimator import EstimateConfig
+    from cvfit.estimator import build as B
+    from cvfit.estimator import intervals as I
+    from cvfit.estimator import methods as M
+    from cvfit.schema import load_case
+    from cvfit.synth import synthesize
 
-    from cvfit.cli import app
-
-    pat = Patient.model_validate_json(
-        CliRunner().invoke(app, ["synth", "healthy", "--dataset", "D2", "--seed", "0", "-q"]).stdout)
-    params = ["E_lv_s", "R_SAT", "R_SAR"]
+    pat = synthesize(load_case("healthy"), "D2", 0)
     # with only E_lv_s, V_lv(0) would correlate with it; under noise weights E_lv_s with P_SAT(0)
-    pr, ic = E.build_problem(pat, params, volumes="measured", weights="range")
-    z = E.truth_point(pat, pr, params)
-    t = np.asarray(pr.lower) + z * np.asarray(pr.upper - pr.lower)
-    _, u = E.at_estimate(pat, pr, E.unknown_names(params, pr), t, z, ic)
+    cfg = EstimateConfig(params=("E_lv_s", "R_SAT", "R_SAR"), initial_volumes="measured", weights="range")
+    pr, ic = B.build_problem(pat, cfg)
+    z = B.truth_point(pat, pr)
+    u = I.linearised(pat, pr, ic, z, M.Jacobian(pr, M.ic_directions(ic.errors))(z))
     assert u.flags[1] and u.flags[2] and not u.flags[0], u.flags
     assert u.noise_model.startswith("stated")
 

@@ -1,0 +1,197 @@
+"""From a patient file and an :class:`EstimateConfig` to a :class:`Problem` (the edge: numpy and
+one-line :class:`InputError`s naming the patient file's field)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from .. import model, solve
+from .. import registry as reg
+from ..schema import InputError, Patient
+from .config import EstimateConfig
+from .problem import Problem
+
+#: Starting values of the estimated initial pressures: eq. 29's last four entries.
+INITIAL_PRESSURE_START = {"P_PVN": 10.0, "P_SVN": 10.0, "P_PS": 25.0, "P_PAT": 25.0}
+#: An estimated P_SAT(0) or initial volume is bounded by its measured value x (1 -+ this).
+ANCHOR_RANGE = 0.25
+#: Step limit of a solve inside a fit: a trial point that needs 20x a beat's 1,000-2,500 steps is
+#: rejected as a failed solve instead of costing seconds.
+ESTIMATE_MAX_STEPS = 50_000
+CHAMBERS = ("V_la", "V_lv", "V_ra", "V_rv")
+
+
+class InitialState(NamedTuple):
+    x0: np.ndarray
+    source: dict  # state -> where its value came from
+    #: measurement errors of the data-derived states held in the fit: (direction in state space, SD)
+    errors: list
+
+
+def initial_state(patient: Patient, flows: str = "quasi-steady") -> InitialState:
+    """Initial conditions from the measurements (sec. 2.2.2): chamber volumes from their
+    channel's first sample, else the end-diastolic scalar; P_AS = P_SAT = the first arterial
+    pressure sample; Q_AS, Q_PS the first semilunar valve flow sample, else 0 (closed at
+    end-diastole); Q_SAT, Q_PAT quasi-steady at the unknowns, or (``paper``) SV / T; the venous
+    and pulmonary pressures start at eq. 29's values."""
+    ch, sc, T = patient.channels, patient.scalars, patient.heart_period
+    ssd = patient.scalar_noise_sd
+    x, src, errors = {}, {}, []
+
+    def error(states, sd):
+        if sd is not None:
+            d = np.zeros(len(reg.STATES))
+            d[[reg.STATE_INDEX[s] for s in states]] = 1.0
+            errors.append((d, float(sd)))
+
+    if "P_SAT" not in ch:
+        raise InputError("channels: P_SAT (arterial pressure) is required: it sets P_AS and P_SAT at t = 0")
+    x["P_SAT"] = x["P_AS"] = float(ch["P_SAT"].values[0])
+    src["P_SAT"] = src["P_AS"] = "channels.P_SAT[0]"
+    error(("P_SAT", "P_AS"), ch["P_SAT"].noise_sd)
+    for state, scalar in (("V_lv", "EDV_lv"), ("V_la", "V_la_ed"), ("V_rv", "EDV_rv"), ("V_ra", "V_ra_ed")):
+        if state in ch:
+            x[state], src[state] = float(ch[state].values[0]), f"channels.{state}[0]"
+            error((state,), ch[state].noise_sd)
+        elif scalar in sc:
+            x[state], src[state] = float(sc[scalar]), f"scalars.{scalar}"
+            error((state,), ssd.get(scalar))
+        else:
+            raise InputError(f"scalars: {scalar} is required (no {state} channel to take {state}(0) from)")
+    for state, valve in (("Q_AS", "Q_ao"), ("Q_PS", "Q_po")):
+        if valve in ch:
+            x[state], src[state] = float(ch[valve].values[0]), f"channels.{valve}[0]"
+            error((state,), ch[valve].noise_sd)
+        else:
+            x[state], src[state] = 0.0, f"0 (no {valve} channel; valve closed at end-diastole)"
+    for state, scalar, valve, vol in (("Q_SAT", "SV_lv", "Q_ao", "V_lv"), ("Q_PAT", "SV_rv", "Q_po", "V_rv")):
+        if flows == "quasi-steady":
+            x[state], src[state] = 0.0, "quasi-steady at the unknowns"
+            continue
+        if scalar in sc:
+            sv, how = float(sc[scalar]), f"scalars.{scalar} / T"
+        elif valve in ch:
+            c = ch[valve]
+            sv, how = float(np.sum(c.values) * (T / len(c.values))), f"integral of channels.{valve} / T"
+        elif vol in ch:
+            sv, how = float(np.ptp(ch[vol].values)), f"range of channels.{vol} / T"
+        else:
+            raise InputError(f"scalars: {scalar} is required (no {valve} or {vol} channel to derive it from)")
+        x[state], src[state] = sv / T, how
+    for state, v in INITIAL_PRESSURE_START.items():
+        x[state], src[state] = v, "estimated"
+    return InitialState(np.array([x[s] for s in reg.STATES]), src, errors)
+
+
+def stated_noise(patient: Patient, scale) -> np.ndarray | None:
+    """Each channel's stated noise SD in scaled residual units, or None unless all state one."""
+    chans = list(patient.channels.values())
+    if any(c.noise_sd is None for c in chans):
+        return None
+    return np.array([c.noise_sd for c in chans]) / np.asarray(scale)
+
+
+def resolve_weights(patient: Patient, rule: str) -> str:
+    missing = [n for n, c in patient.channels.items() if c.noise_sd is None]
+    if rule == "auto":
+        return "range" if missing else "noise"
+    if rule == "noise" and missing:
+        raise InputError(f"channels.{missing[0]}.noise_sd: required by noise weights; state it or use range weights")
+    return rule
+
+
+def build_problem(patient: Patient, cfg: EstimateConfig) -> tuple[Problem, InitialState]:
+    """The least-squares problem and the data-derived initial state. Unknowns in ``z`` order:
+    parameters, initial pressures, P_SAT(0) (rule ``estimated``), initial volumes (rule
+    ``estimated``: those from a channel, and those from a scalar with a stated SD, which adds one
+    residual weighted as one sample of the channels' noise)."""
+    params = cfg.parameter_names()
+    pressures = cfg.initial_pressures()
+    weights = resolve_weights(patient, cfg.weights)
+    names_ch = list(patient.channels)
+    t0 = patient.channels[names_ch[0]].t
+    for n in names_ch[1:]:
+        if patient.channels[n].t != t0:
+            raise InputError(f"channels.{n}.t: all channels must share one set of sample times (those of {names_ch[0]})")
+    for n in params:
+        if n in patient.known_parameters:
+            raise InputError(f"known_parameters.{n}: a known parameter cannot also be estimated")
+    data = np.array([patient.channels[n].values for n in names_ch], dtype=float)
+    rng = data.max(axis=1) - data.min(axis=1)
+    for n, s in zip(names_ch, rng):
+        if not s > 0:
+            raise InputError(f"channels.{n}.values: constant channel (max = min) cannot be min-max scaled")
+    scale = np.array([patient.channels[n].noise_sd for n in names_ch], dtype=float) if weights == "noise" else rng
+    ic = initial_state(patient, cfg.initial_flows)
+    stated = stated_noise(patient, scale)
+    vols, priors = [], {}
+    if cfg.initial_volumes == "estimated":
+        for v in CHAMBERS:
+            src = ic.source[v]
+            if src.startswith("channels."):
+                vols.append(v)
+            else:
+                sc = src.removeprefix("scalars.")
+                sd = patient.scalar_noise_sd.get(sc)
+                if stated is not None and sd is not None:
+                    vols.append(v)
+                    priors[v] = (float(patient.scalars[sc]), float(sd))
+    vols = tuple(vols)
+    sat = ("P_SAT",) if cfg.initial_p_sat == "estimated" else ()
+    anchored = sat + vols
+    source = dict(ic.source)
+    for v in anchored:
+        source[v] = f"estimated (start {ic.source[v]}, bounds x (1 -+ {ANCHOR_RANGE:g}))"
+    if sat:
+        source["P_AS"] = "tied: = P_SAT(0)"
+    if cfg.initial_p_pat == "tied":
+        source["P_PAT"] = "tied: = P_PS(0)"
+    iv = [reg.STATE_INDEX[v] for v in anchored]
+    errors = [(d, sd) for d, sd in ic.errors if not np.any(d[iv])]  # an estimated input is no fixed input
+    ic = InitialState(ic.x0, source, errors)
+    meas = np.array([ic.x0[reg.STATE_INDEX[v]] for v in anchored])
+    if sat and not meas[0] > 0:
+        raise InputError(f"channels.P_SAT.values: the first sample ({meas[0]:g} mmHg) must be > 0 to bound P_SAT(0) "
+                         "by it; hold P_SAT(0) at the measured value instead")
+    lo_p, hi_p = reg.bounds(params)
+    lo_x, hi_x = reg.initial_pressure_bounds(pressures)
+    names = tuple(params) + tuple(pressures) + anchored
+    sigma = float(np.sqrt(np.mean(stated ** 2))) if stated is not None else 1.0
+    opts = solve.SolverOptions(rtol=cfg.rtol, atol=cfg.atol, max_steps=ESTIMATE_MAX_STEPS)
+    pr = Problem(
+        p_base=jnp.asarray(reg.vector({**patient.known_parameters, "T": patient.heart_period})),
+        x_base=jnp.asarray(ic.x0),
+        p_index=jnp.asarray([reg.index(n) for n in params], dtype=jnp.int32),
+        x_index=jnp.asarray([reg.STATE_INDEX[n] for n in tuple(pressures) + anchored], dtype=jnp.int32),
+        lower=jnp.asarray(np.concatenate([lo_p, lo_x, meas * (1 - ANCHOR_RANGE)])),
+        upper=jnp.asarray(np.concatenate([hi_p, hi_x, meas * (1 + ANCHOR_RANGE)])),
+        ts=jnp.asarray(t0, dtype=jnp.float64),
+        out_index=jnp.asarray([model.OUTPUT_INDEX[n] for n in names_ch], dtype=jnp.int32),
+        data=jnp.asarray(data),
+        scale=jnp.asarray(scale),
+        prior_index=jnp.asarray([names.index(v) for v in priors], dtype=jnp.int32),
+        prior_mean=jnp.asarray([m for m, _ in priors.values()], dtype=jnp.float64),
+        prior_weight=jnp.asarray([sigma / sd for _, sd in priors.values()], dtype=jnp.float64),
+        noise_weighted=jnp.asarray(weights == "noise"),
+        opts=opts,
+        flows=cfg.initial_flows,
+        p_pat=cfg.initial_p_pat,
+        names=names,
+        volumes=vols,
+    )
+    return pr, ic
+
+
+def n_anchored(pr: Problem) -> int:
+    """Unknowns anchored to a measurement (P_SAT(0), initial volumes): the last ones of ``z``."""
+    return sum(1 for n in pr.names if n in reg.STATE_INDEX and n not in INITIAL_PRESSURE_START)
+
+
+def truth_point(patient: Patient, pr: Problem) -> np.ndarray:
+    """Scaled unknowns of a synthetic file's truth."""
+    t = patient.truth
+    th = np.array([t.parameters[n] if n in reg.BY_NAME else t.initial_state[n] for n in pr.names])
+    return (th - np.asarray(pr.lower)) / np.asarray(pr.upper - pr.lower)
