@@ -2,7 +2,7 @@
 
     python benchmarks/sensitivity_table.py
 
-Runs ``cvfit.sensitivity.run_sensitivity`` (AD) for healthy / aortic stenosis / mitral
+Runs ``cvfit.sensitivity`` (AD) for healthy / aortic stenosis / mitral
 regurgitation, on the periodic steady state and on a single beat, and writes
 ``benchmarks/results/sensitivity.md`` and ``.json``. The study's numbers are the only typed ones.
 """
@@ -28,7 +28,7 @@ PAPER_SUBSET = ["E_lv_s", "E_lv_d", "E_rv_s", "E_rv_d", "E_la_max", "E_la_min", 
 def main() -> None:
     import cvfit
     from cvfit.schema import load_case
-    from cvfit.sensitivity import run_sensitivity
+    from cvfit import sensitivity as run_sensitivity
 
     results = {}
     for case in ("healthy", "aortic_stenosis", "mitral_regurgitation"):

@@ -3,7 +3,7 @@ time), beside the study's 40 s:
 
 1. the README's first command, cold (an empty compilation cache) and warm, with its stages;
 2. every bundled case x D1, D2, D3 (seed 0), default options, warm;
-3. a file the model cannot reproduce (the ventricles' activation ending at 0.36 T where the fitted
+3. a file the model cannot reproduce (the ventricles' activation ending at 0.33 T where the fitted
    model holds 0.3 T) against the same case's well-fitting file;
 4. the study's method as the study ran it (``--method adam-lbfgs --start mid --params paper``).
 
@@ -76,7 +76,7 @@ def main(argv=None):
                 f = synth(case, ds, tmp / f"{case}_{ds}.json")
                 run([f], cache, tmp)  # compiles this dataset's shapes once
                 out["cells"][f"{case} {ds}"] = run([f], cache, tmp)
-        f = synth("healthy", "D2", tmp / "misfit.json", {"T1_frac": 0.36})
+        f = synth("healthy", "D2", tmp / "misfit.json", {"T1_frac": 0.33})
         run([f], cache, tmp)
         out["misfit"] = run([f], cache, tmp)
         study = ["cases/patients/healthy_D2_seed0.json", "--method", "adam-lbfgs", "--start", "mid", "--params", "paper"]
@@ -108,7 +108,7 @@ def main(argv=None):
                  f"{r['ape']['E_lv_d']:.2f} | {'passed' if r['passed'] else 'failed'} |")
     m, w = out["misfit"], out["cells"]["healthy D2"]
     L += ["", "## A file the model cannot reproduce", "",
-          f"healthy D2 seed 0 generated with T1_frac = 0.36 (the fitted model holds 0.3): {m['wall_s']:.1f} s against "
+          f"healthy D2 seed 0 generated with T1_frac = 0.33 (the fitted model holds 0.3): {m['wall_s']:.1f} s against "
           f"{w['wall_s']:.1f} s for the well-fitting file ({m['wall_s'] / w['wall_s']:.1f}x); E_lv_s / E_lv_d APE "
           f"{m['ape']['E_lv_s']:.1f} / {m['ape']['E_lv_d']:.1f} %; reported: \"{m['misfit']}\"", "",
           "## The study's method as the study ran it", "",

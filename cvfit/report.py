@@ -38,7 +38,9 @@ def print_registry() -> None:
 def print_sensitivity(res: dict) -> None:
     has_fd = res["method"] in ("fd", "both")
     has_ad = res["method"] in ("ad", "both")
-    t = Table(title=f"Sensitivity of mean LV pressure / volume: {res['source']} ({res['mode']}, {res['method']})")
+    from rich.markup import escape
+
+    t = Table(title=escape(f"Sensitivity of mean LV pressure / volume: {res['source']} ({res['mode']}, {res['method']})"))
     t.add_column("parameter")
     t.add_column("unit")
     cols = []

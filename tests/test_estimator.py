@@ -238,11 +238,13 @@ def test_misfit_names_the_channel_and_the_part_of_the_beat(noisy_d2):
 
 
 def test_widened_intervals_scale_the_data_part(noisy_d2):
-    pr, ic = B.build_problem(noisy_d2, PAPER.model_copy(update={"initial_volumes": "measured"}))
-    ic0 = ic._replace(errors=[])
-    at = _jac(pr, ic0)(B.truth_point(noisy_d2, pr))
+    """Widening by s multiplies the data's part of each variance by s^2 and leaves the measured
+    inputs' part alone."""
+    pr, ic = B.build_problem(noisy_d2, PAPER)
     z = B.truth_point(noisy_d2, pr)
-    u1 = I.linearised(noisy_d2, pr, ic0, z, at, 1.0)
-    u2 = I.linearised(noisy_d2, pr, ic0, z, at, 2.5)
-    np.testing.assert_allclose(u2.sd, 2.5 * u1.sd, rtol=1e-9)
+    at = _jac(pr, ic)(z)
+    u1 = I.linearised(noisy_d2, pr, ic, z, at, 1.0)
+    u2 = I.linearised(noisy_d2, pr, ic, z, at, 2.5)
+    assert np.any(u1.sd_inputs > 0)
+    np.testing.assert_allclose(u2.sd ** 2, 2.5 ** 2 * (u1.sd ** 2 - u1.sd_inputs ** 2) + u1.sd_inputs ** 2, rtol=1e-8)
     assert "widened x 2.5" in u2.noise_model

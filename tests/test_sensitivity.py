@@ -17,21 +17,23 @@ runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
-def healthy_indices(steady):
+def healthy_ad(steady):
     case, p, ts, ss = steady("healthy")
-    return S.ad_indices(ss.x0, p, ts), S.fd_indices(ss.x0, p, ts)
+    return S.ad_indices(ss.x0, p, ts)
 
 
-def test_ad_indices_match_finite_differences(healthy_indices):
-    ad, fd = healthy_indices
+@pytest.mark.slow
+def test_ad_indices_match_finite_differences(steady, healthy_ad):
+    case, p, ts, ss = steady("healthy")
+    ad, fd = healthy_ad, S.fd_indices(ss.x0, p, ts)
     for i, n in enumerate(ad.names):
         for a, f, q in ((ad.SP_P[i], fd.SP_P[i], "P"), (ad.SP_V[i], fd.SP_V[i], "V")):
             if a > 0.1:
                 assert a == pytest.approx(f, rel=0.01), f"SP_{q} of {n}: AD {a:.4f} vs FD {f:.4f}"
 
 
-def test_percentages_sum_to_100_and_series_resistances_alias(healthy_indices):
-    ad, _ = healthy_indices
+def test_percentages_sum_to_100_and_series_resistances_alias(healthy_ad):
+    ad = healthy_ad
     assert ad.SP_P.sum() == pytest.approx(100.0) and ad.SP_V.sum() == pytest.approx(100.0)
     assert len(ad.names) == 32
     groups = {frozenset(g) for g in ad.aliases}

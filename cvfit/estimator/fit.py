@@ -106,10 +106,11 @@ class Fitter:
                 best = (z, c, at, hist)
         self.z, self.cost, self.at, self.history = best[0], best[1], best[2], best[3]
 
-    def refit_keep_lower(self, name: str, z_start, detail: str = "", extra_solves: int = 0) -> bool:
+    def refit_keep_lower(self, name: str, z_start, detail: str = "", extra_solves: int = 0,
+                         max_iterations: int | None = None) -> bool:
         """The method's last stage from ``z_start``; adopted where it ends below the estimate's cost."""
         t = time.perf_counter()
-        runs, end = self._last_stage(self.pr, z_start)
+        runs, end = self._last_stage(self.pr, z_start, max_iterations=max_iterations)
         c = float(end[1] @ end[1]) if end is not None else float("inf")
         adopted = bool(c < self.cost)
         self.stages.append(Stage(name, sum(r.iterations for r in runs), sum(r.solves for r in runs) + extra_solves,

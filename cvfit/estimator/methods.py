@@ -6,7 +6,8 @@ an accepted step's Jacobian is already there. It works on ``u = logit(z)``, so i
 the bounds, with Marquardt's scaling ``(J^T J + lambda diag(J^T J)) du = -J^T r``. It stops at the
 noise floor: when neither the last step nor the step the linear model offers would lower the cost
 by :data:`FTOL` of one unit of chi-square (``max(1, cost / (n - k))`` under noise weights, ``cost /
-(n - k)`` under range weights).
+(n - k)`` under range weights), or when :data:`STALL_ITERATIONS` steps together lowered it by less
+than one unit.
 
 ``adam-lbfgs``, ``adam`` and ``fd-adam`` are the study's optimisers (sec. 2.3): optax's Adam at
 the study's learning rate on the scaled unknowns, optimistix's L-BFGS on ``u``, and Adam on
@@ -34,6 +35,9 @@ FTOL = 1e-2
 LAMBDA0, LAMBDA_UP, LAMBDA_DOWN = 1e-3, 4.0, 3.0
 #: Rejected trial steps in a row after which Levenberg-Marquardt gives up.
 MAX_REJECTED = 12
+#: A run whose cost fell by less than one unit of chi-square over this many iterations has stalled
+#: (a crawl along a valley the data do not resolve, as under misfit).
+STALL_ITERATIONS = 10
 ADAM_LR = 0.005  # the study's learning rate (sec. 2.3)
 ADAM_WARMUP = 50  # Adam iterations before L-BFGS (sec. 3.2)
 ADAM_ITERS = 1000  # the study's Adam-only and finite-difference runs
@@ -61,18 +65,67 @@ _COMPILED: dict = {}
 _LOCK = threading.Lock()
 
 
-def compiled(tag: str, f, *args):
-    """``f`` jitted and compiled ahead of time for ``args``' shapes, once per process.
-    Returns (executable, seconds spent compiling now)."""
-    leaves, tree = jax.tree.flatten(eqx.filter(args, eqx.is_array))
-    key = (tag, str(tree), tuple((x.shape, str(x.dtype)) for x in leaves))
+def _source_hash() -> str:
+    """A hash of cvfit's source: an exported program is reused only by the code that traced it."""
+    import hashlib
+    from pathlib import Path
+
+    h = hashlib.sha256(f"{jax.__version__}".encode())
+    root = Path(__file__).resolve().parents[1]
+    for p in sorted(root.rglob("*.py")):
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _exported(tag: str, f, leaves, treedef):
+    """``f`` traced once and stored as a serialized ``jax.export`` module beside the compilation
+    cache: a later process loads it instead of tracing diffrax again (about 2.5 s of a warm run).
+    None where there is no cache directory or the export fails."""
+    import hashlib
+    import os
+    from pathlib import Path
+
+    from jax import export
+
+    from .._jaxconfig import cache_dir
+
+    d = cache_dir()
+    if not d:
+        return None
+    spec = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
+    key = hashlib.sha256(f"{tag}|{treedef}|{spec}|{_source_hash()}".encode()).hexdigest()[:32]
+    path = Path(d) / "exports" / f"{tag}-{key}.bin"
+    try:
+        if path.exists():
+            return export.deserialize(bytearray(path.read_bytes()))
+        exp = export.export(jax.jit(lambda *xs: f(*jax.tree.unflatten(treedef, xs))))(*spec)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_bytes(exp.serialize())
+        os.replace(tmp, path)
+        return exp
+    except Exception:  # an unreadable file or a program export cannot take: trace it here instead
+        return None
+
+
+def compiled(tag: str, f, *args, export: bool = False):
+    """``f`` compiled ahead of time for ``args``' shapes, once per process; with ``export`` the
+    traced program is also kept across processes (:func:`_exported`). Returns (a callable taking
+    ``args``, seconds spent tracing and compiling now)."""
+    leaves, treedef = jax.tree.flatten(eqx.filter(args, eqx.is_array))
+    key = (tag, str(treedef), tuple((x.shape, str(x.dtype)) for x in leaves))
     with _LOCK:
         if key in _COMPILED:
             return _COMPILED[key], 0.0
         t = time.perf_counter()
-        exe = eqx.filter_jit(f).lower(*args).compile()
-        _COMPILED[key] = exe
-        return exe, time.perf_counter() - t
+        exp = _exported(tag, f, leaves, treedef) if export else None
+        if exp is not None:
+            exe = jax.jit(exp.call).lower(*leaves).compile()
+            run = lambda *a: exe(*jax.tree.leaves(eqx.filter(a, eqx.is_array)))  # noqa: E731
+        else:
+            run = eqx.filter_jit(f).lower(*args).compile()
+        _COMPILED[key] = run
+        return run, time.perf_counter() - t
 
 
 def ic_directions(errors) -> jnp.ndarray:
@@ -86,7 +139,8 @@ class Jacobian:
 
     def __init__(self, pr: Problem, ic_dirs):
         self.pr, self.ic_dirs = pr, ic_dirs
-        self.exe, self.compile_s = compiled("jacobians", jacobians, jnp.asarray(0.5 * np.ones(pr.k)), pr, ic_dirs)
+        self.exe, self.compile_s = compiled("jacobians", jacobians, jnp.asarray(0.5 * np.ones(pr.k)), pr, ic_dirs,
+                                            export=True)
         self.solves = 0
 
     def with_problem(self, pr: Problem) -> "Jacobian":
@@ -155,6 +209,9 @@ def levenberg_marquardt(jac: Jacobian, z0, max_iterations: int, ftol: float = FT
         unit = chi2_unit(jac.pr, c)
         if gain < ftol * unit and predicted < ftol * unit:
             stop = f"converged (a step lowers the cost by < {ftol:g} of one unit of chi-square)"
+            break
+        if len(hist) > STALL_ITERATIONS and hist[-STALL_ITERATIONS - 1] - c < unit:
+            stop = f"stalled (the cost fell by < one unit of chi-square in {STALL_ITERATIONS} iterations)"
             break
     return Run("Levenberg-Marquardt", z, c, hist, its, jac.solves - s0, stop, 0.0, time.perf_counter() - t0), here
 

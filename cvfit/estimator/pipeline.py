@@ -51,7 +51,8 @@ def estimate(patient: Patient, config: EstimateConfig = EstimateConfig()) -> Est
     gof = _gof(f)
     if gof is not None and not gof["passed"]:  # not at the noise floor: the searches, a fixed budget
         for name, zs in refine.release_proposals(pr, f.z):
-            f.refit_keep_lower("release from a bound", zs, detail=f"{name} at a bound, refitted from mid-range")
+            f.refit_keep_lower("release from a bound", zs, detail=f"{name} at a bound, refitted from mid-range",
+                               max_iterations=refine.SEARCH_ITERATIONS)
         t = time.perf_counter()
         scan = refine.scan_proposal(pr, f.z)
         if scan is None:
@@ -60,7 +61,7 @@ def estimate(patient: Patient, config: EstimateConfig = EstimateConfig()) -> Est
         else:
             name, zs, c_scan, _, n = scan
             f.refit_keep_lower("coordinate scan", zs, detail=f"{name} -> {zs[pr.names.index(name)]:.2f} (scaled) "
-                               f"lowers the cost to {c_scan:.6g}", extra_solves=n)
+                               f"lowers the cost to {c_scan:.6g}", extra_solves=n, max_iterations=refine.SEARCH_ITERATIONS)
         gof = _gof(f)
     # intervals from the final Jacobian, widened by the residuals' scale under misfit
     t = time.perf_counter()

@@ -33,10 +33,12 @@ from .problem import Z_EPS, Problem, accurate_cost, point
 #: 4 SDs with probability 6e-5).
 VALVE_T0_LIMIT = 4.0
 #: Scaled distance from a bound below which an unknown is released, and the most released per fit.
-RELEASE_Z, RELEASE_MAX = 1e-3, 3
+RELEASE_Z, RELEASE_MAX = 1e-3, 2
 #: Values per unknown of the coordinate scan, over the scaled range SCAN_Z; a scan point must lower
 #: the cost by SCAN_GAIN relative to start a refit (above the solver's cost noise, ~1e-5).
 SCAN_POINTS, SCAN_Z, SCAN_GAIN = 8, (0.02, 0.98), 1e-3
+#: Iteration limit of each refit after a failed goodness-of-fit test: the searches' fixed budget.
+SEARCH_ITERATIONS = 15
 _AV_VALVES = (("Q_mi", "mi", "la", "lv"), ("Q_ti", "ti", "ra", "rv"))  # (channel, valve, upstream, downstream)
 _CH_POS = {"lv": 0, "la": 1, "rv": 2, "ra": 3}  # order of model.pressures_and_flows' pressures
 _VALVES = ("mi", "ao", "ti", "po")  # order of its valve flows
