@@ -141,6 +141,9 @@ def main(argv=None):
     ap.add_argument("--start", default="nominal")
     ap.add_argument("--params", default="paper", help="paper (table 4's rows) or default")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--rerun-failed", action="store_true",
+                    help="fit again the stored fits that failed the goodness-of-fit test (after a change to what "
+                         "runs only then)")
     ap.add_argument("--store", default=str(HERE / "results" / "accuracy.jsonl"))
     ap.add_argument("--out", default=str(HERE / "results" / "accuracy.md"))
     args = ap.parse_args(argv)
@@ -150,7 +153,8 @@ def main(argv=None):
     store = Path(args.store)
     store.parent.mkdir(parents=True, exist_ok=True)
     done = load(store)
-    todo = [j for j in jobs if _key(*j) not in done]
+    todo = [j for j in jobs if _key(*j) not in done
+            or (args.rerun_failed and done[_key(*j)].get("passed") is False)]
     print(f"{len(jobs)} fits, {len(jobs) - len(todo)} stored, {len(todo)} to run", file=sys.stderr)
     t = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as ex, store.open("a") as f:

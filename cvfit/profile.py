@@ -1,91 +1,33 @@
 """Profile-likelihood intervals of single unknowns, and the lower minima a profile finds.
 
 Under noise weights the cost is the chi-square, ``-2 log L`` up to a constant. The profile of
-unknown ``i`` is the cost minimised over the other unknowns with ``theta_i`` held at ``v``,
+unknown ``i`` is the cost minimised over the others with ``theta_i`` held at ``v``,
 
     PL_i(v) = min { cost(theta) : theta_i = v },        d_i(v) = PL_i(v) - cost(theta_hat),
 
-and its 95 % interval is ``{v : d_i(v) <= chi2_{1, 0.95} = 3.841}`` (Wilks' theorem; Raue et
-al. 2009, *Bioinformatics* 25:1923). Unlike the linearised interval ``theta_i +- 1.96 sd``
-(:mod:`cvfit.uncertainty`) it follows the cost's shape where the model is far from linear in an
-unknown, and it can reach a bound (the data do not bound the unknown there) or be longer on
-one side than the other.
+and its 95 % interval is ``{v : d_i(v) <= chi2_{1, 0.95} = 3.841}`` (Wilks; Raue et al. 2009).
+Unlike the linearised interval it follows the cost's shape where the model is far from linear in
+the unknown, and it can reach a bound (the data do not bound it there) or be lopsided.
 
-**How it is traced** (:func:`profile_unknown`). Each side of the estimate in turn: ``theta_i``
-is set to the linearised interval's end, then to the points of a grid of
-:data:`PROFILE_POINTS` values over the unknown's bounds (log-spaced when the lower bound is
-> 0) beyond it, each a Levenberg-Marquardt fit of the others from the previous point's optimum
-(continuation; :func:`cvfit.fit.profile_point_fit`); the side stops once ``d`` exceeds
-:data:`PROFILE_STOP`, a fit fails, or the bound is reached. Where ``d`` crosses the threshold
-between two points, up to :data:`PROFILE_REFINE` more fits refine the crossing by the secant
-rule on the signed root ``sqrt(d)`` (linear in the unknown for a linear model) -- bisection
-where the secant root falls within 10 % of an inner end far below the threshold (a cliff) --
-until a point's rise is within :data:`PROFILE_CROSS_TOL` of the threshold; the interval's end
-is the last bracket's secant root (its middle at a cliff). The two sides run at once on a 2-core CPU.
+**Tracing** (:func:`profile_unknown`). Each side in turn: ``theta_i`` at the linearised interval's
+end, then at the points of a grid of :data:`PROFILE_POINTS` values over its bounds (log-spaced for
+a positive lower bound), each a fit of the others (``fit_point``) from the previous point's optimum;
+a side stops once ``d`` exceeds :data:`PROFILE_STOP`, a fit fails, or the bound is reached. A
+crossing of the threshold is refined by the secant rule on the signed root ``sqrt(d)`` (linear in
+the unknown for a linear model), by bisection at a cliff, up to :data:`PROFILE_REFINE` fits. The two
+sides run on two threads.
 
-**A lower minimum.** A profile point whose cost is below the estimate's by more than
-:data:`PROFILE_GAIN` (relative) is a better fit the others-held coordinate scan could not see
-(the unknown and the others must move together): on aortic stenosis D3 seed 34 (lm from
-`mid`, noise weights) the fit ended with C_AS at 0.0129 (truth 0.08) and cost 842.36, and the
-profile reached 829.2 at C_AS = 0.093, the refit from there 829.08 (C_AS 0.0916;
-``tests/test_estimate.py``). The estimate then refits every unknown from that point and
-profiles again (:data:`PROFILE_ROUNDS`); where that refit ends above the estimate's cost, the
-estimate stays and the unknowns not yet profiled are profiled from it.
+**A lower minimum**: a point below the estimate's cost by more than :data:`PROFILE_GAIN` (relative)
+is a better fit that the unknowns could only reach together; the caller refits from it.
 
-**Unknowns at a bound** (:data:`PROFILE_INWARD`). The fits run on ``u = logit(z)``, where
-``dz/du = z (1 - z)``: an unknown the estimate left at a bound hardly moves in a profile
-point's fit, so where the held unknown would take it off the bound, continuation from the
-estimate cannot follow and the profile rises too soon (too narrow an interval). On healthy D1
-seed 6 (adam-lbfgs, noise weights; C_AS, R_AS and R_PAT at a bound) C_SAT's profile interval
-was (1.644, 1.748) without the rule, missing the truth 1.6, and (1.044, 1.748) with it
-(``benchmarks/results/profile_stored_healthy_D1_adam-lbfgs*.md``). So where a point's fit
-ends with an unknown other than the held one within :data:`PROFILE_INWARD` (scaled) of a bound
-*and the cost's gradient there points off that bound* (``d cost / d z < 0`` at a lower bound,
-``> 0`` at an upper: the bound does not hold it, the logit scale does; :func:`off_bound`), the
-point is fitted again from that end with the unknowns near a bound moved to
-:data:`PROFILE_INWARD` from it (:func:`inward_start`), and the lower cost is kept. The gate
-costs one sensitivity solve (:func:`cvfit.fit.profile_point_gradient`) where an unknown is
-held by its bound -- its gradient points into it -- instead of a second fit. Where a point's
-first fit fails (no finite cost), it is fitted once more from its start with the unknowns near
-a bound moved inward, if there are any, ungated (there is no end to take a gradient at).
+**Unknowns at a bound** (:data:`PROFILE_INWARD`): the fits run on ``u = logit(z)``, where an unknown
+at a bound hardly moves, so a point whose fit ends with another unknown within PROFILE_INWARD of a
+bound *and the gradient pointing off it* (:func:`off_bound`) is fitted again from there with such
+unknowns moved inward, the lower cost kept. **A valve wrong at t = 0** (``repair``): a point whose
+fit ends with a valve repair proposed is fitted again from it, the lower cost kept.
 
-**Which unknowns** (:data:`PROFILE_RULES`). ``wide`` profiles those whose linearised interval
-is wider than +-50 % of the estimate or reaches a bound. ``check`` profiles those and tests
-every other one's linearised interval (:func:`check_unknown`): two fits with ``theta_i`` held
-at ``theta_i -+ 1.96 sd_data`` (``sd_data``: the SD due to the data alone, without the measured
-inputs' part), where a cost quadratic in the unknown rises by ``chi2_{1, 0.95}``; where either
-rise falls outside :data:`CHECK_BAND` times it, the linearised interval is not the cost's
-shape and the unknown is profiled too -- except at an end whose rise exceeds
-:data:`PROFILE_STOP` (or whose fit fails): a jump, not a curve, which the refit from the
-estimate did not follow (the cost at the truth can lie far below it; on the stored lm D2 / D3
-fits 133 of 168 and 128 of 128 jumped ends were the point's refit shutting the tricuspid at
-t = 0, and where the held unknown is not V_ra a valve repair and one refit brought the rise to
-3.75-4.18 at 80 of 81 and 68 of 68 -- ``benchmarks/results/check_jumps_D*_lm.md``). Such an end stays the
-linearised one (flagged); the other end is the profile's if its rise left the band. On aortic
-stenosis D3 seed 3 (lm from `mid`) six right-heart unknowns rose by 389-395 at one end, and
-E_rv_d's profile, cut at that jump, ended at 0.09998 (truth 0.1) where the linearised interval
-(0.0986, 0.1004) held it, while the cost at the truth is only 19.3 above the estimate's -- so
-the profile point at 0.1 (+389) was no minimum. On lm's 30 D1 fits, C_SAT's linearised
-interval (narrower than +-50 %, so ``wide`` leaves it) missed the truth in 6, and its profile
-interval held it in each (``benchmarks/results/profile_stored_*_D1_lm.md``): on healthy seed 8
-the cost rose by 0.80, not 3.84, at the linearised interval's upper end
-(``benchmarks/results/profile_check_D*_lm.md``: what ``check`` changes at the 30 stored lm fits
-of each dataset).
-``all`` profiles every unknown.
-
-**A valve wrong at t = 0** (``repair``, :func:`point_rise`). So under ``cvfit estimate``'s
-default ``--valve-check repair`` every profile and check point whose fit ends with an
-atrioventricular valve's t = 0 flow more than 4 noise SDs off its first Doppler sample is
-fitted again from that valve repaired (:func:`cvfit.estimate.valve_repair_point`: its atrium's
-V(0) set from the valve law, or its ventricle's where the atrium's is the held unknown), the
-lower cost kept (``repair_fits``). It costs one check of the valves (no solve) a point, and a
-fit where a valve is wrong; D1 (no flow channels) never calls it. On the 30 stored lm fits of
-D2 / D3 it takes the failed checks from 115 to 32 and from 89 to 5; the jumps left are V_lv's
-on D2, on healthy seed 0 a cliff of the cost itself, where the linearised end kept is the wider
-(``benchmarks/results/profile_check_D*_lm_point-repair_wide-again.md``, docs/model.md 32d).
-
-A held unknown is given equal lower and upper bounds, so that ``theta_i = v`` whatever its
-scaled value: the profile's fits have the estimate's shapes and run its compiled programs.
+A held unknown gets equal lower and upper bounds, so the profile's fits have the estimate's shapes
+and run its compiled program.
 """
 
 from __future__ import annotations
@@ -105,34 +47,18 @@ PROFILE_POINTS = 16
 #: A side stops once the profile has risen this far above the estimate's cost (4 standard
 #: errors in the signed root): a second minimum behind a higher barrier is not looked for.
 PROFILE_STOP = 16.0
-#: Fits that refine each crossing of the threshold: the secant rule on the signed root, or
-#: bisection where the bracket is far from a line (on healthy D2 seed 0, P_PVN's profile
-#: rises from 0.56 at 13.65 to 3,098 at 14.67 mmHg, benchmarks/results/first_command.json: a
-#: cliff); they stop once a
-#: point's rise is within PROFILE_CROSS_TOL of the threshold (1.3 % of the half-width of a
-#: linear model's interval).
+#: Fits that refine each crossing of the threshold; they stop once a point's rise is within
+#: PROFILE_CROSS_TOL of the threshold (1.3 % of the half-width of a linear model's interval).
 PROFILE_REFINE = 3
 PROFILE_CROSS_TOL = 0.1
-#: Relative gain a profile point needs over the estimate to count as a lower minimum: the
-#: coordinate scan's (:data:`cvfit.estimate.SCAN_GAIN`).
+#: Relative gain a profile point needs over the estimate to count as a lower minimum.
 PROFILE_GAIN = 1e-3
-#: Profiles traced again after a lower minimum was adopted, at most.
-PROFILE_ROUNDS = 2
 #: A profile point whose fit ends with an unknown (other than the held one) within this of a
 #: bound (scaled), its cost gradient pointing off the bound, is fitted again from there with
 #: such unknowns moved to it (module docstring).
 PROFILE_INWARD = 0.02
-#: ``cvfit estimate --profile``: ``wide`` (default) profiles every unknown whose linearised
-#: interval is wider than +-50 % of it or reaches a bound; ``all``, ``none``, or a list of names.
-#: ``check``: the unknowns ``wide`` leaves linearised are fitted at the ends of their data-only
-#: linearised interval, where a cost quadratic in the unknown rises by PROFILE_DELTA; a rise
-#: outside CHECK_BAND x PROFILE_DELTA gets the unknown a profile (:func:`check_unknown`).
-#: The band of rises (x PROFILE_DELTA) at a linearised interval's ends inside which ``check``
-#: keeps it: for a cost quadratic through the point, the interval's half-width within
-#: 1/sqrt(2)..sqrt(2) of the linearised one. On lm's 30 D1 fits C_SAT's linearised interval
-#: missed the truth 6 times; its profile interval held it each time
-#: (``benchmarks/results/profile_stored_*_D1_lm.md``: healthy seed 8, rise 0.80 at the
-#: interval's upper end, 1.00 at 1.598, 3.54 at 1.721).
+#: :func:`check_unknown` keeps a linearised interval where the cost, refitted at its ends, rises
+#: by this band x PROFILE_DELTA (a quadratic cost's half-width within 1/sqrt(2)..sqrt(2) of it).
 CHECK_BAND = (0.5, 2.0)
 
 

@@ -132,7 +132,7 @@ PAPER_SUBSET: tuple[str, ...] = (
 )
 PAPER_INITIAL_PRESSURES: tuple[str, ...] = ("P_PVN", "P_SVN", "P_PS", "P_PAT")
 #: Table 4's three initial-pressure rows: what is estimated when P_PAT(0) is tied to P_PS(0)
-#: (``cvfit estimate --initial-p-pat tied``, the default; docs/model.md choice 19).
+#: (``EstimateConfig.initial_p_pat = "tied"``, the default; docs/model.md rule 16).
 TABLE4_INITIAL_PRESSURES: tuple[str, ...] = ("P_PVN", "P_SVN", "P_PS")
 
 

@@ -9,8 +9,8 @@ scaled residual units), the covariance of ``z`` is the sandwich
 which is ``sigma^2 (J^T J)^-1`` when every channel has the same noise, plus the part due to the
 initial state, which is taken from single noisy samples and held fixed in the fit:
 ``G diag(sd_ic^2) G^T`` with ``G = -(J^T J)^+ J^T J_ic`` (how the estimate moves with it). Under
-``--weights range`` the cost is an unweighted sum of squares over channels of different noise,
-hence the sandwich rather than the inverse Fisher matrix; under ``--weights noise`` every
+range weights the cost is an unweighted sum of squares over channels of different noise,
+hence the sandwich rather than the inverse Fisher matrix; under noise weights every
 ``sigma_c`` is 1 and the sandwich is the inverse Fisher matrix. ``sigma_c`` is the channel's
 stated ``noise_sd`` divided by its scale when every channel states one, else estimated from the residuals,
 ``sigma_c^2 = SSE_c / (n_c - k n_c / n)``. The pseudo-inverse is taken by SVD with relative
@@ -34,12 +34,8 @@ Z95 = 1.959963984540054
 RCOND = 1e-10
 REL_WIDTH = 0.5
 CORR = 0.95
-#: p-value below which a noise-weighted fit fails :func:`goodness_of_fit`. Over the stored
-#: noise-weighted fits before the rescue (coverage runs of 50 seeds at 9decc5a, lm: healthy D2
-#: / D3, aortic stenosis D2, mitral regurgitation D2; the paper tables' 130) the fits at or
-#: below the truth's cost have p >= 0.062 and the 6 above it (one local minimum, 1.48-1.68 x
-#: the truth's cost) p <= 1.2e-11 (benchmarks/results/goodness_of_fit.md); a fit at the global
-#: minimum of a correct model fails with probability ~ this limit.
+#: p-value below which a noise-weighted fit fails :func:`goodness_of_fit`: a fit at the global
+#: minimum of a correct model fails with this probability.
 GOF_P_LIMIT = 1e-3
 
 

@@ -107,18 +107,26 @@ class Fitter:
         self.z, self.cost, self.at, self.history = best[0], best[1], best[2], best[3]
 
     def refit_keep_lower(self, name: str, z_start, detail: str = "", extra_solves: int = 0,
-                         max_iterations: int | None = None) -> bool:
-        """The method's last stage from ``z_start``; adopted where it ends below the estimate's cost."""
+                         max_iterations: int | None = None, whole: bool = False) -> bool:
+        """The method's last stage from ``z_start`` (``whole``: all its passes, as from a start);
+        adopted where it ends below the estimate's cost."""
         t = time.perf_counter()
-        runs, end = self._last_stage(self.pr, z_start, max_iterations=max_iterations)
-        c = float(end[1] @ end[1]) if end is not None else float("inf")
+        if whole:
+            z, c, end, stages, hist = self.fit_from(z_start, name)
+            its, solves, comp = (sum(getattr(s, a) for s in stages) for a in ("iterations", "solves", "compile_s"))
+            stop = stages[-1].stopped_by
+        else:
+            runs, end = self._last_stage(self.pr, z_start, max_iterations=max_iterations)
+            z, hist = runs[-1].z, [h for r in runs for h in r.history]
+            c = float(end[1] @ end[1]) if end is not None else float("inf")
+            its, solves, comp = (sum(getattr(r, a) for r in runs) for a in ("iterations", "solves", "compile_s"))
+            stop = runs[-1].stopped_by
         adopted = bool(c < self.cost)
-        self.stages.append(Stage(name, sum(r.iterations for r in runs), sum(r.solves for r in runs) + extra_solves,
-                                 sum(r.compile_s for r in runs), time.perf_counter() - t, _finite(self.cost),
-                                 _finite(c), adopted, runs[-1].stopped_by if runs else "", detail))
+        self.stages.append(Stage(name, its, solves + extra_solves, comp, time.perf_counter() - t - comp,
+                                 _finite(self.cost), _finite(c), adopted, stop, detail))
         if adopted:
-            self.z, self.cost, self.at = runs[-1].z, c, end
-            self.history += [h for r in runs for h in r.history]
+            self.z, self.cost, self.at = z, c, end
+            self.history += hist
         return adopted
 
     @property

@@ -141,16 +141,20 @@ class Jacobian:
         self.pr, self.ic_dirs = pr, ic_dirs
         self.exe, self.compile_s = compiled("jacobians", jacobians, jnp.asarray(0.5 * np.ones(pr.k)), pr, ic_dirs,
                                             export=True)
-        self.solves = 0
+        self._count = [0]  # shared with with_problem's copies: every solve of an estimate counts
+
+    @property
+    def solves(self) -> int:
+        return self._count[0]
 
     def with_problem(self, pr: Problem) -> "Jacobian":
         """The same program on another problem of the same shapes (other weights, bounds)."""
         j = Jacobian.__new__(Jacobian)
-        j.pr, j.ic_dirs, j.exe, j.compile_s, j.solves = pr, self.ic_dirs, self.exe, 0.0, 0
+        j.pr, j.ic_dirs, j.exe, j.compile_s, j._count = pr, self.ic_dirs, self.exe, 0.0, self._count
         return j
 
     def __call__(self, z):
-        self.solves += 1
+        self._count[0] += 1
         ys, r, J, J_ic, res = self.exe(jnp.asarray(z), self.pr, self.ic_dirs)
         r = np.asarray(r)
         if int(res) != 0 or not np.all(np.isfinite(r)):

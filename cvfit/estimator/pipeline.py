@@ -63,6 +63,15 @@ def estimate(patient: Patient, config: EstimateConfig = EstimateConfig()) -> Est
             f.refit_keep_lower("coordinate scan", zs, detail=f"{name} -> {zs[pr.names.index(name)]:.2f} (scaled) "
                                f"lowers the cost to {c_scan:.6g}", extra_solves=n, max_iterations=refine.SEARCH_ITERATIONS)
         gof = _gof(f)
+    if gof is not None and not gof["passed"] and gof["chi_square"] < refine.RESCUE_RATIO * gof["dof"]:
+        # near the noise floor, not far above it: a local minimum, not a model that misses the data
+        for j, z0 in enumerate(starting_points(patient, pr, "nominal", 0, refine.RESCUE_STARTS + 1)[1:]):
+            f.refit_keep_lower(f"rescue start {j + 1}", z0, whole=True,
+                               detail=f"chi-square {gof['chi_square']:.5g} on {gof['dof']} degrees of freedom: "
+                                      "a local minimum; the method from a Latin-hypercube start")
+            gof = _gof(f)
+            if gof["passed"]:
+                break
     # intervals from the final Jacobian, widened by the residuals' scale under misfit
     t = time.perf_counter()
     scale = 1.0 if gof is None or gof["passed"] else float(np.sqrt(gof["chi_square"] / max(gof["dof"], 1)))

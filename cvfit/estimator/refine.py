@@ -13,6 +13,9 @@ refit from a proposed point and keep the lower cost (:func:`refit_keep_lower`).
   stop on a plateau beside one. Trigger: the goodness-of-fit test failed. Proposal: the best of
   :data:`SCAN_POINTS` values of each unknown in turn, the others held (plain solves); a fixed
   budget of k x SCAN_POINTS solves, whatever the data.
+- **Rescue**: where the test still fails but the chi-square is near its degrees of freedom
+  (:data:`RESCUE_RATIO`), the fit is in a local minimum: the whole method from up to
+  :data:`RESCUE_STARTS` Latin-hypercube starts, the lowest cost kept, stopping at the first that passes.
 """
 
 from __future__ import annotations
@@ -39,6 +42,10 @@ RELEASE_Z, RELEASE_MAX = 1e-3, 2
 SCAN_POINTS, SCAN_Z, SCAN_GAIN = 8, (0.02, 0.98), 1e-3
 #: Iteration limit of each refit after a failed goodness-of-fit test: the searches' fixed budget.
 SEARCH_ITERATIONS = 15
+#: A fit that still fails the test with chi-square below RESCUE_RATIO x its degrees of freedom is
+#: in a local minimum (those measured sat at 1.2-1.7 x dof; a model that misses the data, at 25-200 x):
+#: it is fitted again from up to RESCUE_STARTS Latin-hypercube starts, until one passes.
+RESCUE_RATIO, RESCUE_STARTS = 4.0, 4
 _AV_VALVES = (("Q_mi", "mi", "la", "lv"), ("Q_ti", "ti", "ra", "rv"))  # (channel, valve, upstream, downstream)
 _CH_POS = {"lv": 0, "la": 1, "rv": 2, "ra": 3}  # order of model.pressures_and_flows' pressures
 _VALVES = ("mi", "ao", "ti", "po")  # order of its valve flows
