@@ -114,11 +114,12 @@ def test_pipe_synth_into_estimate(tmp_path):
     synth = subprocess.run([sys.executable, "-m", "cvfit", "synth", "healthy", "-d", "D2", "-s", "0", "-q"],
                            capture_output=True, text=True, check=True)
     out, png = tmp_path / "fit.json", tmp_path / "fit.png"
-    r = subprocess.run([sys.executable, "-m", "cvfit", "estimate", "-", "-o", str(out), "--plot", str(png)],
+    r = subprocess.run([sys.executable, "-m", "cvfit", "estimate", "-", "--params", "paper", "-o", str(out),
+                        "--plot", str(png)],
                        input=synth.stdout, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     res = EstimateResult.model_validate_json(out.read_text())
-    assert res.patient == "healthy-D2-seed0" and res.config.method == "lm"
+    assert res.patient == "healthy-D2-seed0" and res.config.method == "lm" and res.config.params == "paper"
     assert res.provenance["cvfit"] == cvfit.__version__
     for n in ("E_lv_s", "E_lv_d"):
         row = res.row(n)

@@ -50,13 +50,14 @@ def test_jacobian_matches_central_differences_of_tight_solves(noisy_d2):
     _, r, J, _ = _jac(pr, ic)(z)
     res = jax.jit(P.residuals)
     h = 1e-5
-    fd = np.stack([(np.asarray(res(jnp.asarray(z + h * e), tight)) - np.asarray(res(jnp.asarray(z - h * e), tight)))
-                   / (2 * h) for e in np.eye(pr.k)], axis=1)
+    pm = [(np.asarray(res(jnp.asarray(z + h * e), tight)), np.asarray(res(jnp.asarray(z - h * e), tight)))
+          for e in np.eye(pr.k)]
+    fd = np.stack([(a - b) / (2 * h) for a, b in pm], axis=1)
     assert np.all(np.isfinite(J))
     # a sample next to a valve's opening is not smooth at the step's scale: 2 of 10,080 entries
     bad = np.abs(J - fd) > 2e-3 * np.abs(fd).max()
     assert bad.sum() <= 3, np.argwhere(bad)
-    c = jax.jit(P.cost)
+    c = jax.jit(P.cost)  # the gradient against a wider step: the cost is smoother than a sample
     gfd = np.array([(c(jnp.asarray(z + 1e-4 * e), tight) - c(jnp.asarray(z - 1e-4 * e), tight)) / 2e-4
                     for e in np.eye(pr.k)])
     np.testing.assert_allclose(2 * J.T @ r, gfd, rtol=0, atol=1e-3 * np.abs(gfd).max())
@@ -248,3 +249,26 @@ def test_widened_intervals_scale_the_data_part(noisy_d2):
     assert np.any(u1.sd_inputs > 0)
     np.testing.assert_allclose(u2.sd ** 2, 2.5 ** 2 * (u1.sd ** 2 - u1.sd_inputs ** 2) + u1.sd_inputs ** 2, rtol=1e-8)
     assert "widened x 2.5" in u2.noise_model
+
+
+def test_release_only_unknowns_the_bound_holds_against_the_data(noisy_d2):
+    """At a bound: released where the cost's gradient points steeply off it or the data pin the
+    unknown (a narrow interval); left where it is flat and unidentifiable; never more than two."""
+    pr, _ = B.build_problem(noisy_d2, PAPER)
+    k, n = pr.k, pr.n_residuals
+    z = np.full(k, 0.5)
+    z[0], z[1], z[2] = 1e-5, 1 - 1e-5, 1e-5  # three unknowns at a bound
+    r = np.ones(n)
+    J = np.zeros((n, k))
+    J[:, 0] = -1.0  # d cost / d z_0 = -2n: steeply off the lower bound
+    J[:, 1] = 1e-6  # flat
+    at = (None, r, J, None)
+    theta = np.asarray(pr.theta(z))
+    wide = np.abs(theta) * 10 + 1.0
+    assert [name for name, _ in R.release_proposals(pr, z, at, wide)] == [pr.names[0]]
+    narrow = wide.copy()
+    narrow[2] = 0.01 * abs(theta[2]) + 1e-12
+    out = R.release_proposals(pr, z, at, narrow)
+    assert [name for name, _ in out] == [pr.names[0], pr.names[2]] and out[0][1][0] == 0.5
+    narrow[1] = 1e-12  # a third candidate: still at most two
+    assert len(R.release_proposals(pr, z, at, narrow)) == R.RELEASE_MAX == 2

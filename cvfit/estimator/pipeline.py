@@ -48,11 +48,12 @@ def estimate(patient: Patient, config: EstimateConfig = EstimateConfig()) -> Est
     if bad and config.valve_check == "repair":
         f.refit_keep_lower("t = 0 valve repair", zr, detail=f"{', '.join(bad)} more than "
                            f"{refine.VALVE_T0_LIMIT:g} noise SDs off at t = 0: atrial V(0) from the valve law")
+    sd = intervals.linearised(patient, pr, ic, f.z, f.at).sd
+    for name, zs in refine.release_proposals(pr, f.z, f.at, sd):
+        f.refit_keep_lower("release from a bound", zs, detail=f"{name} at a bound that does not hold it: refitted "
+                           "from mid-range", max_iterations=refine.SEARCH_ITERATIONS)
     gof = _gof(f)
-    if gof is not None and not gof["passed"]:  # not at the noise floor: the searches, a fixed budget
-        for name, zs in refine.release_proposals(pr, f.z):
-            f.refit_keep_lower("release from a bound", zs, detail=f"{name} at a bound, refitted from mid-range",
-                               max_iterations=refine.SEARCH_ITERATIONS)
+    if gof is not None and not gof["passed"]:  # not at the noise floor: a search with a fixed budget
         t = time.perf_counter()
         scan = refine.scan_proposal(pr, f.z)
         if scan is None:

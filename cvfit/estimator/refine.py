@@ -7,8 +7,9 @@ refit from a proposed point and keep the lower cost (:func:`refit_keep_lower`).
   :data:`VALVE_T0_LIMIT` noise SDs. Proposal: the atrium's V(0) from the valve law (closed form).
 - **Release from a bound**: on ``u = logit(z)`` an unknown that drifted to a bound sees a
   gradient ``z (1 - z)`` times smaller and stays. Trigger: an unknown within :data:`RELEASE_Z` of a
-  bound, when the goodness-of-fit test failed (at the noise floor a bound is the data's, not the
-  optimiser's). Proposal: that unknown at mid-range.
+  bound that the data pin (a narrow linearised interval) or whose cost gradient points steeply off
+  it; a flat, unidentifiable unknown at a bound is the data's, not the optimiser's. Proposal: that
+  unknown at mid-range.
 - **Coordinate scan**: the cost has cliffs where a valve opens across a sample time, and a fit can
   stop on a plateau beside one. Trigger: the goodness-of-fit test failed. Proposal: the best of
   :data:`SCAN_POINTS` values of each unknown in turn, the others held (plain solves); a fixed
@@ -117,16 +118,27 @@ def valve_proposal(patient: Patient, pr: Problem, z, r=None):
     return bad, (zr if bad else None)
 
 
-def release_proposals(pr: Problem, z) -> list[tuple[str, np.ndarray]]:
+def release_proposals(pr: Problem, z, at, sd) -> list[tuple[str, np.ndarray]]:
     """(name, ``z`` with that unknown at mid-range) for the unknowns within :data:`RELEASE_Z` of a
-    bound, nearest first, at most :data:`RELEASE_MAX`."""
+    bound that the data do not leave there: their linearised 95 % half-width (``sd``, physical
+    units) is under half the estimate -- the data pin them, so the bound is suspect -- or the cost's
+    gradient ``2 J^T r`` points off the bound and would lower the cost by more than one unit of
+    chi-square over a tenth of the range. Steepest first, at most :data:`RELEASE_MAX`."""
+    from .methods import chi2_unit
+
+    _, r, J, _ = at
+    g = 2 * J.T @ r
+    theta = np.asarray(pr.theta(z))
+    near = np.minimum(z, 1 - z) < RELEASE_Z
+    off = ((z < 0.5) & (g < 0)) | ((z > 0.5) & (g > 0))
+    steep = off & (0.1 * np.abs(g) > chi2_unit(pr, float(r @ r)))
+    narrow = np.isfinite(sd) & (1.96 * np.asarray(sd) < 0.5 * np.abs(theta))
     out = []
-    for i in np.argsort(np.minimum(z, 1 - z))[:RELEASE_MAX]:
-        if min(z[i], 1 - z[i]) >= RELEASE_Z:
-            break
-        zs = np.array(z, dtype=float)
-        zs[i] = 0.5
-        out.append((pr.names[int(i)], zs))
+    for i in np.argsort(-np.abs(g)):
+        if near[i] and (steep[i] or narrow[i]) and len(out) < RELEASE_MAX:
+            zs = np.array(z, dtype=float)
+            zs[i] = 0.5
+            out.append((pr.names[int(i)], zs))
     return out
 
 
