@@ -32,15 +32,19 @@ def test_default_estimate_recovers_the_elastances(case, dataset, seed):
 
 def test_valve_repair_takes_the_fit_out_of_the_shut_tricuspid_minimum():
     """Mitral regurgitation D2 seed 0: the fit's noise pass ends with the tricuspid shut at t = 0
-    (cost ~739, first Q_ti sample ~18 SDs off); the repair's refit reaches ~416, below the truth's."""
+    (cost ~739 against the truth's ~439); the repair's refit goes below the truth's cost. With the
+    repair off, the failed test's rescue has to find it from other starts instead."""
     pat = synthesize(load_case("mitral_regurgitation"), "D2", 0)
-    rep = cvfit.estimate(pat, EstimateConfig(valve_check="report"))
     res = cvfit.estimate(pat)
-    ti = next(v for v in rep.valve_check if v.valve == "ti")
-    assert abs(ti.misfit_sd) > 4 and rep.cost > res.cost_at_truth
+    fit = next(s for s in res.stages if s.name.endswith("(noise weights)"))
+    assert fit.cost_after > 1.5 * res.cost_at_truth
     stage = next(s for s in res.stages if s.name == "t = 0 valve repair")
-    assert stage.adopted and res.cost < res.cost_at_truth
+    assert stage.adopted and res.cost < res.cost_at_truth and res.goodness_of_fit.passed
     assert abs(next(v for v in res.valve_check if v.valve == "ti").misfit_sd) < 4
+    assert not any(s.name.startswith("rescue") for s in res.stages)
+    rep = cvfit.estimate(pat, EstimateConfig(valve_check="report"))
+    assert not any(s.name == "t = 0 valve repair" for s in rep.stages)
+    assert any(s.name.startswith("rescue") and s.adopted for s in rep.stages)
 
 
 def test_noise_free_data_recover_the_truth():
