@@ -27,7 +27,7 @@ PAPER_SUBSET = ["E_lv_s", "E_lv_d", "E_rv_s", "E_rv_d", "E_la_max", "E_la_min", 
 
 def main() -> None:
     import cvfit
-    from cvfit.schema import load_case
+    from cvfit import load_case
     from cvfit import sensitivity as run_sensitivity
 
     results = {}
