@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 from cvfit import uncertainty as U
-from cvfit.schema import Patient
 
 
 def test_linear_problem_matches_analytic_intervals():

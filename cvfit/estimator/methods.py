@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -310,5 +310,3 @@ def study_method(method: str, pr: Problem, z0, refine: bool) -> list[Run]:
         return [warm, _lbfgs(pr, warm.z)]
     raise ValueError(f"unknown method {method!r}")
 
-
-Progress = Callable[[str, int, float], None]
