@@ -181,6 +181,11 @@ class _Linear:
         th = self.lo + z * (self.hi - self.lo)
         return None, self.A @ th - self.b, self.A * (self.hi - self.lo), None
 
+    def cost(self, z):
+        self.solves += 1
+        r = self.A @ (self.lo + z * (self.hi - self.lo)) - self.b
+        return float(r @ r)
+
 
 def test_levenberg_marquardt_reaches_the_least_squares_solution():
     rng = np.random.default_rng(0)

@@ -1,8 +1,9 @@
 """Optimisers over the scaled unknowns of a :class:`Problem`.
 
-``lm`` (the default) is Levenberg-Marquardt driven from Python over one compiled program, the
-residuals and their Jacobian from one forward-sensitivity solve: a trial step costs one solve, and
-an accepted step's Jacobian is already there. It works on ``u = logit(z)``, so iterates stay inside
+``lm`` (the default) is Levenberg-Marquardt driven from Python over two compiled programs: a
+trial step is judged by the cost of one plain solve at the tight tolerance (:func:`accurate_cost`,
+~20 ms), and only an accepted step pays for the residuals' Jacobian, one forward-sensitivity solve
+(~100-140 ms). It works on ``u = logit(z)``, so iterates stay inside
 the bounds, with Marquardt's scaling ``(J^T J + lambda diag(J^T J)) du = -J^T r``. It stops at the
 noise floor: when neither the last step nor the step the linear model offers would lower the cost
 by :data:`FTOL` of one unit of chi-square (``max(1, cost / (n - k))`` under noise weights, ``cost /
@@ -139,8 +140,10 @@ class Jacobian:
 
     def __init__(self, pr: Problem, ic_dirs):
         self.pr, self.ic_dirs = pr, ic_dirs
-        self.exe, self.compile_s = compiled("jacobians", jacobians, jnp.asarray(0.5 * np.ones(pr.k)), pr, ic_dirs,
-                                            export=True)
+        z = jnp.asarray(0.5 * np.ones(pr.k))
+        self.exe, c1 = compiled("jacobians", jacobians, z, pr, ic_dirs, export=True)
+        self.cost_exe, c2 = compiled("accurate-cost", accurate_cost, z, pr, export=True)
+        self.compile_s = c1 + c2
         self._count = [0]  # shared with with_problem's copies: every solve of an estimate counts
 
     @property
@@ -150,8 +153,15 @@ class Jacobian:
     def with_problem(self, pr: Problem) -> "Jacobian":
         """The same program on another problem of the same shapes (other weights, bounds)."""
         j = Jacobian.__new__(Jacobian)
-        j.pr, j.ic_dirs, j.exe, j.compile_s, j._count = pr, self.ic_dirs, self.exe, 0.0, self._count
+        j.pr, j.ic_dirs, j.exe, j.cost_exe, j.compile_s, j._count = (pr, self.ic_dirs, self.exe, self.cost_exe, 0.0,
+                                                                     self._count)
         return j
+
+    def cost(self, z) -> float:
+        """The cost at ``z`` from one plain solve at the tight tolerance (inf where it failed)."""
+        self._count[0] += 1
+        c = float(self.cost_exe(jnp.asarray(z), self.pr))
+        return c if np.isfinite(c) else float("inf")
 
     def __call__(self, z):
         self._count[0] += 1
@@ -183,7 +193,7 @@ def levenberg_marquardt(jac: Jacobian, z0, max_iterations: int, ftol: float = FT
     if here is None:
         return Run("Levenberg-Marquardt", z, float("inf"), [], 0, jac.solves - s0, "model solve failed at the start", 0.0,
                    time.perf_counter() - t0), None
-    c = float(here[1] @ here[1])
+    c = jac.cost(z)  # the accept test compares plain-solve costs only
     hist, lam, its, stop = [], LAMBDA0, 0, f"iteration limit ({max_iterations})"
     while its < max_iterations:
         its += 1
@@ -198,10 +208,11 @@ def levenberg_marquardt(jac: Jacobian, z0, max_iterations: int, ftol: float = FT
                 continue
             predicted = -(2 * g @ du + du @ A @ du)
             zn = _sigmoid(u + du)
-            trial = jac(zn)
-            cn = float(trial[1] @ trial[1]) if trial is not None else float("inf")
+            cn = jac.cost(zn)
             if cn < c:
-                break
+                trial = jac(zn)
+                if trial is not None:
+                    break
             lam *= LAMBDA_UP
         else:
             stop = f"converged (no step lowers the cost: {MAX_REJECTED} trial steps rejected)"
