@@ -80,15 +80,15 @@ def goodness_of_fit(chi_square: float, n_residuals: int, k: int, p_limit: float 
     SD, the cost at the global minimum of a correct model is ~ chi^2 with ``n - k`` degrees of
     freedom (``n`` residuals, ``k`` unknowns; linearised, bounds inactive), so
 
-        p = P(chi^2_{n-k} >= cost)            (scipy.stats.chi2.sf)
+        p = P(chi^2_{n-k} >= cost)            (scipy.special.chdtrc)
 
     ``passed`` is ``p >= p_limit``. A fit that fails is in a local minimum, or the stated
     noise SDs are too small, or the model does not describe the data: its intervals, which
     assume none of these, are not to be trusted."""
-    from scipy.stats import chi2
+    from scipy.special import chdtrc  # scipy.stats costs ~1 s to import
 
     dof = int(n_residuals - k)
-    p = float(chi2.sf(chi_square, dof)) if dof > 0 and np.isfinite(chi_square) else float("nan")
+    p = float(chdtrc(dof, chi_square)) if dof > 0 and np.isfinite(chi_square) else float("nan")
     return {"chi_square": float(chi_square), "dof": dof, "p_value": p, "p_limit": float(p_limit),
             "passed": bool(p >= p_limit)}
 

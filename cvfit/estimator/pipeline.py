@@ -16,7 +16,6 @@ from .build import build_problem, n_anchored, truth_point
 from .config import EstimateConfig
 from .fit import Fitter, Stage
 from .methods import ic_directions
-from .problem import point
 from .result import (ChannelCurve, Correlation, EstimateResult, FitCurves, GoodnessOfFit, ParameterRow, StageRecord,
                      Timing, ValveCheck)
 from .start import starting_points
@@ -122,7 +121,7 @@ def _result(patient, config, pr, ic, f: Fitter, Z0, unc, gof, scale, prof, t_all
     na = n_anchored(pr)
     apes = [r.ape_percent for r in rows[:pr.k - na] if r.ape_percent is not None]
     ys = f.at[0]
-    p, x0 = point(jnp.asarray(f.z), pr)
+    p, x0, *_ = refine.at_t0(jnp.asarray(f.z), pr)
     cost_at_truth = None
     if zt is not None:
         at_t = f.jac(zt)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import os
 from concurrent.futures import ThreadPoolExecutor
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -52,6 +53,15 @@ _CH_POS = {"lv": 0, "la": 1, "rv": 2, "ra": 3}  # order of model.pressures_and_f
 _VALVES = ("mi", "ao", "ti", "po")  # order of its valve flows
 
 
+@eqx.filter_jit
+def at_t0(z, pr: Problem):
+    """(parameters, initial state, chamber pressures, valve flows, chamber elastances) at t = 0:
+    one compiled call (op by op it took ~0.5 s)."""
+    p, x0 = point(z, pr)
+    P_ch, F = model.pressures_and_flows(0.0, x0, p)
+    return p, x0, P_ch, F, model.elastances(0.0, p)
+
+
 def valve_checks(patient: Patient, pr: Problem, z, r=None) -> list[dict]:
     """The model's atrioventricular flows at t = 0 against each flow channel's first sample:
     ``misfit_sd`` = (model - measured) / noise SD (the stated one, else the RMS of the channel's
@@ -60,8 +70,7 @@ def valve_checks(patient: Patient, pr: Problem, z, r=None) -> list[dict]:
     todo = [v for v in _AV_VALVES if v[0] in patient.channels and patient.channels[v[0]].t[0] == 0.0]
     if not todo:
         return []
-    p, x0 = point(jnp.asarray(z), pr)
-    P_ch, F = model.pressures_and_flows(0.0, x0, p)
+    _, _, P_ch, F, _ = at_t0(jnp.asarray(z), pr)
     out = []
     for chan, valve, up, down in todo:
         c = patient.channels[chan]
@@ -85,9 +94,8 @@ def valve_repaired(pr: Problem, z, check: dict) -> np.ndarray | None:
     if check["atrium"] not in pr.volumes:
         return None
     z = np.array(z, dtype=float)
-    p, x0 = point(jnp.asarray(z), pr)
-    P_ch, _ = model.pressures_and_flows(0.0, x0, p)
-    e = np.asarray(model.elastances(0.0, p))
+    p, _, P_ch, _, e = at_t0(jnp.asarray(z), pr)
+    p, e = np.asarray(p), np.asarray(e)
     valve, up = check["valve"], check["atrium"][2:]
     down = next(d for _, v, _, d in _AV_VALVES if v == valve)
     P = lambda n: float(p[reg.index(n)])  # noqa: E731
