@@ -157,6 +157,13 @@ def vector(overrides: dict[str, float] | None = None) -> np.ndarray:
     return v
 
 
+def admissible(name: str) -> tuple[float, float]:
+    """The values a file may give parameter ``name``: its bounds, widened to hold its nominal value
+    (the nominal L_AS and L_PS lie below their lower bounds)."""
+    p = BY_NAME[name]
+    return min(p.lower, p.nominal), max(p.upper, p.nominal)
+
+
 def bounds(names: tuple[str, ...] | list[str]) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper bounds of ``names`` as two float64 arrays."""
     lo = np.array([BY_NAME[n].lower for n in names], dtype=np.float64)

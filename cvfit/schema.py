@@ -10,12 +10,16 @@ known for this patient (e.g. a valve opening fraction from echo), and -- for syn
 only -- a ``truth`` block with the generating parameters.
 
 Every validation error names the field; :func:`load` turns pydantic's errors into one line.
+Parsing is strict: no coercion (``"1.0"`` or ``true`` is not a number), no duplicate keys, no
+NaN or Infinity, files of at most :data:`MAX_BYTES`; every registry name and bound is checked
+where the file is read.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
@@ -52,6 +56,17 @@ SCALARS: dict[str, tuple[str, str]] = {
     "SV_rv": ("mL", "RV forward stroke volume (integral of pulmonary flow over a beat)"),
 }
 
+#: Admissible measured values per unit: a sample outside is a unit or entry error, not physiology.
+VALUE_LIMITS: dict[str, tuple[float, float]] = {"mmHg": (-50.0, 400.0), "mL": (0.0, 1000.0),
+                                                "mL/s": (-5000.0, 5000.0)}
+#: A stated noise SD below this share of its channel's range is finer than the solver resolves.
+MIN_NOISE_SHARE = 1e-4
+#: The largest gap between samples, the wrap from the last to the first included, as a share of
+#: the heart period: the channel must cover the beat.
+MAX_GAP_SHARE = 0.25
+#: The largest file read (patient or case): a beat at 1 kHz on ten channels is about 1 MB.
+MAX_BYTES = 32 << 20
+
 PATIENT_FORMAT = "cvfit.patient/1"
 CASE_FORMAT = "cvfit.case/1"
 
@@ -61,7 +76,7 @@ class InputError(ValueError):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 def _finite(name: str, values) -> None:
@@ -88,6 +103,19 @@ class Channel(_Strict):
             raise ValueError("t must be strictly increasing")
         if self.t[0] < 0:
             raise ValueError(f"t[0] = {self.t[0]} is negative")
+        if self.unit in VALUE_LIMITS:
+            lo, hi = VALUE_LIMITS[self.unit]
+            for i, v in enumerate(self.values):
+                if not lo <= v <= hi:
+                    raise ValueError(f"values[{i}]: {v:g} {self.unit} is outside [{lo:g}, {hi:g}] {self.unit}")
+            if self.noise_sd is not None:
+                floor = MIN_NOISE_SHARE * (max(self.values) - min(self.values))
+                if self.noise_sd < floor:
+                    raise ValueError(f"noise_sd: {self.noise_sd:g} {self.unit} is below {MIN_NOISE_SHARE:g} of "
+                                     f"the channel's range ({floor:g} {self.unit})")
+                if self.noise_sd > hi - lo:
+                    raise ValueError(f"noise_sd: {self.noise_sd:g} {self.unit} is wider than any admissible "
+                                     f"signal ({hi - lo:g} {self.unit})")
         return self
 
 
@@ -100,14 +128,29 @@ class Truth(_Strict):
     noise: bool
     parameters: dict[str, float] = Field(description="the full parameter vector, registry names")
     initial_state: dict[str, float] = Field(description="the periodic steady state at t = 0")
-    beats_to_steady_state: int
+    beats_to_steady_state: int = Field(ge=0)
     physiology: dict[str, float] = Field(description="noise-free summary: SV, EF, pressures, CO")
+
+    @field_validator("parameters")
+    @classmethod
+    def _params(cls, v):
+        missing = [n for n in reg.NAMES if n not in v]
+        if missing:
+            raise ValueError(f"missing parameter(s) {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}: "
+                             "the truth is the full parameter vector")
+        _check_parameters({n: x for n, x in v.items() if n != "T"})
+        return v
+
+    @field_validator("initial_state")
+    @classmethod
+    def _state(cls, v):
+        return _check_state(v)
 
 
 class Patient(_Strict):
     """A patient file: measurements of one heartbeat (``format`` = cvfit.patient/1)."""
 
-    format: Literal["cvfit.patient/1"] = PATIENT_FORMAT
+    format: Literal["cvfit.patient/1"]
     id: str = Field(default="patient", min_length=1)
     heart_period: float = Field(gt=0.2, le=3.0, description="heart period T [s] (60 / heart rate)")
     channels: dict[str, Channel] = Field(min_length=1)
@@ -150,31 +193,62 @@ class Patient(_Strict):
 
     @model_validator(mode="after")
     def _times(self):
+        T = self.heart_period
         for name, ch in self.channels.items():
-            if ch.t[-1] >= self.heart_period:
+            if ch.t[-1] >= T:
                 raise ValueError(
                     f"channels.{name}.t: last sample {ch.t[-1]} s is not inside one heart period "
-                    f"(heart_period = {self.heart_period} s)")
+                    f"(heart_period = {T} s)")
+            gaps = [b - a for a, b in zip(ch.t, ch.t[1:])] + [T - ch.t[-1] + ch.t[0]]
+            if max(gaps) > MAX_GAP_SHARE * T:
+                raise ValueError(
+                    f"channels.{name}.t: the samples leave {max(gaps):.3g} s of the {T:g} s beat unmeasured; "
+                    f"at most {MAX_GAP_SHARE:.0%} of it may lie between two samples (the last and first included)")
         return self
 
 
-def _check_parameters(v: dict[str, float]) -> dict[str, float]:
+_ORDERED = (("T1_frac", "T2_frac"),)  # end of systole before the end of relaxation (eq. 4)
+
+
+def _check_parameters(v: dict[str, float], allow_t: bool = False) -> dict[str, float]:
+    """Registry names inside their admissible range (:func:`cvfit.registry.admissible`), and the
+    activation's timing in order (the nominal value for the one not given)."""
     for name, val in v.items():
         if name not in reg.BY_NAME:
             raise ValueError(f"unknown parameter {name!r}")
-        if not math.isfinite(val):
-            raise ValueError(f"{name} is not finite")
-        if name == "T":
+        if name == "T" and not allow_t:
             raise ValueError("T is set by heart_period, not as a parameter")
-        if val < 0:
-            raise ValueError(f"{name} = {val} is negative")
+        lo, hi = reg.admissible(name)
+        if not lo <= val <= hi:
+            raise ValueError(f"{name}: {val:g} is outside its range [{lo:g}, {hi:g}] (cvfit parameters)")
+    for a, b in _ORDERED:
+        if a in v or b in v:
+            va, vb = v.get(a, reg.BY_NAME[a].nominal), v.get(b, reg.BY_NAME[b].nominal)
+            if not va < vb:
+                raise ValueError(f"{a} ({va:g}) must be below {b} ({vb:g})")
+    return v
+
+
+def _check_state(v: dict[str, float]) -> dict[str, float]:
+    missing = [s for s in reg.STATES if s not in v]
+    extra = [s for s in v if s not in reg.STATES]
+    if extra:
+        raise ValueError(f"unknown state {extra[0]!r}; states: {', '.join(reg.STATES)}")
+    if missing:
+        raise ValueError(f"missing state(s) {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}")
+    for s, val in v.items():
+        if s.startswith("V") and val <= 0:
+            raise ValueError(f"{s}: {val:g} must be > 0 (a volume)")
+        lo, hi = VALUE_LIMITS[reg.STATE_UNITS[s]]
+        if not lo <= val <= hi:
+            raise ValueError(f"{s}: {val:g} {reg.STATE_UNITS[s]} is outside [{lo:g}, {hi:g}]")
     return v
 
 
 class Case(_Strict):
     """A case file: a synthetic patient to generate (``format`` = cvfit.case/1)."""
 
-    format: Literal["cvfit.case/1"] = CASE_FORMAT
+    format: Literal["cvfit.case/1"]
     name: str = Field(min_length=1)
     description: str = ""
     heart_period: float = Field(default=1.0, gt=0.2, le=3.0, description="heart period T [s]")
@@ -201,18 +275,7 @@ class Case(_Strict):
     @field_validator("initial_state")
     @classmethod
     def _state(cls, v):
-        missing = [s for s in reg.STATES if s not in v]
-        extra = [s for s in v if s not in reg.STATES]
-        if extra:
-            raise ValueError(f"unknown state {extra[0]!r}; states: {', '.join(reg.STATES)}")
-        if missing:
-            raise ValueError(f"missing state(s) {', '.join(missing)}")
-        for s, val in v.items():
-            if not math.isfinite(val):
-                raise ValueError(f"{s} is not finite")
-            if s.startswith("V") and val <= 0:
-                raise ValueError(f"{s} must be > 0 (a volume)")
-        return v
+        return _check_state(v)
 
     def parameter_vector(self) -> np.ndarray:
         return reg.vector({**self.parameters, "T": self.heart_period})
@@ -223,24 +286,74 @@ class Case(_Strict):
 
 def _one_line(err: ValidationError, what: str) -> str:
     e = err.errors()[0]
-    loc = ".".join(str(x) for x in e["loc"]) or what
+    loc = ".".join(str(x) for x in e["loc"])
     msg = e["msg"]
     for prefix in ("Value error, ", "Assertion failed, "):
         msg = msg.removeprefix(prefix)
+    msg = _printable(msg)
+    head = _SUBFIELD.match(msg)
+    if head and loc:  # a validator naming a field inside its own: "values[3]: ..." -> loc.values[3]
+        loc, msg = f"{loc}.{head.group(1)}", msg[head.end():]
     more = f" (and {err.error_count() - 1} more problem(s))" if err.error_count() > 1 else ""
-    return f"{what}: {loc}: {msg}{more}"
+    return f"{what}: {loc}: {msg}{more}" if loc else f"{what}: {msg}{more}"
+
+
+_SUBFIELD = re.compile(r"([A-Za-z_]\w*(?:\[\d+\])?): ")
+
+
+def _printable(text: str, limit: int = 300) -> str:
+    """``text`` on one line: control characters escaped, at most ``limit`` characters."""
+    text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+    return text if len(text) <= limit else text[:limit] + " ..."
+
+
+class _Refused(ValueError):
+    """JSON that parses but that cvfit does not read (raised inside json.loads's hooks)."""
+
+
+def _pairs(pairs):
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise _Refused(f"duplicate key {_printable(repr(k), 60)}")
+        out[k] = v
+    return out
+
+
+def _constant(name):
+    raise _Refused(f"{name} is not a number (JSON has no NaN or Infinity)")
+
+
+def _float(s):
+    v = float(s)
+    if not math.isfinite(v):
+        raise _Refused(f"{_printable(s, 40)} is too large to be a number")
+    return v
+
+
+def _int(s):
+    if len(s.lstrip("-")) > 300:
+        raise _Refused(f"an integer of {len(s.lstrip('-'))} digits")
+    return int(s)
 
 
 def parse(model: type[BaseModel], text: str, what: str):
     """Parse JSON ``text`` as ``model``; raise :class:`InputError` with a one-line message."""
     try:
-        data = json.loads(text)
+        data = json.loads(text, object_pairs_hook=_pairs, parse_constant=_constant, parse_float=_float,
+                          parse_int=_int)
     except json.JSONDecodeError as e:
         raise InputError(f"{what}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+    except _Refused as e:
+        raise InputError(f"{what}: {e}") from None
+    except RecursionError:
+        raise InputError(f"{what}: nested too deeply to be a {model.__name__.lower()} file") from None
     try:
         return model.model_validate(data)
     except ValidationError as e:
         raise InputError(_one_line(e, what)) from None
+    except RecursionError:
+        raise InputError(f"{what}: nested too deeply to be a {model.__name__.lower()} file") from None
 
 
 def read_text(source: str, stdin=None) -> tuple[str, str]:
@@ -248,16 +361,28 @@ def read_text(source: str, stdin=None) -> tuple[str, str]:
     import sys
 
     if source == "-":
-        return (stdin or sys.stdin).read(), "<stdin>"
-    path = Path(source)
+        stream = stdin or sys.stdin
+        name = "<stdin>"
+        data = getattr(stream, "buffer", stream).read(MAX_BYTES + 1)
+    else:
+        name = source
+        try:
+            with open(source, "rb") as f:
+                data = f.read(MAX_BYTES + 1)
+        except FileNotFoundError:
+            raise InputError(f"{source}: no such file") from None
+        except IsADirectoryError:
+            raise InputError(f"{source}: is a directory, not a file") from None
+        except OSError as e:
+            raise InputError(f"{source}: cannot read ({e.strerror or e.__class__.__name__})") from None
+    if len(data) > MAX_BYTES:
+        raise InputError(f"{name}: larger than {MAX_BYTES >> 20} MiB, not a patient or case file")
+    if isinstance(data, str):
+        return data, name
     try:
-        return path.read_text(), str(path)
-    except FileNotFoundError:
-        raise InputError(f"{source}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"{source}: is a directory, not a file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"{source}: cannot read ({e.__class__.__name__}: {e})") from None
+        return data.decode("utf-8"), name
+    except UnicodeDecodeError as e:
+        raise InputError(f"{name}: not UTF-8 text (byte {e.start})") from None
 
 
 def load(model: type[BaseModel], source: str):

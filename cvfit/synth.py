@@ -15,7 +15,7 @@ import numpy as np
 
 from . import model, solve
 from . import registry as reg
-from .schema import CHANNEL_UNITS, DATASETS, SCALARS, Case, Channel, InputError, Patient, Truth
+from .schema import CHANNEL_UNITS, DATASETS, PATIENT_FORMAT, SCALARS, Case, Channel, InputError, Patient, Truth
 
 #: Relative noise SD by channel kind (sec. 2.5).
 NOISE_FRACTION = {"P": 0.01, "V": 0.03, "Q": 0.03}
@@ -94,6 +94,7 @@ def synthesize(case: Case, dataset: str, seed: int | None, noise: bool = True,
     )
     tag = f"seed{seed}" if noise else "noisefree"
     return Patient(
+        format=PATIENT_FORMAT,
         id=f"{case.name}-{dataset}-{tag}",
         heart_period=T,
         channels=channels,

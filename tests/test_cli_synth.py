@@ -123,9 +123,9 @@ def test_bad_input_one_line_exit_2_no_output(tmp_path, args, needle):
     [
         (lambda d: d["initial_state"].pop("P_SVN"), "initial_state: missing state(s) P_SVN"),
         (lambda d: d["parameters"].update(E_lv_z=1.0), "parameters: unknown parameter 'E_lv_z'"),
-        (lambda d: d["parameters"].update(C_AS=-0.1), "parameters: C_AS = -0.1 is negative"),
+        (lambda d: d["parameters"].update(C_AS=-0.1), "parameters.C_AS: -0.1 is outside its range [0.008, 0.8]"),
         (lambda d: d.update(colour="red"), "colour: Extra inputs are not permitted"),
-        (lambda d: d["initial_state"].update(V_lv=-5), "initial_state: V_lv must be > 0"),
+        (lambda d: d["initial_state"].update(V_lv=-5), "initial_state.V_lv: -5 must be > 0"),
         (lambda d: d.update(heart_period=0.0), "heart_period: Input should be greater than 0.2"),
     ],
 )
@@ -146,11 +146,15 @@ def test_invalid_json_case(tmp_path):
     assert r.exit_code == 2 and "not valid JSON" in r.stderr
 
 
-def test_solver_failure_is_exit_1(tmp_path):
-    """A circulation that cannot be integrated (step limit) gives a clear message, code 1."""
-    f = _bad_case(tmp_path, lambda d: d["parameters"].update(C_AS=1e-9, L_AS=1e-9))
+def test_solver_failure_is_exit_1(tmp_path, monkeypatch):
+    """A beat the integrator cannot finish (a step limit of 20) gives a clear message, code 1.
+    (Every admissible case integrates: the step limit stands in for a stiff circulation.)"""
+    from cvfit import solve
+
+    monkeypatch.setattr(solve.steady_state, "__defaults__", (solve.SolverOptions(rtol=1e-9, atol=1e-9, max_steps=20),
+                                                             1e-5, 500))
     out = tmp_path / "out.json"
-    r = runner.invoke(app, ["synth", f, "--out", str(out), "--quiet"])
+    r = runner.invoke(app, ["synth", "healthy", "--out", str(out), "--quiet"])
     assert r.exit_code == 1, r.output
     assert "solver:" in r.stderr and not out.exists()
 
