@@ -1,7 +1,8 @@
 """The ``cvfit`` command line: plain functions doing the work, typer only at the edge.
 
-Exit codes: 0 success, 2 bad input (one line naming the field; no output file is written),
-1 solver failure.
+Exit codes: 0 success; 2 bad input or usage (one line naming the field or option; no output file
+is written); 1 a solver failure, or an output that could not be written (one line); 130 and 143
+interrupted by SIGINT (Ctrl-C) or SIGTERM (no partial file is left).
 """
 
 from __future__ import annotations
@@ -32,7 +33,10 @@ app = typer.Typer(
 
 
 def check_outputs(out: str, plot: str | None = None) -> None:
-    """Validate output paths before any work, so a bad path costs nothing and leaves nothing."""
+    """Prove the output paths writable before any work, so a bad path costs nothing and leaves
+    nothing: a temporary file is made and removed where each will be written."""
+    if plot is not None and not plot.lower().endswith(".png"):
+        raise InputError(f"--plot: {plot} must end in .png")
     for flag, path in (("--out", out), ("--plot", plot)):
         if path is None or path == "-":
             continue
@@ -42,15 +46,34 @@ def check_outputs(out: str, plot: str | None = None) -> None:
         parent = p.parent if str(p.parent) else Path(".")
         if not parent.is_dir():
             raise InputError(f"{flag}: directory {parent} does not exist")
-    if plot is not None and not plot.lower().endswith(".png"):
-        raise InputError(f"--plot: {plot} must end in .png")
+        check_writable_dir(parent, f"{flag}: {path} cannot be written")
+
+
+def check_writable_dir(d: Path, what: str) -> None:
+    """Raise InputError(``what (reason)``) unless a file can be created in directory ``d``."""
+    import os
+    import tempfile
+
+    try:
+        fd, tmp = tempfile.mkstemp(dir=d, prefix=".cvfit-probe.", suffix=".tmp")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise InputError(f"{what} ({e.strerror or e.__class__.__name__})") from None
 
 
 def emit(result, out: str, plot: str | None, quiet: bool, plot_fn, print_fn) -> None:
-    """Write the JSON result (a dict or a pydantic model's dump), then the plot, then the table on stderr."""
-    write_output(dumps(result if isinstance(result, dict) else result.model_dump(mode="json")), out)
+    """Write the plot, then the JSON result (a dict or a pydantic model's dump; the plot is removed
+    if it cannot be written), then the table on stderr."""
+    text = dumps(result if isinstance(result, dict) else result.model_dump(mode="json"))
     if plot is not None:
         plot_fn(result, plot)
+    try:
+        write_output(text, out)
+    except BaseException:
+        if plot is not None:
+            Path(plot).unlink(missing_ok=True)
+        raise
     if not quiet:
         print_fn(result)
 
@@ -98,7 +121,10 @@ def _fail(msg: str, code: int):
 
 
 def _run(fn):
-    """Turn domain errors into a message and an exit code."""
+    """Turn domain errors into a message and an exit code; anything else is one line too
+    (``CVFIT_DEBUG=1`` shows its traceback)."""
+    import os
+
     from .solve import SolverError
 
     try:
@@ -107,6 +133,52 @@ def _run(fn):
         _fail(str(e), 2)
     except SolverError as e:
         _fail(f"solver: {e}", 1)
+    except OSError as e:
+        if os.environ.get("CVFIT_DEBUG"):
+            raise
+        where = f" {e.filename}" if e.filename else ""
+        _fail(f"cannot write{where}: {e.strerror or e}", 1)
+    except KeyboardInterrupt:
+        from .estimator.methods import cancel
+
+        cancel.set()
+        _fail(f"interrupted ({_SIGNAL_NAME[0]})", _SIGNAL_CODE[0])
+    except (typer.Exit, typer.Abort):
+        raise
+    except Exception as e:
+        if os.environ.get("CVFIT_DEBUG"):
+            raise
+        _fail(f"internal error: {e.__class__.__name__}: {e} (please report it; CVFIT_DEBUG=1 shows where)", 1)
+
+
+_SIGNAL_NAME, _SIGNAL_CODE = ["SIGINT"], [130]
+
+
+def entry() -> None:
+    """The ``cvfit`` console script: :data:`app` with usage errors on one line (exit 2) and
+    SIGTERM handled as Ctrl-C is (temporary files removed, exit 143)."""
+    import signal
+
+    def terminate(signum, frame):
+        _SIGNAL_NAME[0], _SIGNAL_CODE[0] = "SIGTERM", 143
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, terminate)
+    try:
+        code = app(prog_name="cvfit", standalone_mode=False)
+    except KeyboardInterrupt:
+        code = _SIGNAL_CODE[0]
+        print(f"error: interrupted ({_SIGNAL_NAME[0]})", file=sys.stderr)
+    except typer.Abort:
+        code = _SIGNAL_CODE[0]
+        print(f"error: interrupted ({_SIGNAL_NAME[0]})", file=sys.stderr)
+    except Exception as e:
+        if not hasattr(e, "format_message"):  # not a usage error: _run has handled the rest
+            raise
+        hint = "; cvfit --help lists the commands" if "command" in e.format_message().lower() else ""
+        print(f"error: {' '.join(e.format_message().split())}{hint}", file=sys.stderr)
+        code = getattr(e, "exit_code", 2)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -238,6 +310,7 @@ def run_estimates(patients: list, config, names: list | None = None) -> list:
     from concurrent.futures import ThreadPoolExecutor
 
     from .estimator import estimate
+    from .estimator.methods import cancel
     from .estimator.pipeline import prepare
 
     for i, p in enumerate(patients):
@@ -247,8 +320,15 @@ def run_estimates(patients: list, config, names: list | None = None) -> list:
             raise InputError(f"{names[i]}: {e}" if names and len(patients) > 1 else str(e)) from None
     if len(patients) == 1:
         return [estimate(patients[0], config)]
-    with ThreadPoolExecutor(min(os.cpu_count() or 1, len(patients))) as ex:
+    cancel.clear()
+    ex = ThreadPoolExecutor(min(os.cpu_count() or 1, len(patients)))
+    try:
         return list(ex.map(lambda p: estimate(p, config), patients))
+    except BaseException:
+        cancel.set()  # the running fits stop at their next solve, the queued ones never start
+        raise
+    finally:
+        ex.shutdown(wait=not cancel.is_set(), cancel_futures=True)
 
 
 @app.command()
@@ -323,12 +403,13 @@ def source_model(source: str):
     """A bundled case name, a case file, or a patient file (``-`` = stdin) as a Case or Patient."""
     from .schema import Patient, parse, read_text
 
-    if source in bundled_cases():
-        return load_case(source)
+    if source in bundled_cases() or (source != "-" and not Path(source).exists() and "/" not in source
+                                     and not source.endswith(".json")):
+        return load_case(source)  # a bundled name, or an unknown one: the message lists them
     text, name = read_text(source)
     try:
         fmt = json.loads(text).get("format") if text.strip().startswith("{") else None
-    except json.JSONDecodeError:
+    except (ValueError, RecursionError, AttributeError):  # parse() below says what is wrong
         fmt = None
     if fmt == "cvfit.patient/1":
         return parse(Patient, text, name)
@@ -352,4 +433,4 @@ def parameters():
 
 
 if __name__ == "__main__":  # pragma: no cover
-    app()
+    entry()
