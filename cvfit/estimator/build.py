@@ -182,6 +182,9 @@ def build_problem(patient: Patient, cfg: EstimateConfig) -> tuple[Problem, Initi
         names=names,
         volumes=vols,
     )
+    if pr.n_residuals <= pr.k:
+        raise InputError(f"channels: {data.size} samples give {pr.n_residuals} residuals for {pr.k} unknowns; "
+                         "a fit needs more residuals than unknowns")
     return pr, ic
 
 

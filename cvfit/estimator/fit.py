@@ -62,7 +62,8 @@ class Fitter:
         (its polish), Adam for adam / fd-adam. Returns (runs, the Jacobian's value at the end)."""
         jac = self.jac if pr is self.pr else self.jac.with_problem(pr)
         if self.method in ("lm", "adam-lbfgs"):
-            run, end = levenberg_marquardt(jac, z0, max_iterations or self.max_iterations, at=at)
+            run, end = levenberg_marquardt(jac, z0, min(max_iterations or self.max_iterations, self.max_iterations),
+                                           at=at)
             return [run], end
         runs = study_method(self.method, pr, z0, refine=True)
         return runs, jac(runs[-1].z)
