@@ -47,14 +47,6 @@ LBFGS_MAX = 200  # the study's L-BFGS took about 200 iterations (sec. 3.2)
 LBFGS_RTOL, LBFGS_ATOL = 1e-7, 1e-9
 FD_STEP = 1e-4  # fd-adam's central-difference step, scaled units, of plain solves at the tight tolerance
 
-#: Set to stop every fit at its next model solve (Ctrl-C over several patients: worker threads
-#: cannot be interrupted from outside).
-cancel = threading.Event()
-
-
-class Cancelled(Exception):
-    """A fit stopped because :data:`cancel` was set."""
-
 
 class Run(NamedTuple):
     """One optimiser run from one start."""
@@ -167,15 +159,11 @@ class Jacobian:
 
     def cost(self, z) -> float:
         """The cost at ``z`` from one plain solve at the tight tolerance (inf where it failed)."""
-        if cancel.is_set():
-            raise Cancelled
         self._count[0] += 1
         c = float(self.cost_exe(jnp.asarray(z), self.pr))
         return c if np.isfinite(c) else float("inf")
 
     def __call__(self, z):
-        if cancel.is_set():
-            raise Cancelled
         self._count[0] += 1
         ys, r, J, J_ic, res = self.exe(jnp.asarray(z), self.pr, self.ic_dirs)
         r = np.asarray(r)
