@@ -108,10 +108,11 @@ class Fitter:
         self.z, self.cost, self.at, self.history = best[0], best[1], best[2], best[3]
 
     def refit_keep_lower(self, name: str, z_start, detail: str = "", extra_solves: int = 0,
-                         max_iterations: int | None = None, whole: bool = False) -> bool:
+                         max_iterations: int | None = None, whole: bool = False, started: float | None = None) -> bool:
         """The method's last stage from ``z_start`` (``whole``: all its passes, as from a start);
-        adopted where it ends below the estimate's cost."""
-        t = time.perf_counter()
+        adopted where it ends below the estimate's cost. ``started``: when the stage began (a
+        proposal's own solves, ``extra_solves``, count in its time)."""
+        t = time.perf_counter() if started is None else started
         if whole:
             z, c, end, stages, hist = self.fit_from(z_start, name)
             its, solves, comp = (sum(getattr(s, a) for s in stages) for a in ("iterations", "solves", "compile_s"))

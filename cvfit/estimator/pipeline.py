@@ -61,7 +61,8 @@ def estimate(patient: Patient, config: EstimateConfig = EstimateConfig()) -> Est
         else:
             name, zs, c_scan, _, n = scan
             f.refit_keep_lower("coordinate scan", zs, detail=f"{name} -> {zs[pr.names.index(name)]:.2f} (scaled) "
-                               f"lowers the cost to {c_scan:.6g}", extra_solves=n, max_iterations=refine.SEARCH_ITERATIONS)
+                               f"lowers the cost to {c_scan:.6g}", extra_solves=n, max_iterations=refine.SEARCH_ITERATIONS,
+                               started=t)
         gof = _gof(f)
     if gof is not None and not gof["passed"] and gof["chi_square"] < refine.RESCUE_RATIO * gof["dof"]:
         # near the noise floor, not far above it: a local minimum, not a model that misses the data
