@@ -139,9 +139,6 @@ def _run(fn):
         where = f" {e.filename}" if e.filename else ""
         _fail(f"cannot write{where}: {e.strerror or e}", 1)
     except KeyboardInterrupt:
-        from .estimator.methods import cancel
-
-        cancel.set()
         _fail(f"interrupted ({_SIGNAL_NAME[0]})", _SIGNAL_CODE[0])
     except (typer.Exit, typer.Abort):
         raise
@@ -289,46 +286,124 @@ def estimate_config(**options) -> "EstimateConfig":
         raise InputError(f"{flag}: {msg}") from None
 
 
-def summary_row(r) -> dict:
-    """One line of the several-patients summary."""
-    row = {"patient": r.patient, "cost": r.cost, "seconds": r.timing.total_s, "stopped_by": r.stopped_by,
-           "goodness_of_fit_p": None if r.goodness_of_fit is None else r.goodness_of_fit.p_value,
-           "model_describes_data": r.misfit.described, "mape_percent": r.mape_percent}
-    for n in ("E_lv_s", "E_lv_d"):
-        row[n] = r.elastances[n]
-        x = r.row(n)
-        row[f"{n}_ci95"] = None if x is None else list(x.ci95)
-        row[f"{n}_ape_percent"] = None if x is None else x.ape_percent
-    return row
+def run_batch(sources: list[str], config, out: str, scheduler: str | None = None, workers: int | None = None,
+              keep_going: bool = False, quiet: bool = False) -> None:
+    """Several patients (files, directories, manifests) through :mod:`cvfit.cohort`: every file
+    checked before the first fit (a bad one stops the batch, exit 2, unless ``keep_going``
+    records it), those already done with the same input and configuration skipped, the rest one
+    Dask task each; then the summary. Raises InputError if nothing could run, and ends with exit 1
+    (one line) when a patient failed."""
+    import shutil
+    import tempfile
 
-
-def run_estimates(patients: list, config, names: list | None = None) -> list:
-    """:func:`cvfit.estimate` for each patient, as many at once as the CPU has cores (threads; the
-    compiled programs are shared). Every problem is built -- every file checked -- before the first
-    fit; with several, an error names the file (``names``)."""
-    import os
-    from concurrent.futures import ThreadPoolExecutor
-
-    from .estimator import estimate
-    from .estimator.methods import cancel
+    from . import cohort
     from .estimator.pipeline import prepare
+    from .schema import load_patient
 
-    for i, p in enumerate(patients):
-        try:
-            prepare(p, config)
-        except InputError as e:
-            raise InputError(f"{names[i]}: {e}" if names and len(patients) > 1 else str(e)) from None
-    if len(patients) == 1:
-        return [estimate(patients[0], config)]
-    cancel.clear()
-    ex = ThreadPoolExecutor(min(os.cpu_count() or 1, len(patients)))
+    files = cohort.patient_files(sources)
+    if out != "-" and not Path(out).is_dir():
+        raise InputError(f"--out: with several patients, {out} must be an existing directory (or -)")
+    if "-" in files:
+        raise InputError("PATIENT: - (stdin) can only be given alone")
+    target = Path(out) if out != "-" else Path(tempfile.mkdtemp(prefix="cvfit-batch-"))
     try:
-        return list(ex.map(lambda p: estimate(p, config), patients))
-    except BaseException:
-        cancel.set()  # the running fits stop at their next solve, the queued ones never start
-        raise
+        check_writable_dir(target, f"--out: {out} cannot be written")
+        entries = cohort.entries(files, config)
+        rows, todo, skipped = [None] * len(entries), [], 0
+        for i, e in enumerate(entries):
+            rows[i] = cohort.done_row(e, target) if out != "-" else None
+            if rows[i] is not None:
+                skipped += 1
+                continue
+            try:
+                prepare(load_patient(e.file), config)
+            except InputError as err:
+                msg = str(err) if str(err).startswith(f"{e.file}:") else f"{e.file}: {err}"
+                if not keep_going:
+                    raise InputError(msg) from None
+                _warn(msg)
+                rows[i] = cohort.failed_row(e, "bad input", msg)
+                write_output(dumps({**rows[i], "input_sha256": e.input_sha256, "config_sha256": e.config_sha256}),
+                             str(target / f"{e.stem}.error.json"))
+                continue
+            todo.append(i)
+        if not todo and all(r["status"] == "bad input" for r in rows):
+            raise InputError(f"PATIENT: none of the {len(rows)} files is a valid patient file")
+        if todo:
+            with _progress(len(todo), skipped, quiet) as on_event:
+                done = cohort.run_cohort([entries[i] for i in todo], config, str(target), scheduler, workers, on_event)
+            for i, r in zip(todo, done):
+                rows[i] = r
+        prov = provenance()
+        if out == "-":
+            from .estimator import EstimateResult
+
+            results = [EstimateResult.model_validate_json((target / f"{e.stem}.json").read_text()).model_dump(
+                mode="json") for e, r in zip(entries, rows) if r["status"] == "done"]
+            write_output(dumps({"patients": results, "summary": rows, "provenance": prov}), "-")
+        else:
+            cohort.write_summary(rows, target, prov)
     finally:
-        ex.shutdown(wait=not cancel.is_set(), cancel_futures=True)
+        if out == "-":
+            shutil.rmtree(target, ignore_errors=True)
+    if not quiet:
+        from .report import print_summary
+
+        print_summary(rows, skipped)
+    failed = [r for r in rows if r["status"] != "done"]
+    if failed:
+        kinds = sorted({r["status"] for r in failed})
+        where = "the summary" if out == "-" else f"{Path(out) / 'summary.csv'}"
+        _fail(f"{len(failed)} of {len(rows)} patients failed ({', '.join(kinds)}); see {where}", 1)
+
+
+def _warn(msg: str) -> None:
+    from rich.console import Console
+    from rich.markup import escape
+
+    Console(stderr=True, soft_wrap=True).print(f"[bold red]error[/]: {escape(msg)}", highlight=False)
+
+
+class _progress:
+    """A progress bar on stderr (done / failed / remaining, ETA) fed by :func:`cvfit.cohort.run_cohort`'s events."""
+
+    def __init__(self, n: int, skipped: int, quiet: bool):
+        self.n, self.skipped, self.quiet, self.done, self.failed = n, skipped, quiet, 0, 0
+
+    def __enter__(self):
+        if self.quiet:
+            return lambda kind, row: None
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        self.console = Console(stderr=True)
+        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[counts]}"),
+                            TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=self.console,
+                            transient=False)
+        self.bar.__enter__()
+        self.task = self.bar.add_task("patients", total=self.n, counts=self._counts())
+        return self.event
+
+    def _counts(self) -> str:
+        skip = f", {self.skipped} already done" if self.skipped else ""
+        return f"{self.done} done, {self.failed} failed, {self.n - self.done - self.failed} remaining{skip}"
+
+    def event(self, kind: str, row):
+        if kind.startswith("dashboard:"):
+            link = kind.removeprefix("dashboard:")
+            if link:
+                self.console.print(f"Dask dashboard: {link}", highlight=False, markup=False)
+            return
+        if row["status"] == "done":
+            self.done += 1
+        else:
+            self.failed += 1
+        self.bar.update(self.task, advance=1, counts=self._counts())
+
+    def __exit__(self, *exc):
+        if not self.quiet:
+            self.bar.__exit__(*exc)
+        return False
 
 
 @app.command()
@@ -352,20 +427,27 @@ def estimate(
     out: Annotated[str, typer.Option("--out", "-o", help="JSON result, or - for stdout; with several patients an existing directory (one <id>.json each + summary.json) or -.")] = "-",
     plot: Annotated[Optional[str], typer.Option("--plot", help="Measured vs fitted channels, inferred LV pressure, PV loop, correlations (PNG; one patient).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table on stderr.")] = False,
+    scheduler: Annotated[Optional[str], typer.Option("--scheduler", help="Several patients: run on this Dask scheduler (e.g. tcp://host:8786) instead of a new LocalCluster.")] = None,
+    workers: Annotated[Optional[int], typer.Option("--workers", help="Several patients: LocalCluster worker processes (default: one per core).")] = None,
+    keep_going: Annotated[bool, typer.Option("--keep-going", "-k", help="Several patients: record a bad file in the summary and fit the others (exit 1), instead of stopping before any fit (exit 2).")] = False,
 ):
-    """Estimate LV elastances (and the other unknowns) from one measured beat per patient."""
+    """Estimate LV elastances (and the other unknowns) from one measured beat per patient.
+
+    Several patients (files, directories of *.json, or manifests listing one file per line) run as a
+    resumable cohort on Dask: one result per patient in --out as it finishes, a rerun skips those done."""
 
     def work():
+        from . import cohort
+        from .estimator import estimate as fit
         from .schema import load_patient
 
-        several = len(patients) > 1
+        several = len(patients) > 1 or any(Path(p).is_dir() or Path(p).suffix in cohort.MANIFEST_SUFFIXES
+                                           for p in patients)
         if several:
             if plot is not None:
                 raise InputError("--plot: only with one patient file")
-            if out != "-" and not Path(out).is_dir():
-                raise InputError(f"--out: with several patients, {out} must be an existing directory (or -)")
-            if "-" in patients:
-                raise InputError("PATIENT: - (stdin) can only be given alone")
+            if workers is not None and workers < 1:
+                raise InputError(f"--workers: must be >= 1, got {workers}")
         else:
             check_outputs(out, plot)
         cfg = estimate_config(method=method, params=params, start=start, seed=seed, starts=starts,
@@ -373,28 +455,12 @@ def estimate(
                               initial_p_pat=initial_p_pat, initial_p_sat=initial_p_sat, weights=weights,
                               valve_check=valve_check, profile=profile, rtol=rtol, atol=atol,
                               max_iterations=max_iterations)
-        pats = [load_patient(f) for f in patients]
-        results = run_estimates(pats, cfg, list(patients))
-        prov = provenance()
-        results = [r.model_copy(update={"provenance": prov}) for r in results]
-        from .report import plot_estimate, print_estimate, print_summary
+        if several:
+            return run_batch(list(patients), cfg, out, scheduler, workers, keep_going, quiet)
+        result = fit(load_patient(patients[0]), cfg).model_copy(update={"provenance": provenance()})
+        from .report import plot_estimate, print_estimate
 
-        if not several:
-            emit(results[0], out, plot, quiet, plot_estimate, print_estimate)
-            return
-        summary = [summary_row(r) for r in results]
-        if out == "-":
-            write_output(dumps({"patients": [r.model_dump(mode="json") for r in results], "summary": summary,
-                                "provenance": prov}), "-")
-        else:
-            stems = [Path(f).stem for f in patients]
-            if len(set(stems)) != len(stems):
-                stems = [f"{i:03d}_{s}" for i, s in enumerate(stems)]
-            for stem, r in zip(stems, results):
-                write_output(dumps(r.model_dump(mode="json")), str(Path(out) / f"{stem}.json"))
-            write_output(dumps({"summary": summary, "provenance": prov}), str(Path(out) / "summary.json"))
-        if not quiet:
-            print_summary(summary)
+        emit(result, out, plot, quiet, plot_estimate, print_estimate)
 
     _run(work)
 

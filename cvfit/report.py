@@ -194,20 +194,27 @@ def plot_estimate(res, path: str) -> None:
     os.replace(tmp, path)
 
 
-def print_summary(rows: list) -> None:
-    """Several patients: the LV elastances with their 95 % intervals, one line each."""
+def print_summary(rows: list, skipped: int = 0) -> None:
+    """Several patients (:data:`cvfit.cohort.COLUMNS` rows): the LV elastances with their 95 %
+    intervals, or the status and error, one line each."""
     from rich.markup import escape
 
-    t = Table(title=f"cvfit estimate: {len(rows)} patients")
-    for col in ("patient", "E_lv_s", "95 % CI", "E_lv_d", "95 % CI", "cost", "fit p", "s"):
-        t.add_column(col, justify="left" if col == "patient" else "right")
-    for row in rows:
-        p = row["goodness_of_fit_p"]
-        t.add_row(escape(row["patient"]), f"{row['E_lv_s']:.4g}", _ci(row["E_lv_s_ci95"]), f"{row['E_lv_d']:.4g}",
-                  _ci(row["E_lv_d_ci95"]), f"{row['cost']:.4g}", "-" if p is None else f"{p:.2g}",
-                  f"{row['seconds']:.1f}")
+    done = sum(r["status"] == "done" for r in rows)
+    extra = f", {skipped} of them from an earlier run" if skipped else ""
+    t = Table(title=f"cvfit estimate: {len(rows)} patients, {done} done{extra}")
+    for col in ("patient", "E_lv_s", "95 % CI", "E_lv_d", "95 % CI", "cost", "fit p", "s", "status"):
+        t.add_column(col, justify="left" if col in ("patient", "status") else "right")
+    for r in rows:
+        if r["status"] != "done":
+            t.add_row(escape(r["patient"]), "-", "-", "-", "-", "-", "-", f"{r['seconds'] or 0:.1f}",
+                      escape(r["status"]))
+            continue
+        p = r["goodness_of_fit_p"]
+        t.add_row(escape(r["patient"]), f"{r['E_lv_s']:.4g}", _ci(r, "E_lv_s"), f"{r['E_lv_d']:.4g}", _ci(r, "E_lv_d"),
+                  f"{r['cost']:.4g}", "-" if p is None else f"{p:.2g}", f"{r['seconds']:.1f}", "done")
     Console(stderr=True, width=max(110, Console(stderr=True).width)).print(t)
 
 
-def _ci(c):
-    return "-" if c is None else f"{c[0]:.3g} – {c[1]:.3g}"
+def _ci(r: dict, n: str) -> str:
+    lo, hi = r[f"{n}_ci_low"], r[f"{n}_ci_high"]
+    return "-" if lo is None else f"{lo:.3g} – {hi:.3g}"

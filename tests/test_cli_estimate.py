@@ -141,12 +141,14 @@ def test_several_patients_write_one_result_each_and_a_summary(tmp_path):
     outdir.mkdir()
     r = runner.invoke(app, ["estimate", *files, "--out", str(outdir)])
     assert r.exit_code == 0, r.output
-    assert sorted(p.name for p in outdir.iterdir()) == ["aortic_stenosis.json", "healthy.json", "summary.json"]
+    assert sorted(p.name for p in outdir.iterdir()) == ["aortic_stenosis.json", "healthy.json", "summary.csv",
+                                                         "summary.json", "summary.parquet"]
     doc = json.loads((outdir / "summary.json").read_text())
     assert [s["patient"] for s in doc["summary"]] == ["healthy-D2-seed2", "aortic_stenosis-D2-seed2"]
-    assert all(s["E_lv_s_ci95"][0] <= s["E_lv_s"] <= s["E_lv_s_ci95"][1] for s in doc["summary"])
-    assert EstimateResult.model_validate_json((outdir / "healthy.json").read_text()).provenance == doc["provenance"]
-    assert "2 patients" in r.stderr
+    assert all(s["E_lv_s_ci_low"] <= s["E_lv_s"] <= s["E_lv_s_ci_high"] for s in doc["summary"])
+    prov = EstimateResult.model_validate_json((outdir / "healthy.json").read_text()).provenance
+    assert prov["cvfit"] == doc["provenance"]["cvfit"] and len(prov["input_sha256"]) == 64
+    assert "2 patients, 2 done" in r.stderr
 
 
 def test_several_patients_bad_file_fails_before_any_fit(tmp_path, noisy_d2):
