@@ -21,9 +21,6 @@ refit from a proposed point and keep the lower cost (:func:`refit_keep_lower`).
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -150,22 +147,26 @@ def release_proposals(pr: Problem, z, at, sd) -> list[tuple[str, np.ndarray]]:
     return out
 
 
-_SCAN_COST = jax.jit(accurate_cost)
+def scan_costs(Z, pr: Problem):
+    """:func:`accurate_cost` at each row of ``Z``, one batched program (cost-only solves: batched,
+    they took 2.7 s for 200 points against 5.3 s one after another on one thread)."""
+    return jax.vmap(accurate_cost, in_axes=(0, None))(Z, pr)
 
 
 def scan_proposal(pr: Problem, z):
     """The coordinate scan (module docstring): (name, its scaled value, the scan's best cost, the
     cost at ``z``, plain solves), or None where no point lowers the cost by :data:`SCAN_GAIN`."""
+    from .methods import compiled
+
     z = np.asarray(z, dtype=float)
     k = z.size
     grid = np.linspace(*SCAN_Z, SCAN_POINTS)
-    Z = np.repeat(z[None], k * SCAN_POINTS, axis=0)
+    Z = np.repeat(z[None], k * SCAN_POINTS + 1, axis=0)  # the last row: z itself
     Z[np.arange(k * SCAN_POINTS), np.repeat(np.arange(k), SCAN_POINTS)] = np.tile(grid, k)
-    one = lambda zz: float(_SCAN_COST(jnp.asarray(zz), pr))  # noqa: E731
-    c0 = one(z)  # compiles once, before the threads
-    with ThreadPoolExecutor(os.cpu_count() or 1) as ex:
-        costs = np.array(list(ex.map(one, Z)))
+    run, _ = compiled("scan-costs", scan_costs, jnp.asarray(Z), pr, export=True)
+    costs = np.asarray(run(jnp.asarray(Z), pr), dtype=float)
     costs = np.where(np.isfinite(costs), costs, np.inf)
+    c0, costs, Z = costs[-1], costs[:-1], Z[:-1]
     j = int(np.argmin(costs))
     if not costs[j] < c0 * (1 - SCAN_GAIN):
         return None
