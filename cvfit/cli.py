@@ -161,20 +161,24 @@ def entry() -> None:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, terminate)
+    import os
+
     try:
         code = app(prog_name="cvfit", standalone_mode=False)
-    except KeyboardInterrupt:
-        code = _SIGNAL_CODE[0]
-        print(f"error: interrupted ({_SIGNAL_NAME[0]})", file=sys.stderr)
-    except typer.Abort:
+    except (KeyboardInterrupt, typer.Abort):
         code = _SIGNAL_CODE[0]
         print(f"error: interrupted ({_SIGNAL_NAME[0]})", file=sys.stderr)
     except Exception as e:
-        if not hasattr(e, "format_message"):  # not a usage error: _run has handled the rest
+        if hasattr(e, "format_message"):  # a usage error (typer's click exceptions)
+            hint = "; cvfit --help lists the commands" if "command" in e.format_message().lower() else ""
+            print(f"error: {' '.join(e.format_message().split())}{hint}", file=sys.stderr)
+            code = getattr(e, "exit_code", 2)
+        elif os.environ.get("CVFIT_DEBUG"):
             raise
-        hint = "; cvfit --help lists the commands" if "command" in e.format_message().lower() else ""
-        print(f"error: {' '.join(e.format_message().split())}{hint}", file=sys.stderr)
-        code = getattr(e, "exit_code", 2)
+        else:  # outside a command's work (which _run guards)
+            print(f"error: internal error: {e.__class__.__name__}: {e} (please report it; CVFIT_DEBUG=1 shows where)",
+                  file=sys.stderr)
+            code = 1
     sys.exit(code if isinstance(code, int) else 0)
 
 
@@ -309,7 +313,7 @@ def run_batch(sources: list[str], config, out: str, scheduler: str | None = None
     try:
         check_writable_dir(target, f"--out: {out} cannot be written")
         entries = cohort.entries(files, config)
-        rows, todo, skipped = [None] * len(entries), [], 0
+        rows, todo, bad, skipped = [None] * len(entries), [], [], 0
         for i, e in enumerate(entries):
             rows[i] = cohort.done_row(e, target) if out != "-" else None
             if rows[i] is not None:
@@ -321,14 +325,16 @@ def run_batch(sources: list[str], config, out: str, scheduler: str | None = None
                 msg = str(err) if str(err).startswith(f"{e.file}:") else f"{e.file}: {err}"
                 if not keep_going:
                     raise InputError(msg) from None
-                _warn(msg)
                 rows[i] = cohort.failed_row(e, "bad input", msg)
-                write_output(dumps({**rows[i], "input_sha256": e.input_sha256, "config_sha256": e.config_sha256}),
-                             str(target / f"{e.stem}.error.json"))
+                bad.append(i)
                 continue
             todo.append(i)
-        if not todo and all(r["status"] == "bad input" for r in rows):
-            raise InputError(f"PATIENT: none of the {len(rows)} files is a valid patient file")
+        if len(bad) == len(rows):
+            raise InputError(f"PATIENT: none of the {len(rows)} files is a valid patient file ({rows[0]['error']})")
+        for i in bad:  # recorded, and the others fitted
+            _warn(rows[i]["error"])
+            write_output(dumps({**rows[i], "input_sha256": entries[i].input_sha256,
+                                "config_sha256": entries[i].config_sha256}), str(target / f"{entries[i].stem}.error.json"))
         if todo:
             with _progress(len(todo), skipped, quiet) as on_event:
                 done = cohort.run_cohort([entries[i] for i in todo], config, str(target), scheduler, workers, on_event)
