@@ -48,7 +48,7 @@ def _summary(out: Path) -> list[dict]:
     return rows
 
 
-def test_a_cohort_with_a_bad_file_resumes_without_refitting(tmp_path):
+def _bad_file_cohort(tmp_path):
     src, out = _cohort_dir(tmp_path), tmp_path / "out"
     out.mkdir()
     args = ["estimate", str(src), "-o", str(out), "-k", "--workers", "2", "-q", *QUICK]
@@ -64,9 +64,17 @@ def test_a_cohort_with_a_bad_file_resumes_without_refitting(tmp_path):
         res = EstimateResult.model_validate_json((out / f"{x['patient']}.json").read_text())
         assert res.provenance["input_sha256"] == cohort.entries([x["file"]], EstimateConfig())[0].input_sha256
     assert json.loads((out / "zz_bad.error.json").read_text())["status"] == "bad input"
-    mtimes = {p.name: p.stat().st_mtime_ns for p in out.glob("p*.json")}
+    return src, out, args
 
-    # a rerun fits nothing again; a changed input or configuration is fitted again
+
+def test_a_cohort_with_a_bad_file(tmp_path):
+    _bad_file_cohort(tmp_path)
+
+
+@pytest.mark.slow
+def test_a_rerun_fits_only_what_changed(tmp_path):
+    src, out, args = _bad_file_cohort(tmp_path)
+    mtimes = {p.name: p.stat().st_mtime_ns for p in out.glob("p*.json")}
     r = runner.invoke(app, args)
     assert r.exit_code == 1 and {p.name: p.stat().st_mtime_ns for p in out.glob("p*.json")} == mtimes
     p1 = json.loads((src / "p1.json").read_text())

@@ -22,7 +22,7 @@ from cvfit.estimator import EstimateResult
 from cvfit.schema import bundled_cases
 
 runner = CliRunner()
-FAST_EXAMPLES = 30
+FAST_EXAMPLES = 15
 SLOW_EXAMPLES = int(os.environ.get("CVFIT_FUZZ_EXAMPLES", 2000))
 
 _PATIENT = json.loads((Path(__file__).parents[1] / "cases" / "patients" / "healthy_D2_seed0.json").read_text())

@@ -265,7 +265,11 @@ def _kill_run(tmp_path, d2, sig, several: bool, delay: float):
     return p.returncode, waited
 
 
-@pytest.mark.parametrize("sig_name,several,delay", [("SIGINT", True, 5.0), ("SIGINT", True, 11.0), ("SIGTERM", False, 6.0)])
+@pytest.mark.parametrize("sig_name,several,delay", [
+    ("SIGTERM", False, 6.0),
+    pytest.param("SIGINT", True, 5.0, marks=pytest.mark.slow),  # while the cluster starts
+    pytest.param("SIGINT", True, 11.0, marks=pytest.mark.slow),  # while it fits
+])
 def test_a_killed_run_leaves_only_complete_files(tmp_path, d2, sig_name, several, delay):
     import signal
 
