@@ -17,7 +17,7 @@ import typer
 
 from . import __version__
 from .provenance import provenance
-from .schema import DATASETS, Case, InputError, bundled_cases, json_schema, load_case
+from .schema import DATASETS, Case, InputError, bundled_cases, json_schema, load_case, printable
 
 app = typer.Typer(
     name="cvfit",
@@ -116,7 +116,8 @@ def _fail(msg: str, code: int):
     from rich.console import Console
     from rich.markup import escape
 
-    Console(stderr=True, soft_wrap=True).print(f"[bold red]error[/]: {escape(msg)}", highlight=False, markup=True)
+    msg = escape(printable(msg, 2000))  # one line whatever a file name or key holds
+    Console(stderr=True, soft_wrap=True).print(f"[bold red]error[/]: {msg}", highlight=False, markup=True)
     raise typer.Exit(code)
 
 
@@ -367,7 +368,7 @@ def _warn(msg: str) -> None:
     from rich.console import Console
     from rich.markup import escape
 
-    Console(stderr=True, soft_wrap=True).print(f"[bold red]error[/]: {escape(msg)}", highlight=False)
+    Console(stderr=True, soft_wrap=True).print(f"[bold red]error[/]: {escape(printable(msg, 2000))}", highlight=False)
 
 
 class _progress:

@@ -286,11 +286,11 @@ class Case(_Strict):
 
 def _one_line(err: ValidationError, what: str) -> str:
     e = err.errors()[0]
-    loc = ".".join(str(x) for x in e["loc"])
+    loc = printable(".".join(str(x) for x in e["loc"]), 120)  # a key may hold any character
     msg = e["msg"]
     for prefix in ("Value error, ", "Assertion failed, "):
         msg = msg.removeprefix(prefix)
-    msg = _printable(msg)
+    msg = printable(msg)
     head = _SUBFIELD.match(msg)
     if head and loc:  # a validator naming a field inside its own: "values[3]: ..." -> loc.values[3]
         loc, msg = f"{loc}.{head.group(1)}", msg[head.end():]
@@ -301,7 +301,7 @@ def _one_line(err: ValidationError, what: str) -> str:
 _SUBFIELD = re.compile(r"([A-Za-z_]\w*(?:\[\d+\])?): ")
 
 
-def _printable(text: str, limit: int = 300) -> str:
+def printable(text: str, limit: int = 300) -> str:
     """``text`` on one line: control characters escaped, at most ``limit`` characters."""
     text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
     return text if len(text) <= limit else text[:limit] + " ..."
@@ -315,7 +315,7 @@ def _pairs(pairs):
     out = {}
     for k, v in pairs:
         if k in out:
-            raise _Refused(f"duplicate key {_printable(repr(k), 60)}")
+            raise _Refused(f"duplicate key {printable(repr(k), 60)}")
         out[k] = v
     return out
 
@@ -327,7 +327,7 @@ def _constant(name):
 def _float(s):
     v = float(s)
     if not math.isfinite(v):
-        raise _Refused(f"{_printable(s, 40)} is too large to be a number")
+        raise _Refused(f"{printable(s, 40)} is too large to be a number")
     return v
 
 

@@ -80,6 +80,8 @@ PATIENTS = [
     (_replace_raw(r'"heart_period": 1.0', '"heart_period": 1.0, "heart_period": 0.8'),
      "duplicate key 'heart_period'"),
     (lambda d: d.pop("format"), "format: Field required"),
+    # a key holding a line break (found by the fuzz): the field is named on the one line
+    (_set(("\n\x1b[31m",), "x"), "\\n\\x1b[31m: Extra inputs are not permitted"),
     # 10: a NaN heart period is "not finite", not "<= 3"
     (_replace_raw(r'"heart_period": 1.0', '"heart_period": NaN'), "NaN is not a number"),
 ]
@@ -181,6 +183,7 @@ def test_case_files(tmp_path, mutate, needle):
     assert not out.exists()
 
 
+@pytest.mark.slow  # the sensitivity command compiles its own solves
 def test_markup_in_a_case_name_sensitivity(tmp_path):
     d = json.loads(bundled_cases()["healthy"])
     d["name"] = "[bold red]x[/]"
