@@ -24,17 +24,18 @@ from cvfit.estimator import EstimateConfig, EstimateResult
 
 runner = CliRunner()
 BUNDLED = Path(__file__).parents[1] / "cases" / "patients"
-#: A cheap fit: range weights (no guards), two iterations a pass.
-QUICK = ["--weights", "range", "--max-iterations", "2", "--valve-check", "report"]
+#: A cheap fit: range weights (no guards), two iterations a pass, the study's unknowns (the programs
+#: test_cli_estimate's fit of the same shapes left in the compilation cache).
+QUICK = ["--weights", "range", "--max-iterations", "2", "--valve-check", "report", "--params", "paper"]
 
 
 def _cohort_dir(tmp_path, n: int = 2, bad: bool = True) -> Path:
     d = tmp_path / "in"
     d.mkdir()
-    srcs = sorted(BUNDLED.glob("*.json"))
-    for i in range(n):
-        doc = json.loads(srcs[i % len(srcs)].read_text())
+    for i in range(n):  # one shape, so the workers compile once: the healthy file, its pressure moved
+        doc = json.loads((BUNDLED / "healthy_D2_seed0.json").read_text())
         doc["id"] = f"p{i}"
+        doc["channels"]["P_SAT"]["values"] = [v + 0.2 * i for v in doc["channels"]["P_SAT"]["values"]]
         (d / f"p{i}.json").write_text(json.dumps(doc))
     if bad:
         (d / "zz_bad.json").write_text('{"format": "cvfit.patient/1", "heart_period": "1.0"}')

@@ -57,11 +57,20 @@ def test_jacobian_matches_central_differences_of_tight_solves(noisy_d2):
     # a sample next to a valve's opening is not smooth at the step's scale: 2 of 10,080 entries
     bad = np.abs(J - fd) > 2e-3 * np.abs(fd).max()
     assert bad.sum() <= 3, np.argwhere(bad)
-    c = jax.jit(P.cost)  # the gradient against a wider step: the cost is smoother than a sample
-    gfd = np.array([(c(jnp.asarray(z + 1e-4 * e), tight) - c(jnp.asarray(z - 1e-4 * e), tight)) / 2e-4
-                    for e in np.eye(pr.k)])
+    def c(x):  # P.cost's sum of squares through the program compiled above
+        return float(np.sum(np.asarray(res(jnp.asarray(x), tight)) ** 2))
+
+    # the gradient against a wider step: the cost is smoother than a sample
+    gfd = np.array([(c(z + 1e-4 * e) - c(z - 1e-4 * e)) / 2e-4 for e in np.eye(pr.k)])
     np.testing.assert_allclose(2 * J.T @ r, gfd, rtol=0, atol=1e-3 * np.abs(gfd).max())
-    # the custom_jvp rule gives the same J to jacfwd, and the gradient of the cost is 2 J^T r
+
+
+@pytest.mark.slow
+def test_the_custom_jvp_rule_gives_jacfwd_and_grad_the_same_jacobian(noisy_d2):
+    """jacfwd of the residuals is the sensitivity solve's J, and the gradient of the cost is 2 J^T r."""
+    pr, ic = B.build_problem(noisy_d2, PAPER)
+    z = S.start_point(noisy_d2, pr, "random", 3)
+    _, r, J, _ = _jac(pr, ic)(z)
     Jf = np.asarray(jax.jit(jax.jacfwd(P.residuals))(jnp.asarray(z), pr))
     np.testing.assert_allclose(Jf, J, rtol=0, atol=5e-3 * np.abs(J).max())  # other tangents, other steps
     g = np.asarray(jax.jit(jax.grad(P.cost))(jnp.asarray(z), pr))

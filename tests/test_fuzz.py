@@ -22,7 +22,7 @@ from cvfit.estimator import EstimateResult
 from cvfit.schema import bundled_cases
 
 runner = CliRunner()
-FAST_EXAMPLES = 15
+FAST_EXAMPLES = 9
 SLOW_EXAMPLES = int(os.environ.get("CVFIT_FUZZ_EXAMPLES", 2000))
 
 _PATIENT = json.loads((Path(__file__).parents[1] / "cases" / "patients" / "healthy_D2_seed0.json").read_text())
@@ -165,7 +165,7 @@ _SETTINGS = dict(deadline=None, derandomize=True, database=None,
 
 
 @settings(max_examples=FAST_EXAMPLES, **_SETTINGS)
-@given(text=mutated(_PATIENT), weights=WEIGHTS)
+@given(text=mutated(_PATIENT), weights=st.just("range"))  # the guards' solves are the slow tier's
 def test_fuzz_patient_files(tmp_path_factory, text, weights):
     _estimate(tmp_path_factory, text, weights)
 

@@ -57,7 +57,8 @@ def _check(x0, p, ts):
     assert not failures, "; ".join(failures)
 
 
-@pytest.mark.parametrize("case_name,point", [("healthy", "nominal"), ("healthy", "perturbed"),
+@pytest.mark.parametrize("case_name,point", [("healthy", "nominal"),
+                                             pytest.param("healthy", "perturbed", marks=pytest.mark.slow),
                                              ("mitral_regurgitation", "nominal")])
 def test_beat_sensitivities_match_finite_differences(steady, case_name, point):
     case, p, ts, ss = steady(case_name)
@@ -66,6 +67,7 @@ def test_beat_sensitivities_match_finite_differences(steady, case_name, point):
     _check(ss.x0, p, ts)
 
 
+@pytest.mark.slow
 def test_steady_state_sensitivities_match_reconverged_steady_states(steady):
     """d(periodic orbit)/d(theta) at constant blood volume vs FD of re-converged orbits."""
     case, p, ts, ss = steady("healthy")

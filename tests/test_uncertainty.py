@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from cvfit import uncertainty as U
 
@@ -63,6 +64,7 @@ def test_intervals_are_clipped_at_bounds():
     assert u.ci_low[0] == 0.0 and u.bound_active[0]
 
 
+@pytest.mark.slow  # a sensitivity solve of its own shape: 10 s of compiling
 def test_series_resistances_are_not_identifiable():
     """R_SAT and R_SAR enter the model only as a sum (eq. 13): estimating both is flagged."""
     from cvfit.estimator import EstimateConfig
