@@ -8,10 +8,6 @@ The public API::
     result.elastances["E_lv_s"], result.row("E_lv_s").ci95
 """
 
-from ._jaxconfig import configure as _configure
-
-_configure()
-
 __version__ = "0.2.0"
 
 _API = {

@@ -54,3 +54,6 @@ def configure() -> None:
         jax.config.update("jax_compilation_cache_dir", d)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+
+
+configure()  # on import: every cvfit module that uses jax imports this one first

@@ -33,6 +33,7 @@ Chamber volumes: ``dV_lv = Q_mi - Q_ao``, ``dV_la = Q_PVN - Q_mi``, ``dV_rv = Q_
 
 from __future__ import annotations
 
+from . import _jaxconfig  # noqa: F401  (float64, the cache, XLA's threads: before any jax)
 import jax.numpy as jnp
 import numpy as np
 

@@ -87,6 +87,7 @@ def provenance() -> dict:
     :data:`ISA_FLAGS` the CPU has; None off Linux), ``cpu_count``, ``backend`` and
     ``devices`` (JAX's), ``x64``, ``environment`` (the variables in :data:`ENVIRONMENT` that are
     set) and ``created`` (UTC, ISO 8601)."""
+    from . import _jaxconfig  # noqa: F401
     import jax
 
     env = {k: os.environ[k] for k in ENVIRONMENT if k in os.environ}

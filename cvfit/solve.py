@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+from . import _jaxconfig  # noqa: F401  (float64, the cache, XLA's threads: before any jax)
 import diffrax
 import equinox as eqx
 import jax

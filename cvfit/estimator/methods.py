@@ -21,6 +21,7 @@ import threading
 import time
 from typing import NamedTuple
 
+from .. import _jaxconfig  # noqa: F401  (float64, the cache, XLA's threads: before any jax)
 import equinox as eqx
 import jax
 import jax.numpy as jnp

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+from .. import _jaxconfig  # noqa: F401  (float64, the cache, XLA's threads: before any jax)
 import jax.numpy as jnp
 import numpy as np
 

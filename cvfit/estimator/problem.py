@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from .. import _jaxconfig  # noqa: F401  (float64, the cache, XLA's threads: before any jax)
 import equinox as eqx
 import jax
 import jax.numpy as jnp

@@ -21,6 +21,7 @@ refit from a proposed point and keep the lower cost (:func:`refit_keep_lower`).
 
 from __future__ import annotations
 
+from .. import _jaxconfig  # noqa: F401  (float64, the cache, XLA's threads: before any jax)
 import equinox as eqx
 import jax
 import jax.numpy as jnp
