@@ -15,7 +15,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from . import __version__
+from . import __version__, _signals
 from .provenance import provenance
 from .schema import DATASETS, Case, InputError, bundled_cases, json_schema, load_case, printable
 
@@ -56,8 +56,9 @@ def check_writable_dir(d: Path, what: str) -> None:
 
     try:
         fd, tmp = tempfile.mkstemp(dir=d, prefix=".cvfit-probe.", suffix=".tmp")
-        os.close(fd)
-        os.unlink(tmp)
+        with _signals.temporary(tmp):
+            os.close(fd)
+            os.unlink(tmp)
     except OSError as e:
         raise InputError(f"{what} ({e.strerror or e.__class__.__name__})") from None
 
@@ -91,16 +92,17 @@ def write_output(text: str, out: str) -> None:
     path = Path(out)
     parent = path.parent if str(path.parent) else Path(".")
     fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with _signals.temporary(tmp):
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
 
 
 _FLAT_LIST = re.compile(r"\[\s+([^\[\]{}]*?)\s+\]")
@@ -126,49 +128,38 @@ def _run(fn):
     (``CVFIT_DEBUG=1`` shows its traceback)."""
     import os
 
-    from .solve import SolverError
-
     try:
         return fn()
     except InputError as e:
         _fail(str(e), 2)
-    except SolverError as e:
-        _fail(f"solver: {e}", 1)
     except OSError as e:
         if os.environ.get("CVFIT_DEBUG"):
             raise
         where = f" {e.filename}" if e.filename else ""
         _fail(f"cannot write{where}: {e.strerror or e}", 1)
-    except KeyboardInterrupt:
-        _fail(f"interrupted ({_SIGNAL_NAME[0]})", _SIGNAL_CODE[0])
+    except KeyboardInterrupt:  # raised only inside _signals.graceful()
+        _signals.stop()
     except (typer.Exit, typer.Abort):
         raise
     except Exception as e:
+        solve = sys.modules.get("cvfit.solve")  # not imported (no JAX loaded): no SolverError raised
+        if solve is not None and isinstance(e, solve.SolverError):
+            _fail(f"solver: {e}", 1)
         if os.environ.get("CVFIT_DEBUG"):
             raise
         _fail(f"internal error: {e.__class__.__name__}: {e} (please report it; CVFIT_DEBUG=1 shows where)", 1)
 
 
-_SIGNAL_NAME, _SIGNAL_CODE = ["SIGINT"], [130]
-
-
 def entry() -> None:
     """The ``cvfit`` console script: :data:`app` with usage errors on one line (exit 2) and
-    SIGTERM handled as Ctrl-C is (temporary files removed, exit 143)."""
-    import signal
-
-    def terminate(signum, frame):
-        _SIGNAL_NAME[0], _SIGNAL_CODE[0] = "SIGTERM", 143
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, terminate)
+    SIGINT and SIGTERM handled by :mod:`cvfit._signals` (temporary files removed, exit 130 or 143)."""
     import os
 
+    _signals.install()
     try:
         code = app(prog_name="cvfit", standalone_mode=False)
     except (KeyboardInterrupt, typer.Abort):
-        code = _SIGNAL_CODE[0]
-        print(f"error: interrupted ({_SIGNAL_NAME[0]})", file=sys.stderr)
+        _signals.stop()
     except Exception as e:
         if hasattr(e, "format_message"):  # a usage error (typer's click exceptions)
             hint = "; cvfit --help lists the commands" if "command" in e.format_message().lower() else ""
@@ -311,6 +302,8 @@ def run_batch(sources: list[str], config, out: str, scheduler: str | None = None
     if "-" in files:
         raise InputError("PATIENT: - (stdin) can only be given alone")
     target = Path(out) if out != "-" else Path(tempfile.mkdtemp(prefix="cvfit-batch-"))
+    if out == "-":
+        _signals.register(str(target))
     try:
         check_writable_dir(target, f"--out: {out} cannot be written")
         entries = cohort.entries(files, config)
@@ -353,6 +346,7 @@ def run_batch(sources: list[str], config, out: str, scheduler: str | None = None
     finally:
         if out == "-":
             shutil.rmtree(target, ignore_errors=True)
+            _signals.unregister(str(target))
     if not quiet:
         from .report import print_summary
 

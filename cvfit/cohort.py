@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Callable, NamedTuple
 
+from . import _signals
 from .schema import InputError
 
 #: The summary's columns, in order.
@@ -248,21 +249,22 @@ def run_cohort(todo: list[Entry], config, out_dir: str, scheduler: str | None = 
     with _signals_deferred() as pending:  # a cluster half started cannot be closed cleanly
         client, cluster = start_client(scheduler, workers)
     try:
-        pending.deliver()
-        if on_event is not None:
-            on_event(f"dashboard:{client.dashboard_link}", None)
-        futures = {client.submit(fit_one, e, config, out_dir, key=f"cvfit-{e.stem}-{e.input_sha256[:12]}",
-                                 pure=False, retries=2): i for i, e in enumerate(todo)}
-        rows = [None] * len(todo)
-        for fut in as_completed(futures):
-            i = futures[fut]
-            try:
-                rows[i] = fut.result()
-            except Exception as e:  # noqa: BLE001  (the task's worker died more often than the scheduler retries)
-                rows[i] = failed_row(todo[i], "worker lost", f"{e.__class__.__name__}: {e}")
+        with _signals.graceful():  # a signal raises here, so that the workers are closed first
+            pending.deliver()
             if on_event is not None:
-                on_event("row", rows[i])
-        return rows
+                on_event(f"dashboard:{client.dashboard_link}", None)
+            futures = {client.submit(fit_one, e, config, out_dir, key=f"cvfit-{e.stem}-{e.input_sha256[:12]}",
+                                     pure=False, retries=2): i for i, e in enumerate(todo)}
+            rows = [None] * len(todo)
+            for fut in as_completed(futures):
+                i = futures[fut]
+                try:
+                    rows[i] = fut.result()
+                except Exception as e:  # noqa: BLE001  (the task's worker died more often than the scheduler retries)
+                    rows[i] = failed_row(todo[i], "worker lost", f"{e.__class__.__name__}: {e}")
+                if on_event is not None:
+                    on_event("row", rows[i])
+            return rows
     finally:
         client.close()
         if cluster is not None:
@@ -283,13 +285,14 @@ def write_summary(rows: list[dict], out_dir: Path, prov: dict) -> None:
     for name, write in (("summary.parquet", pq.write_table), ("summary.csv", pacsv.write_csv)):
         fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{name}.", suffix=".tmp")
         os.close(fd)
-        try:
-            write(table, tmp)
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, out_dir / name)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with _signals.temporary(tmp):
+            try:
+                write(table, tmp)
+                os.chmod(tmp, 0o644)
+                os.replace(tmp, out_dir / name)
+            except BaseException:
+                Path(tmp).unlink(missing_ok=True)
+                raise
     write_output(dumps({"summary": rows, "provenance": prov}), str(out_dir / "summary.json"))
 
 

@@ -259,17 +259,29 @@ def _kill_run(tmp_path, d2, sig, several: bool, delay: float):
     if p.returncode == code:
         assert err.strip().splitlines() == [f"error: interrupted ({signal.Signals(sig).name})"], err
         assert waited < 20, waited
+    else:  # it had finished: an interrupt swallowed on the way is a failure too
+        assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     left = sorted(out.iterdir())
     assert not [x for x in left if x.name.startswith(".")], left  # no temporary file survives
     for x in left:  # every file present is complete
+        if x.suffix == ".parquet":
+            import pyarrow.parquet as pq
+
+            pq.read_table(x)
+            continue
+        if x.suffix == ".csv":
+            assert x.read_text().endswith("\n"), x
+            continue
         d = json.loads(x.read_text())
-        if x.name != "summary.json":
+        if x.name != "summary.json" and not x.name.endswith(".error.json"):
             EstimateResult.model_validate(d)
     return p.returncode, waited
 
 
 @pytest.mark.parametrize("sig_name,several,delay", [
     ("SIGTERM", False, 6.0),
+    ("SIGINT", False, 0.3),  # while the modules load
+    ("SIGTERM", False, 1.0),  # while JAX loads
     pytest.param("SIGINT", True, 5.0, marks=pytest.mark.slow),  # while the cluster starts
     pytest.param("SIGINT", True, 11.0, marks=pytest.mark.slow),  # while it fits
 ])

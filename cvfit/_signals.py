@@ -1,0 +1,80 @@
+"""SIGINT and SIGTERM for the ``cvfit`` command.
+
+A signal stops the process at once: the temporary files registered with :func:`temporary` are
+removed, one line goes to stderr and the process exits 130 (SIGINT) or 143 (SIGTERM) without the
+interpreter's teardown. A KeyboardInterrupt raised wherever the main thread happens to be (an
+import, a JAX callback, a garbage-collector hook) is swallowed or crashes the process instead.
+Inside :func:`graceful` — a block with child processes to close — the signal raises
+KeyboardInterrupt so that the block's ``finally`` runs.
+"""
+
+import contextlib
+import os
+import shutil
+import signal
+import sys
+
+_CODES = {signal.SIGINT: ("SIGINT", 130), signal.SIGTERM: ("SIGTERM", 143)}
+_temporary: list[str] = []
+_graceful = [0]
+got = ["SIGINT", 130]
+
+
+def install() -> None:
+    for sig in _CODES:
+        signal.signal(sig, _handler)
+
+
+def _handler(signum, frame):
+    got[:] = _CODES[signum]
+    if _graceful[0]:
+        raise KeyboardInterrupt
+    stop()
+
+
+def stop() -> None:
+    """Remove the temporary files, print the one line and exit 130 or 143."""
+    for path in reversed(_temporary):
+        with contextlib.suppress(OSError):
+            if os.path.isdir(path):
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                os.unlink(path)
+    with contextlib.suppress(OSError, ValueError):  # a closed pipe
+        sys.stdout.flush()
+    with contextlib.suppress(OSError, ValueError):
+        if sys.stderr.isatty():
+            sys.stderr.write("\x1b[?25h\n")  # a progress bar hides the cursor
+        sys.stderr.write(f"error: interrupted ({got[0]})\n")
+        sys.stderr.flush()
+    os._exit(got[1])
+
+
+def register(path: str) -> None:
+    """``path`` (a file or a directory) is removed if a signal stops the process."""
+    _temporary.append(path)
+
+
+def unregister(path: str) -> None:
+    if path in _temporary:
+        _temporary.remove(path)
+
+
+@contextlib.contextmanager
+def temporary(path: str):
+    """:func:`register` ``path`` for the block."""
+    register(path)
+    try:
+        yield path
+    finally:
+        unregister(path)
+
+
+@contextlib.contextmanager
+def graceful():
+    """Inside the block a signal raises KeyboardInterrupt (the caller cleans up, then calls :func:`stop`)."""
+    _graceful[0] += 1
+    try:
+        yield
+    finally:
+        _graceful[0] -= 1
