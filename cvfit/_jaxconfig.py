@@ -9,8 +9,8 @@ XLA sizes its CPU thread pool from the process's CPU affinity when its backend s
 programs are long chains of small operations that the pool's threads split and synchronise for
 more than they gain: the README's first fit took 5.2-6.9 s (8.4-10.8 s of CPU) with a pool of 2
 threads on 2 cores and 3.8-4.3 s with 1. So the backend starts with ``CVFIT_XLA_THREADS``
-(default 1) of the allowed CPUs, and the process gets all of them back (the coordinate scan
-batches its solves instead; cohorts run one process per core).
+(default 1) of the allowed CPUs, and every thread of the process gets all of them back (the
+coordinate scan batches its solves instead; cohorts run one process per core).
 """
 
 from __future__ import annotations
@@ -36,7 +36,14 @@ def _start_backend(threads: int) -> None:
         os.sched_setaffinity(0, set(sorted(allowed)[:threads]))
         jax.devices()
     finally:
-        os.sched_setaffinity(0, allowed)
+        # every thread started meanwhile (XLA's pool among them) inherited the narrow mask: pinned,
+        # the pools of two cohort workers shared one core and each fit took twice as long
+        tasks = os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else ["0"]
+        for tid in tasks:
+            try:
+                os.sched_setaffinity(int(tid), allowed)
+            except OSError:  # a thread that has ended
+                pass
 
 
 def configure() -> None:

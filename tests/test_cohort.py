@@ -164,3 +164,23 @@ def test_an_interrupted_cohort_resumes_where_it_stopped(tmp_path):
     assert len(after) == 6 and all(after[n] == m for n, m in first.items())  # none fitted twice
     assert [x["status"] for x in _summary(out)] == ["done"] * 6
     shutil.rmtree(src)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs Linux and 2 CPUs")
+def test_no_thread_is_left_pinned_to_one_core():
+    """XLA's pool starts with one thread, but every thread may run on any allowed core: two worker
+    processes whose pools were pinned to the same core each fitted at half speed."""
+    code = """if True:
+        import os, jax.numpy as jnp, cvfit.model
+        x = jnp.ones((200, 200)); (x @ x).block_until_ready()
+        for t in os.listdir("/proc/self/task"):
+            status = open(f"/proc/self/task/{t}/status").read()
+            mask = [line.split()[1] for line in status.splitlines() if line.startswith("Cpus_allowed_list")][0]
+            print(open(f"/proc/self/task/{t}/comm").read().strip(), mask)"""
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    masks = {line.rsplit(" ", 1)[1] for line in p.stdout.splitlines()}
+    full = open("/proc/self/status").read().split("Cpus_allowed_list:")[1].split()[0]
+    assert masks == {full}, p.stdout
+    assert sum(line.startswith("tf_XLAEigen") for line in p.stdout.splitlines()) <= 1, p.stdout
