@@ -69,12 +69,16 @@ def emit(result, out: str, plot: str | None, quiet: bool, plot_fn, print_fn) -> 
     text = dumps(result if isinstance(result, dict) else result.model_dump(mode="json"))
     if plot is not None:
         plot_fn(result, plot)
+        _signals.register(plot)  # ours now: removed if a signal comes before the result is written
     try:
         write_output(text, out)
     except BaseException:
         if plot is not None:
             Path(plot).unlink(missing_ok=True)
         raise
+    finally:
+        if plot is not None:
+            _signals.unregister(plot)
     if not quiet:
         print_fn(result)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from rich.console import Console
 from rich.table import Table
 
+from . import _signals
 from . import registry as reg
 
 
@@ -189,9 +190,10 @@ def plot_estimate(res, path: str) -> None:
     fig.suptitle(f"{res.patient} ({res.config.method}): E_lv_s {e['E_lv_s']:.3g}, E_lv_d {e['E_lv_d']:.3g} mmHg/mL")
     fig.tight_layout()
     tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, path)
+    with _signals.temporary(tmp):
+        fig.savefig(tmp, dpi=100)
+        plt.close(fig)
+        os.replace(tmp, path)
 
 
 def print_summary(rows: list, skipped: int = 0) -> None:
