@@ -17,12 +17,19 @@ import sys
 _CODES = {signal.SIGINT: ("SIGINT", 130), signal.SIGTERM: ("SIGTERM", 143)}
 _temporary: list[str] = []
 _graceful = [0]
+_installed = [False]
 got = ["SIGINT", 130]
 
 
 def install() -> None:
     for sig in _CODES:
         signal.signal(sig, _handler)
+    _installed[0] = True
+
+
+def installed() -> bool:
+    """Whether :func:`install` ran: the ``cvfit`` command, not the CLI called in-process."""
+    return _installed[0]
 
 
 def _handler(signum, frame):

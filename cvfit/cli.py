@@ -141,8 +141,10 @@ def _run(fn):
             raise
         where = f" {e.filename}" if e.filename else ""
         _fail(f"cannot write{where}: {e.strerror or e}", 1)
-    except KeyboardInterrupt:  # raised only inside _signals.graceful()
-        _signals.stop()
+    except KeyboardInterrupt:  # the command: only inside _signals.graceful(); in-process: any Ctrl-C
+        if _signals.installed():
+            _signals.stop()
+        _fail(f"interrupted ({_signals.got[0]})", _signals.got[1])
     except (typer.Exit, typer.Abort):
         raise
     except Exception as e:

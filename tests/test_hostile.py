@@ -232,6 +232,21 @@ def test_usage_errors_are_one_line(args, needle):
 # 8: a run killed at any moment leaves only complete files, and stops promptly
 
 
+def test_ctrl_c_in_process_is_exit_130_not_the_end_of_the_caller(tmp_path, d2, monkeypatch):
+    """The CLI called in-process (no signal handlers of its own) turns a KeyboardInterrupt into
+    exit 130 and one line, and leaves the calling process running."""
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("cvfit.estimator.estimate", interrupted)
+    f = tmp_path / "p.json"
+    f.write_text(_text(d2))
+    out = tmp_path / "r.json"
+    r = runner.invoke(app, ["estimate", str(f), "-o", str(out), "-q"])
+    _one_line(r, 130, "interrupted (SIGINT)")
+    assert not out.exists()
+
+
 def _kill_run(tmp_path, d2, sig, several: bool, delay: float):
     import os
     import signal
