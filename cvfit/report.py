@@ -112,6 +112,8 @@ def print_estimate(res) -> None:
             row += [f"{r.truth:.4g}", "-" if r.ape_percent is None else f"{r.ape_percent:.2f}"]
         t.add_row(*row)
     c.print(t)
+    for name, why in res.held_parameters.items():
+        c.print(f"{name}: {escape(why)}", highlight=False)
     flagged = [r for r in res.parameters if r.flags]
     if flagged:
         c.print(f"Identifiability (95 % intervals: {escape(res.noise_model)}; p = profile likelihood; ! = flagged):",

@@ -286,3 +286,21 @@ def test_release_only_unknowns_the_bound_holds_against_the_data(noisy_d2):
     assert [name for name, _ in out] == [pr.names[0], pr.names[2]] and out[0][1][0] == 0.5
     narrow[1] = 1e-12  # a third candidate: still at most two
     assert len(R.release_proposals(pr, z, at, narrow)) == R.RELEASE_MAX == 2
+
+
+def test_c_as_is_held_by_default_only_without_an_aortic_flow(clean_d3):
+    """NEEDS_CHANNEL: C_AS is a default unknown where Q_ao is measured, held at its nominal value
+    (and reported) where not; an explicit parameter list or a known C_AS holds nothing back."""
+    d = clean_d3.model_dump()
+    d["channels"] = {k: v for k, v in d["channels"].items() if not k.startswith("Q_")}  # D1
+    d1 = Patient.model_validate(d)
+    cfg = EstimateConfig()
+    assert B.held_parameters(clean_d3, cfg) == {}
+    assert "C_AS" in B.build_problem(clean_d3, cfg)[0].names
+    held = B.held_parameters(d1, cfg)
+    assert list(held) == ["C_AS"] and "no Q_ao channel" in held["C_AS"] and "0.08" in held["C_AS"]
+    names = B.build_problem(d1, cfg)[0].names
+    assert "C_AS" not in names and set(names) >= set(default_parameters()) - {"C_AS"}
+    assert B.held_parameters(d1, EstimateConfig(params=default_parameters())) == {}
+    d["known_parameters"] = {"C_AS": 0.08}
+    assert B.held_parameters(Patient.model_validate(d), cfg) == {}

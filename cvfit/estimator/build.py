@@ -23,6 +23,9 @@ ANCHOR_RANGE = 0.25
 #: rejected as a failed solve instead of costing seconds.
 ESTIMATE_MAX_STEPS = 50_000
 CHAMBERS = ("V_la", "V_lv", "V_ra", "V_rv")
+#: Default unknowns held at their nominal value unless the channel that informs them is measured:
+#: without Q_ao (D1) C_AS ran to its bound, where the aortic sinus made each solve 3-4x as long.
+NEEDS_CHANNEL = {"C_AS": "Q_ao"}
 
 
 class InitialState(NamedTuple):
@@ -104,12 +107,23 @@ def resolve_weights(patient: Patient, rule: str) -> str:
     return rule
 
 
+def held_parameters(patient: Patient, cfg: EstimateConfig) -> dict[str, str]:
+    """The default unknowns held at their nominal value because the channel that informs them is
+    not measured (:data:`NEEDS_CHANNEL`), each with why."""
+    if cfg.params != "default":
+        return {}
+    return {n: f"held at its nominal {reg.nominal_vector()[reg.index(n)]:g}: no {c} channel informs it"
+            for n, c in NEEDS_CHANNEL.items()
+            if c not in patient.channels and n not in patient.known_parameters}
+
+
 def build_problem(patient: Patient, cfg: EstimateConfig) -> tuple[Problem, InitialState]:
     """The least-squares problem and the data-derived initial state. Unknowns in ``z`` order:
     parameters, initial pressures, P_SAT(0) (rule ``estimated``), initial volumes (rule
     ``estimated``: those from a channel, and those from a scalar with a stated SD, which adds one
     residual weighted as one sample of the channels' noise)."""
-    params = cfg.parameter_names()
+    held = held_parameters(patient, cfg)
+    params = tuple(n for n in cfg.parameter_names() if n not in held)
     pressures = cfg.initial_pressures()
     weights = resolve_weights(patient, cfg.weights)
     names_ch = list(patient.channels)

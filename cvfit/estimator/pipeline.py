@@ -13,7 +13,7 @@ from .. import registry as reg
 from ..schema import InputError, Patient
 from ..solve import SolverError
 from . import intervals, refine
-from .build import build_problem, n_anchored, truth_point
+from .build import build_problem, held_parameters, n_anchored, truth_point
 from .config import EstimateConfig
 from .fit import Fitter, Stage
 from .methods import ic_directions
@@ -152,6 +152,7 @@ def _result(patient, config, pr, ic, f: Fitter, Z0, unc, gof, scale, prof, t_all
                                 matrix=[[_none(v) for v in row] for row in unc.correlation]),
         initial_state={s: float(v) for s, v in zip(reg.STATES, np.asarray(x0))},
         initial_state_source=ic.source, known_parameters=dict(patient.known_parameters),
+        held_parameters=held_parameters(patient, config),
         timing=Timing(compile_s=compile_s, run_s=total - compile_s, total_s=total,
                       by_stage={"compile": f.compile_s, **by_stage}),
         fit=FitCurves(t=[float(t) for t in np.asarray(pr.ts)],

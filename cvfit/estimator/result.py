@@ -143,6 +143,7 @@ class EstimateResult(_Out):
     initial_state: dict[str, float]
     initial_state_source: dict[str, str]
     known_parameters: dict[str, float]
+    held_parameters: dict[str, str] = {}  # default unknowns held at their nominal value, with why
     timing: Timing
     fit: FitCurves
     provenance: Optional[dict] = None
