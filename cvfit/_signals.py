@@ -1,8 +1,8 @@
 """SIGINT and SIGTERM for the ``cvfit`` command.
 
-A signal stops the process at once: the temporary files registered with :func:`temporary` are
-removed, one line goes to stderr and the process exits 130 (SIGINT) or 143 (SIGTERM) without the
-interpreter's teardown. A KeyboardInterrupt raised wherever the main thread happens to be (an
+A signal stops the process at once: the temporary files registered (:func:`register`,
+:func:`temporary`) are removed, one line goes to stderr and the process exits 130 (SIGINT) or 143
+(SIGTERM) without the interpreter's teardown. A KeyboardInterrupt raised wherever the main thread happens to be (an
 import, a JAX callback, a garbage-collector hook) is swallowed or crashes the process instead.
 Inside :func:`graceful` — a block with child processes to close — the signal raises
 KeyboardInterrupt so that the block's ``finally`` runs.
@@ -47,9 +47,7 @@ def stop() -> None:
                 shutil.rmtree(path, ignore_errors=True)
             else:
                 os.unlink(path)
-    with contextlib.suppress(OSError, ValueError):  # a closed pipe
-        sys.stdout.flush()
-    with contextlib.suppress(OSError, ValueError):
+    with contextlib.suppress(OSError, ValueError):  # a closed pipe; stdout's buffer is dropped, not half a result
         if sys.stderr.isatty():
             sys.stderr.write("\x1b[?25h\n")  # a progress bar hides the cursor
         sys.stderr.write(f"error: interrupted ({got[0]})\n")

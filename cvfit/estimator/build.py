@@ -114,7 +114,7 @@ def held_parameters(patient: Patient, cfg: EstimateConfig) -> dict[str, str]:
         return {}
     return {n: f"held at its nominal {reg.nominal_vector()[reg.index(n)]:g}: no {c} channel informs it"
             for n, c in NEEDS_CHANNEL.items()
-            if c not in patient.channels and n not in patient.known_parameters}
+            if n in cfg.parameter_names() and c not in patient.channels and n not in patient.known_parameters}
 
 
 def build_problem(patient: Patient, cfg: EstimateConfig) -> tuple[Problem, InitialState]:
