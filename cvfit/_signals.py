@@ -5,7 +5,7 @@ A signal stops the process at once: the temporary files registered (:func:`regis
 (SIGTERM) without the interpreter's teardown. A KeyboardInterrupt raised wherever the main thread happens to be (an
 import, a JAX callback, a garbage-collector hook) is swallowed or crashes the process instead.
 Inside :func:`graceful` — a block with child processes to close — the signal raises
-KeyboardInterrupt so that the block's ``finally`` runs.
+KeyboardInterrupt so that the block's ``finally`` runs. :func:`atomic` is every output's write.
 """
 
 import contextlib
@@ -13,6 +13,8 @@ import os
 import shutil
 import signal
 import sys
+import tempfile
+from pathlib import Path
 
 _CODES = {signal.SIGINT: ("SIGINT", 130), signal.SIGTERM: ("SIGTERM", 143)}
 _temporary: list[str] = []
@@ -83,3 +85,23 @@ def graceful():
         yield
     finally:
         _graceful[0] -= 1
+
+
+@contextlib.contextmanager
+def atomic(path):
+    """A temporary file beside ``path`` for the block to write (same suffix), renamed onto ``path``
+    when the block ends and removed when it raises or a signal stops the process: a file at
+    ``path`` is always complete."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp" + path.suffix)
+    os.close(fd)
+    with temporary(tmp):
+        try:
+            yield tmp
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise

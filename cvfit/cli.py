@@ -89,24 +89,9 @@ def write_output(text: str, out: str) -> None:
         sys.stdout.write(text)
         sys.stdout.flush()
         return
-    import os
-    import tempfile
-
     check_outputs(out)
-    path = Path(out)
-    parent = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{path.name}.", suffix=".tmp")
-    with _signals.temporary(tmp):
-        try:
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+    with _signals.atomic(out) as tmp:
+        Path(tmp).write_text(text, encoding="utf-8")
 
 
 _FLAT_LIST = re.compile(r"\[\s+([^\[\]{}]*?)\s+\]")
@@ -119,11 +104,7 @@ def dumps(obj) -> str:
 
 
 def _fail(msg: str, code: int):
-    from rich.console import Console
-    from rich.markup import escape
-
-    msg = escape(printable(msg, 2000))  # one line whatever a file name or key holds
-    Console(stderr=True, soft_wrap=True).print(f"[bold red]error[/]: {msg}", highlight=False, markup=True)
+    _warn(msg)
     raise typer.Exit(code)
 
 
@@ -368,7 +349,8 @@ def _warn(msg: str) -> None:
     from rich.console import Console
     from rich.markup import escape
 
-    Console(stderr=True, soft_wrap=True).print(f"[bold red]error[/]: {escape(printable(msg, 2000))}", highlight=False)
+    msg = escape(printable(msg, 2000))  # one line whatever a file name or key holds
+    Console(stderr=True, soft_wrap=True).print(f"[bold red]error[/]: {msg}", highlight=False)
 
 
 class _progress:

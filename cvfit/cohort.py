@@ -273,8 +273,6 @@ def run_cohort(todo: list[Entry], config, out_dir: str, scheduler: str | None = 
 
 def write_summary(rows: list[dict], out_dir: Path, prov: dict) -> None:
     """``summary.parquet``, ``summary.csv`` and ``summary.json`` in ``out_dir``, each atomically."""
-    import tempfile
-
     import pyarrow as pa
     import pyarrow.csv as pacsv
     import pyarrow.parquet as pq
@@ -283,16 +281,8 @@ def write_summary(rows: list[dict], out_dir: Path, prov: dict) -> None:
 
     table = pa.Table.from_pylist([{c: r.get(c) for c in COLUMNS} for r in rows], schema=_schema())
     for name, write in (("summary.parquet", pq.write_table), ("summary.csv", pacsv.write_csv)):
-        fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{name}.", suffix=".tmp")
-        os.close(fd)
-        with _signals.temporary(tmp):
-            try:
-                write(table, tmp)
-                os.chmod(tmp, 0o644)
-                os.replace(tmp, out_dir / name)
-            except BaseException:
-                Path(tmp).unlink(missing_ok=True)
-                raise
+        with _signals.atomic(out_dir / name) as tmp:
+            write(table, tmp)
     write_output(dumps({"summary": rows, "provenance": prov}), str(out_dir / "summary.json"))
 
 

@@ -85,12 +85,9 @@ def plot_sensitivity(res: dict, path: str) -> None:
         ax.legend()
     axes[1].set_xticks(x, names, rotation=70, fontsize=8)
     fig.tight_layout()
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=110)
+    with _signals.atomic(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
-    import os
-
-    os.replace(tmp, path)
 
 
 def print_estimate(res) -> None:
@@ -148,8 +145,6 @@ def print_estimate(res) -> None:
 
 def plot_estimate(res, path: str) -> None:
     """Measured vs fitted channels, the inferred LV pressure, the PV loop, the correlations (PNG)."""
-    import os
-
     import matplotlib
 
     matplotlib.use("Agg")
@@ -191,11 +186,9 @@ def plot_estimate(res, path: str) -> None:
     e = res.elastances
     fig.suptitle(f"{res.patient} ({res.config.method}): E_lv_s {e['E_lv_s']:.3g}, E_lv_d {e['E_lv_d']:.3g} mmHg/mL")
     fig.tight_layout()
-    tmp = path + ".tmp.png"
-    with _signals.temporary(tmp):
-        fig.savefig(tmp, dpi=100)
-        plt.close(fig)
-        os.replace(tmp, path)
+    with _signals.atomic(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
 
 
 def print_summary(rows: list, skipped: int = 0) -> None:
