@@ -106,7 +106,7 @@ def print_estimate(res) -> None:
         row = [r.name, r.unit, f"{r.estimate:.4g}" + (" (bound)" if r.at_bound else ""), ci, f"{r.lower:.3g}",
                f"{r.upper:.3g}", f"{r.start:.3g}"]
         if has_truth:
-            row += [f"{r.truth:.4g}", "-" if r.ape_percent is None else f"{r.ape_percent:.2f}"]
+            row += [f"{r.truth:.4g}", _pct(r.ape_percent)]
         t.add_row(*row)
     c.print(t)
     for name, why in res.held_parameters.items():
@@ -121,7 +121,7 @@ def print_estimate(res) -> None:
     head = f"[bold]E_lv_s = {e['E_lv_s']:.4g} mmHg/mL, E_lv_d = {e['E_lv_d']:.4g} mmHg/mL[/]"
     es, ed = res.row("E_lv_s"), res.row("E_lv_d")
     if has_truth and es is not None and ed is not None:
-        head += f"  (APE {es.ape_percent:.2f} %, {ed.ape_percent:.2f} %; MAPE {res.mape_percent:.2f} %)"
+        head += f"  (APE {_pct(es.ape_percent)} %, {_pct(ed.ape_percent)} %; MAPE {_pct(res.mape_percent)} %)"
     c.print(head)
     for s in res.stages:
         if s.name.startswith("fit") or s.name == "linearised intervals":
@@ -210,6 +210,11 @@ def print_summary(rows: list, skipped: int = 0) -> None:
         t.add_row(escape(r["patient"]), f"{r['E_lv_s']:.4g}", _ci(r, "E_lv_s"), f"{r['E_lv_d']:.4g}", _ci(r, "E_lv_d"),
                   f"{r['cost']:.4g}", "-" if p is None else f"{p:.2g}", f"{r['seconds']:.1f}", "done")
     Console(stderr=True, width=max(110, Console(stderr=True).width)).print(t)
+
+
+def _pct(x) -> str:
+    """A percentage, or "-" where it is undefined (a truth of zero)."""
+    return "-" if x is None else f"{x:.2f}"
 
 
 def _ci(r: dict, n: str) -> str:

@@ -319,3 +319,16 @@ def test_runs_killed_at_random_moments(tmp_path, d2):
         d = tmp_path / str(i)
         d.mkdir()
         _kill_run(d, d2, sig, several=rng.random() < 0.5, delay=rng.uniform(0.5, 25.0))
+
+
+def test_a_truth_of_zero_has_no_ape(tmp_path, d2):
+    """The fuzz's find: a truth of 0 (inside E_lv_d's bounds) has no relative error; the report
+    prints "-" for it instead of failing."""
+    p = tmp_path / "p.json"
+    p.write_text(_text(d2, _set(("truth", "parameters", "E_lv_d"), 0.0)))
+    out = tmp_path / "r.json"
+    r = runner.invoke(app, ["estimate", str(p), "--weights", "range", "--max-iterations", "1", "-o", str(out)])
+    assert r.exit_code == 0, (r.stderr, r.exception)
+    assert re.search(r"\(APE [0-9.]+ %, - %; MAPE [0-9.]+ %\)", r.stderr), r.stderr
+    row = next(x for x in json.loads(out.read_text())["parameters"] if x["name"] == "E_lv_d")
+    assert row["truth"] == 0.0 and row["ape_percent"] is None
