@@ -406,7 +406,7 @@ def estimate(
     initial_flows: Annotated[str, typer.Option("--initial-flows", help="Arterial flows at t = 0: quasi-steady (at the unknowns) or paper (SV / T).")] = "quasi-steady",
     initial_volumes: Annotated[str, typer.Option("--initial-volumes", help="Chamber volumes at t = 0: estimated (unknowns within 25 % of the measured values) or measured (held, the study's rule).")] = "estimated",
     initial_p_pat: Annotated[str, typer.Option("--initial-p-pat", help="Pulmonary artery pressure at t = 0: tied (= P_PS(0)) or estimated.")] = "tied",
-    initial_p_sat: Annotated[str, typer.Option("--initial-p-sat", help="Arterial pressure at t = 0: estimated (within 25 % of the first sample) or measured (held, the study's rule).")] = "estimated",
+    initial_p_sat: Annotated[str, typer.Option("--initial-p-sat", help="Arterial pressure at t = 0: estimated (within 25 % of its measured value) or measured (held, the study's rule).")] = "estimated",
     weights: Annotated[str, typer.Option("--weights", help="Residual weights: noise (the channels' noise_sd: chi-square), range (the study's eq. 20) or auto (noise when every channel states one).")] = "auto",
     valve_check: Annotated[str, typer.Option("--valve-check", help="Mitral and tricuspid flow at t = 0 against the first Doppler sample: repair (refit where more than 4 noise SDs off, keep the lower cost) or report.")] = "repair",
     profile: Annotated[str, typer.Option("--profile", help="Profile-likelihood intervals: none, flagged (the unknowns the linearised analysis flags), all, or a comma-separated list.")] = "none",

@@ -182,6 +182,7 @@ def start_client(scheduler: str | None, workers: int | None):
         except (OSError, TimeoutError) as e:
             raise InputError(f"--scheduler: cannot reach {scheduler} ({e})") from None
     n = workers or os.cpu_count() or 1
+    quiet_resource_tracker()
     # quiet workers (the summary records every fault) that leave Ctrl-C, which reaches the whole
     # process group, to this process: it stops them
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
@@ -189,6 +190,23 @@ def start_client(scheduler: str | None, workers: int | None):
     client = Client(cluster)
     client.register_plugin(_ignore_sigint())
     return client, cluster
+
+
+def quiet_resource_tracker() -> None:
+    """Start multiprocessing's resource tracker, if it is not running, without its leak warning.
+    Workers stopped by an interrupt leave it their semaphores, which it unlinks; the warning would
+    be a second line on stderr after "interrupted" (one run in three killed while fitting)."""
+    from multiprocessing import resource_tracker
+
+    old = os.environ.get("PYTHONWARNINGS")
+    os.environ["PYTHONWARNINGS"] = ",".join(filter(None, [old, "ignore:resource_tracker:UserWarning"]))
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        if old is None:
+            del os.environ["PYTHONWARNINGS"]
+        else:
+            os.environ["PYTHONWARNINGS"] = old
 
 
 class _signals_deferred:

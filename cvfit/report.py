@@ -159,8 +159,8 @@ def plot_estimate(res, path: str) -> None:
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows))
     axes = axes.ravel()
     for ax, ch in zip(axes, chans):
-        ax.plot(fit.t, fit.channels[ch].measured, ".", ms=3, label="measured")
-        ax.plot(fit.t, fit.channels[ch].fitted, "-", label="fitted")
+        ax.plot(fit.channels[ch].t, fit.channels[ch].measured, ".", ms=3, label="measured")
+        ax.plot(fit.channels[ch].t, fit.channels[ch].fitted, "-", label="fitted")
         ax.set_title(ch)
         ax.set_xlabel("t [s]")
     axes[0].legend(fontsize=7)

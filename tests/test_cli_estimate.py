@@ -41,14 +41,14 @@ BAD_PATIENTS = [
     (lambda d: d["channels"]["Q_ao"]["t"].reverse(), "t must be strictly increasing"),
     (lambda d: d["channels"].pop("P_SAT"), "channels: P_SAT (arterial pressure) is required"),
     (lambda d: d["scalars"].pop("EDV_lv"), "scalars: EDV_lv is required"),
-    (lambda d: _set_val(d, "P_SAT", 0, -5.0), "channels.P_SAT.values: the first sample (-5 mmHg) must be > 0"),
+    (lambda d: _set_val(d, "P_SAT", 0, -5.0), "channels.P_SAT.values: the value at t = 0 (-5 mmHg) must be > 0"),
     (lambda d: d["scalars"].update(EF=0.6), "scalars: unknown scalar 'EF'"),
     (lambda d: d["known_parameters"].update(C_XX=1.0), "known_parameters: unknown parameter 'C_XX'"),
     (lambda d: d["known_parameters"].update(E_lv_s=2.0), "known_parameters.E_lv_s: a known parameter cannot also"),
     (lambda d: d.update(heart_period=5.0), "heart_period: Input should be less than or equal to 3"),
     (lambda d: d.update(extra=1), "extra: Extra inputs are not permitted"),
-    (lambda d: d["channels"]["Q_ao"].update(t=[x + 0.001 for x in d["channels"]["Q_ao"]["t"]]),
-     "channels.Q_ao.t: all channels must share one set of sample times"),
+    (lambda d: d["channels"]["Q_ao"].update(t=[x + 0.02 for x in d["channels"]["Q_ao"]["t"]]),
+     "channels.Q_ao.t: last sample 1.01 s is not inside one heart period"),
     (lambda d: d["channels"]["Q_mi"].update(values=[40.0] * len(d["channels"]["Q_mi"]["values"])),
      "channels.Q_mi.values: constant channel (max = min) cannot be min-max scaled"),
 ]
@@ -156,7 +156,7 @@ def test_several_patients_bad_file_fails_before_any_fit(tmp_path, noisy_d2):
     good.write_text(noisy_d2.model_dump_json(exclude_none=True))
     bad = tmp_path / "bad.json"
     bad.write_text(_mutate(noisy_d2, lambda d: d["channels"]["Q_ao"].update(
-        t=[x + 0.001 for x in d["channels"]["Q_ao"]["t"]])))
+        t=[x + 0.02 for x in d["channels"]["Q_ao"]["t"]])))
     outdir = tmp_path / "o"
     outdir.mkdir()
     r = runner.invoke(app, ["estimate", str(good), str(bad), "--out", str(outdir), "-q"])

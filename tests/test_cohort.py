@@ -184,3 +184,19 @@ def test_no_thread_is_left_pinned_to_one_core():
     full = open("/proc/self/status").read().split("Cpus_allowed_list:")[1].split()[0]
     assert masks == {full}, p.stdout
     assert sum(line.startswith("tf_XLAEigen") for line in p.stdout.splitlines()) <= 1, p.stdout
+
+
+@pytest.mark.parametrize("quiet", [True, False])
+def test_the_resource_tracker_does_not_warn_of_what_it_cleans_up(quiet):
+    """An interrupted cohort leaves semaphores to multiprocessing's resource tracker, which warned
+    of them on stderr after the one line; a tracker started by the cohort does not."""
+    code = ("import os\n"
+            + ("from cvfit.cohort import quiet_resource_tracker; quiet_resource_tracker()\n" if quiet else "")
+            + "from multiprocessing import resource_tracker\n"
+            "resource_tracker.register('/cvfit-test-not-a-semaphore', 'semaphore')\n"
+            "os._exit(0)\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
+    assert p.returncode == 0, p.stderr
+    assert ("leaked semaphore" in p.stderr) is not quiet, p.stderr
+    assert "PYTHONWARNINGS" not in os.environ

@@ -304,3 +304,41 @@ def test_c_as_is_held_by_default_only_without_an_aortic_flow(clean_d3):
     assert B.held_parameters(d1, EstimateConfig(params=default_parameters())) == {}
     d["known_parameters"] = {"C_AS": 0.08}
     assert B.held_parameters(Patient.model_validate(d), cfg) == {}
+
+
+def _own_times(p: Patient) -> Patient:
+    """D3 as a clinic records it: the volumes at 25 frames a beat starting at 0.02 s (cine MRI),
+    the flows at 50 Hz, the pressure at 100 Hz."""
+    d = p.model_dump(mode="python")
+    for n, ch in d["channels"].items():
+        step, first = (4, 2) if n[0] == "V" else (2, 0) if n[0] == "Q" else (1, 0)
+        ch["t"], ch["values"] = ch["t"][first::step], ch["values"][first::step]
+    return Patient.model_validate(d)
+
+
+def test_channels_at_their_own_times(clean_d3):
+    """Each channel is compared at its own times: the residuals equal those from a separate solve
+    at each channel's times alone; a volume without a sample at t = 0 starts from the value
+    interpolated across the beat's wrap; the misfit and fitted curves keep each channel's times."""
+    from cvfit import solve
+
+    pat = _own_times(clean_d3)
+    pr, ic = B.build_problem(pat, PAPER.model_copy(update={"weights": "range", **TIGHT}))
+    assert pr.n_residuals == sum(len(c.t) for c in pat.channels.values()) + pr.prior_index.shape[0]
+    z = jnp.asarray(B.truth_point(pat, pr) * 0.9 + 0.05)
+    r = np.asarray(jax.jit(P.residuals)(z, pr))
+    p, x0 = P.point(z, pr)
+    ref = []
+    for n, ch in pat.channels.items():
+        ys = solve.beat(x0, p, jnp.asarray(ch.t), pr.opts).ys[:, model.OUTPUT_INDEX[n]]
+        ref.append((np.asarray(ys) - ch.values) / np.ptp(ch.values))
+    np.testing.assert_allclose(r[:pr.n_residuals - pr.prior_index.shape[0]], np.concatenate(ref), atol=1e-6)
+    v = pat.channels["V_lv"]
+    assert v.t[0] == pytest.approx(0.02) and "start channels.V_lv at t = 0 (interpolated)" in ic.source["V_lv"]
+    want = v.values[-1] + (v.values[0] - v.values[-1]) * (1.0 - v.t[-1]) / (v.t[0] + 1.0 - v.t[-1])
+    assert ic.x0[reg.STATE_INDEX["V_lv"]] == pytest.approx(want)
+    assert abs(want - clean_d3.channels["V_lv"].values[0]) < 1.0  # the interpolation lands near the true V(0)
+    m = I.misfit(pat, pr, r, None, 1.0)
+    assert {c.channel: c.rms for c in m.channels}["V_lv"] == pytest.approx(np.sqrt(np.mean(ref[2] ** 2)), rel=1e-3)
+    rw = P.range_weighted(pr)
+    np.testing.assert_allclose(np.asarray(rw.scale), [np.ptp(c.values) for c in pat.channels.values()])

@@ -206,11 +206,11 @@ def test_batch_checks_every_file_before_the_first_fit(tmp_path, d2):
     good = tmp_path / "a.json"
     good.write_text(_text(d2))
     bad = tmp_path / "b.json"
-    bad.write_text(_text(d2, lambda d: d["channels"]["Q_ao"].update(t=[x + 1e-3 for x in d["channels"]["Q_ao"]["t"]])))
+    bad.write_text(_text(d2, lambda d: d["channels"]["Q_ao"].update(t=[x + 0.02 for x in d["channels"]["Q_ao"]["t"]])))
     out = tmp_path / "out"
     out.mkdir()
     r = runner.invoke(app, ["estimate", str(good), str(bad), "-o", str(out)])
-    _one_line(r, 2, f"{bad}: channels.Q_ao.t: all channels must share one set of sample times")
+    _one_line(r, 2, f"{bad}: channels.Q_ao.t: last sample 1.01 s is not inside one heart period")
     assert list(out.iterdir()) == []
 
 

@@ -36,9 +36,9 @@ class InitialState(NamedTuple):
 
 
 def initial_state(patient: Patient, flows: str = "quasi-steady") -> InitialState:
-    """Initial conditions from the measurements (sec. 2.2.2): chamber volumes from their
-    channel's first sample, else the end-diastolic scalar; P_AS = P_SAT = the first arterial
-    pressure sample; Q_AS, Q_PS the first semilunar valve flow sample, else 0 (closed at
+    """Initial conditions from the measurements (sec. 2.2.2), a channel's value at t = 0 being
+    :func:`value_at_0`: chamber volumes from their channel, else the end-diastolic scalar;
+    P_AS = P_SAT = the arterial pressure at t = 0; Q_AS, Q_PS the first semilunar valve flow sample, else 0 (closed at
     end-diastole); Q_SAT, Q_PAT quasi-steady at the unknowns, or (``paper``) SV / T; the venous
     and pulmonary pressures start at eq. 29's values."""
     ch, sc, T = patient.channels, patient.scalars, patient.heart_period
@@ -53,12 +53,14 @@ def initial_state(patient: Patient, flows: str = "quasi-steady") -> InitialState
 
     if "P_SAT" not in ch:
         raise InputError("channels: P_SAT (arterial pressure) is required: it sets P_AS and P_SAT at t = 0")
-    x["P_SAT"] = x["P_AS"] = float(ch["P_SAT"].values[0])
-    src["P_SAT"] = src["P_AS"] = "channels.P_SAT[0]"
+    v, how = value_at_0(ch["P_SAT"], T)
+    x["P_SAT"] = x["P_AS"] = v
+    src["P_SAT"] = src["P_AS"] = f"channels.P_SAT{how}"
     error(("P_SAT", "P_AS"), ch["P_SAT"].noise_sd)
     for state, scalar in (("V_lv", "EDV_lv"), ("V_la", "V_la_ed"), ("V_rv", "EDV_rv"), ("V_ra", "V_ra_ed")):
         if state in ch:
-            x[state], src[state] = float(ch[state].values[0]), f"channels.{state}[0]"
+            v, how = value_at_0(ch[state], T)
+            x[state], src[state] = v, f"channels.{state}{how}"
             error((state,), ch[state].noise_sd)
         elif scalar in sc:
             x[state], src[state] = float(sc[scalar]), f"scalars.{scalar}"
@@ -67,7 +69,8 @@ def initial_state(patient: Patient, flows: str = "quasi-steady") -> InitialState
             raise InputError(f"scalars: {scalar} is required (no {state} channel to take {state}(0) from)")
     for state, valve in (("Q_AS", "Q_ao"), ("Q_PS", "Q_po")):
         if valve in ch:
-            x[state], src[state] = float(ch[valve].values[0]), f"channels.{valve}[0]"
+            v, how = value_at_0(ch[valve], T)
+            x[state], src[state] = v, f"channels.{valve}{how}"
             error((state,), ch[valve].noise_sd)
         else:
             x[state], src[state] = 0.0, f"0 (no {valve} channel; valve closed at end-diastole)"
@@ -79,7 +82,8 @@ def initial_state(patient: Patient, flows: str = "quasi-steady") -> InitialState
             sv, how = float(sc[scalar]), f"scalars.{scalar} / T"
         elif valve in ch:
             c = ch[valve]
-            sv, how = float(np.sum(c.values) * (T / len(c.values))), f"integral of channels.{valve} / T"
+            t, q = np.r_[c.t, c.t[0] + T], np.r_[c.values, c.values[0]]  # the beat's periodic trapezoid
+            sv, how = float(np.sum((t[1:] - t[:-1]) * (q[1:] + q[:-1]) / 2)), f"integral of channels.{valve} / T"
         elif vol in ch:
             sv, how = float(np.ptp(ch[vol].values)), f"range of channels.{vol} / T"
         else:
@@ -96,6 +100,34 @@ def stated_noise(patient: Patient, scale) -> np.ndarray | None:
     if any(c.noise_sd is None for c in chans):
         return None
     return np.array([c.noise_sd for c in chans]) / np.asarray(scale)
+
+
+def sample_grid(patient: Patient):
+    """The union ``ts`` of the channels' sample times, the (d, n_t) grid of their samples (0 where
+    a channel has none) and the flat positions of the measured entries, channel by channel."""
+    chans = list(patient.channels.values())
+    ts = np.unique(np.concatenate([c.t for c in chans]))
+    data = np.zeros((len(chans), ts.size))
+    observed = []
+    for c, ch in enumerate(chans):
+        pos = np.searchsorted(ts, ch.t)
+        data[c, pos] = ch.values
+        observed.append(c * ts.size + pos)
+    return ts, data, np.concatenate(observed)
+
+
+def channel_slices(patient: Patient) -> dict[str, slice]:
+    """Where each channel's residuals lie in the residual vector."""
+    ends = np.cumsum([len(c.t) for c in patient.channels.values()])
+    return {n: slice(int(e - len(c.t)), int(e)) for (n, c), e in zip(patient.channels.items(), ends)}
+
+
+def value_at_0(ch, T: float) -> tuple[float, str]:
+    """A channel's value at t = 0: its first sample there, else interpolated across the beat's
+    wrap between its last sample (at t - T) and its first. Returns (value, how)."""
+    if ch.t[0] == 0.0:
+        return float(ch.values[0]), "[0]"
+    return float(np.interp(0.0, [ch.t[-1] - T, ch.t[0]], [ch.values[-1], ch.values[0]])), " at t = 0 (interpolated)"
 
 
 def resolve_weights(patient: Patient, rule: str) -> str:
@@ -127,15 +159,11 @@ def build_problem(patient: Patient, cfg: EstimateConfig) -> tuple[Problem, Initi
     pressures = cfg.initial_pressures()
     weights = resolve_weights(patient, cfg.weights)
     names_ch = list(patient.channels)
-    t0 = patient.channels[names_ch[0]].t
-    for n in names_ch[1:]:
-        if patient.channels[n].t != t0:
-            raise InputError(f"channels.{n}.t: all channels must share one set of sample times (those of {names_ch[0]})")
+    ts, data, observed = sample_grid(patient)
     for n in params:
         if n in patient.known_parameters:
             raise InputError(f"known_parameters.{n}: a known parameter cannot also be estimated")
-    data = np.array([patient.channels[n].values for n in names_ch], dtype=float)
-    rng = data.max(axis=1) - data.min(axis=1)
+    rng = np.array([np.ptp(patient.channels[n].values) for n in names_ch], dtype=float)
     for n, s in zip(names_ch, rng):
         if not s > 0:
             raise InputError(f"channels.{n}.values: constant channel (max = min) cannot be min-max scaled")
@@ -169,7 +197,7 @@ def build_problem(patient: Patient, cfg: EstimateConfig) -> tuple[Problem, Initi
     ic = InitialState(ic.x0, source, errors)
     meas = np.array([ic.x0[reg.STATE_INDEX[v]] for v in anchored])
     if sat and not meas[0] > 0:
-        raise InputError(f"channels.P_SAT.values: the first sample ({meas[0]:g} mmHg) must be > 0 to bound P_SAT(0) "
+        raise InputError(f"channels.P_SAT.values: the value at t = 0 ({meas[0]:g} mmHg) must be > 0 to bound P_SAT(0) "
                          "by it; hold P_SAT(0) at the measured value instead")
     lo_p, hi_p = reg.bounds(params)
     lo_x, hi_x = reg.initial_pressure_bounds(pressures)
@@ -183,9 +211,10 @@ def build_problem(patient: Patient, cfg: EstimateConfig) -> tuple[Problem, Initi
         x_index=jnp.asarray([reg.STATE_INDEX[n] for n in tuple(pressures) + anchored], dtype=jnp.int32),
         lower=jnp.asarray(np.concatenate([lo_p, lo_x, meas * (1 - ANCHOR_RANGE)])),
         upper=jnp.asarray(np.concatenate([hi_p, hi_x, meas * (1 + ANCHOR_RANGE)])),
-        ts=jnp.asarray(t0, dtype=jnp.float64),
+        ts=jnp.asarray(ts, dtype=jnp.float64),
         out_index=jnp.asarray([model.OUTPUT_INDEX[n] for n in names_ch], dtype=jnp.int32),
         data=jnp.asarray(data),
+        observed=jnp.asarray(observed, dtype=jnp.int32),
         scale=jnp.asarray(scale),
         prior_index=jnp.asarray([names.index(v) for v in priors], dtype=jnp.int32),
         prior_mean=jnp.asarray([m for m, _ in priors.values()], dtype=jnp.float64),
@@ -198,7 +227,7 @@ def build_problem(patient: Patient, cfg: EstimateConfig) -> tuple[Problem, Initi
         volumes=vols,
     )
     if pr.n_residuals <= pr.k:
-        raise InputError(f"channels: {data.size} samples give {pr.n_residuals} residuals for {pr.k} unknowns; "
+        raise InputError(f"channels: {observed.size} samples give {pr.n_residuals} residuals for {pr.k} unknowns; "
                          "a fit needs more residuals than unknowns")
     return pr, ic
 

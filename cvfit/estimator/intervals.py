@@ -14,7 +14,7 @@ import numpy as np
 from .. import profile as P
 from .. import uncertainty
 from ..schema import Patient
-from .build import InitialState, stated_noise
+from .build import InitialState, channel_slices, stated_noise
 from .methods import levenberg_marquardt
 from .problem import Problem
 from .result import ChannelMisfit, Misfit
@@ -25,12 +25,12 @@ WINDOWS = 10  # the beat is cut in this many windows to say where a channel is m
 def residual_channels(patient: Patient, pr: Problem):
     """(stated noise SD of each residual's channel in scaled units, each scalar residual its own
     channel -- None unless every channel states one; the channel of each residual)."""
-    d, n_t = pr.data.shape
-    m = pr.prior_index.shape[0]
+    d, m = len(patient.channels), pr.prior_index.shape[0]
     stated = stated_noise(patient, pr.scale)
     if stated is not None:
         stated = np.concatenate([stated, np.full(m, float(np.sqrt(np.mean(stated ** 2))))])
-    return stated, np.concatenate([np.repeat(np.arange(d), n_t), d + np.arange(m)])
+    counts = [len(c.t) for c in patient.channels.values()]
+    return stated, np.concatenate([np.repeat(np.arange(d), counts), d + np.arange(m)])
 
 
 def linearised(patient: Patient, pr: Problem, ic: InitialState, z, at, scale: float = 1.0):
@@ -52,13 +52,11 @@ def linearised(patient: Patient, pr: Problem, ic: InitialState, z, at, scale: fl
 def misfit(patient: Patient, pr: Problem, r, gof, scale: float) -> Misfit:
     """Per channel: the RMS residual (noise SDs under noise weights, channel ranges under range
     weights), its share of the cost, and the tenth of the beat where it is missed most."""
-    d, n_t = pr.data.shape
-    ts = np.asarray(pr.ts)
     T = patient.heart_period
     total = float(r @ r)
     rows = []
-    for c, name in enumerate(patient.channels):
-        rc = r[c * n_t:(c + 1) * n_t]
+    for name, sl in channel_slices(patient).items():
+        rc, ts = r[sl], np.asarray(patient.channels[name].t)
         win = np.minimum((ts / T * WINDOWS).astype(int), WINDOWS - 1)
         ms = [float(np.mean(rc[win == w] ** 2)) if np.any(win == w) else 0.0 for w in range(WINDOWS)]
         w = int(np.argmax(ms))

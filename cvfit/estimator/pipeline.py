@@ -156,8 +156,9 @@ def _result(patient, config, pr, ic, f: Fitter, Z0, unc, gof, scale, prof, t_all
         timing=Timing(compile_s=compile_s, run_s=total - compile_s, total_s=total,
                       by_stage={"compile": f.compile_s, **by_stage}),
         fit=FitCurves(t=[float(t) for t in np.asarray(pr.ts)],
-                      channels={c: ChannelCurve(measured=[float(v) for v in patient.channels[c].values],
-                                                fitted=[float(v) for v in ys[:, model.OUTPUT_INDEX[c]]])
-                                for c in patient.channels},
+                      channels={c: ChannelCurve(t=list(ch.t), measured=list(ch.values),
+                                                fitted=[float(v) for v in ys[np.searchsorted(np.asarray(pr.ts), ch.t),
+                                                                                model.OUTPUT_INDEX[c]]])
+                                for c, ch in patient.channels.items()},
                       P_lv=[float(v) for v in ys[:, model.OUTPUT_INDEX["P_lv"]]],
                       V_lv=[float(v) for v in ys[:, model.OUTPUT_INDEX["V_lv"]]]))

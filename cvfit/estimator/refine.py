@@ -30,6 +30,7 @@ import numpy as np
 from .. import model
 from .. import registry as reg
 from ..schema import Patient
+from .build import channel_slices
 from .problem import Z_EPS, Problem, accurate_cost, point
 
 #: Misfit of a valve's t = 0 flow, in noise SDs, above which the repair runs (noise alone exceeds
@@ -74,8 +75,7 @@ def valve_checks(patient: Patient, pr: Problem, z, r=None) -> list[dict]:
         c = patient.channels[chan]
         sd = c.noise_sd
         if sd is None and r is not None:
-            i, n_t = names_ch.index(chan), pr.data.shape[1]
-            sd = float(np.sqrt(np.mean(r[i * n_t:(i + 1) * n_t] ** 2)) * float(pr.scale[i]))
+            sd = float(np.sqrt(np.mean(r[channel_slices(patient)[chan]] ** 2)) * float(pr.scale[names_ch.index(chan)]))
         q = float(F[_VALVES.index(valve)])
         out.append({"valve": valve, "channel": chan, "model_flow": q, "measured": float(c.values[0]),
                     "dp_mmHg": float(P_ch[_CH_POS[up]] - P_ch[_CH_POS[down]]), "noise_sd": sd,

@@ -101,6 +101,7 @@ class Timing(_Out):
 
 
 class ChannelCurve(_Out):
+    t: list[float]  # the channel's own sample times [s]
     measured: list[float]
     fitted: list[float]
 
