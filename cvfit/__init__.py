@@ -6,6 +6,7 @@ The public API::
     patient = cvfit.synthesize(cvfit.load_case("healthy"), "D2", seed=0)
     result = cvfit.estimate(patient, cvfit.EstimateConfig())
     result.elastances["E_lv_s"], result.row("E_lv_s").ci95
+    patient = cvfit.import_recordings(["pressure.hea", "flows.csv"], cvfit.ImportConfig())
 """
 
 __version__ = "0.2.0"
@@ -15,6 +16,9 @@ _API = {
     "EstimateConfig": ("cvfit.estimator", "EstimateConfig"),
     "EstimateResult": ("cvfit.estimator", "EstimateResult"),
     "synthesize": ("cvfit.synth", "synthesize"),
+    "recordings": ("cvfit.synth", "recordings"),
+    "import_recordings": ("cvfit.recording", "import_recordings"),
+    "ImportConfig": ("cvfit.recording", "ImportConfig"),
     "sensitivity": ("cvfit.indices", "run_sensitivity"),
     "load_patient": ("cvfit.schema", "load_patient"),
     "load_case": ("cvfit.schema", "load_case"),

@@ -11,13 +11,17 @@ import json
 import re
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
+import numpy as np
 import typer
 
 from . import __version__, _signals
 from .provenance import provenance
 from .schema import DATASETS, Case, InputError, bundled_cases, json_schema, load_case, printable
+
+if TYPE_CHECKING:
+    from .estimator import EstimateConfig
 
 app = typer.Typer(
     name="cvfit",
@@ -187,10 +191,16 @@ def synth(
     dataset: Annotated[str, typer.Option("--dataset", "-d", help="Channels to write: D1 (pressure + volumes), D2 (pressure + valve flows), D3 (all).")] = "D3",
     seed: Annotated[Optional[int], typer.Option("--seed", "-s", help="Noise seed (>= 0); same seed, same bytes.")] = 0,
     noise_free: Annotated[bool, typer.Option("--noise-free", help="Write the noise-free beat (no seed needed).")] = False,
-    out: Annotated[str, typer.Option("--out", "-o", help="Output patient file, or - for stdout.")] = "-",
+    out: Annotated[str, typer.Option("--out", "-o", help="Output patient file, or - for stdout; with --beats, a directory.")] = "-",
+    beats: Annotated[int, typer.Option("--beats", help="Write multi-beat recordings of this many beats (pressure; the flows a quarter of them; the volumes one gated beat) instead of a patient file.")] = 0,
+    fmt: Annotated[str, typer.Option("--format", help="Recordings as csv or wfdb (with --beats).")] = "csv",
+    ectopic: Annotated[int, typer.Option("--ectopic", help="Premature beats in the pressure recording (with --beats).")] = 0,
+    rate_variation: Annotated[float, typer.Option("--rate-variation", help="SD of the RR intervals as a share of the heart period (with --beats).")] = 0.03,
+    amplitude_variation: Annotated[float, typer.Option("--amplitude-variation", help="SD of each beat's pulse scale (with --beats).")] = 0.0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Do not print the physiology summary to stderr.")] = False,
 ):
-    """Generate a synthetic patient file: steady-state beat, 100 Hz, the study's noise."""
+    """Generate a synthetic patient file (steady-state beat, 100 Hz, the study's noise), or with
+    --beats the recordings a clinic would hold, for cvfit import."""
 
     def work():
         from .synth import synthesize
@@ -199,6 +209,8 @@ def synth(
             raise InputError(f"--dataset: unknown dataset {dataset!r}; choose one of {', '.join(DATASETS)}")
         if seed is not None and seed < 0:
             raise InputError(f"--seed: must be >= 0, got {seed}")
+        if beats:
+            return write_recordings()
         check_outputs(out)
         c = load_case(case)
         patient = synthesize(c, dataset, None if noise_free else seed, noise=not noise_free)
@@ -209,7 +221,48 @@ def synth(
 
             print_physiology(patient)
 
+    def write_recordings():
+        from . import recording
+        from .synth import recordings
+
+        if not 3 <= beats <= 1000:
+            raise InputError(f"--beats: {beats} must be between 3 and 1000")
+        if fmt not in ("csv", "wfdb"):
+            raise InputError(f"--format: {fmt!r}; choose csv or wfdb")
+        if not (0 <= ectopic <= beats // 3):
+            raise InputError(f"--ectopic: {ectopic} must be between 0 and --beats / 3")
+        for flag, v in (("--rate-variation", rate_variation), ("--amplitude-variation", amplitude_variation)):
+            if not 0 <= v <= 0.1:
+                raise InputError(f"{flag}: {v:g} must be between 0 and 0.1")
+        if out == "-":
+            raise InputError("--out: with --beats, give the directory to write the recordings in")
+        d = Path(out)
+        if d.exists() and not d.is_dir():
+            raise InputError(f"--out: {out} is not a directory")
+        if not d.parent.is_dir():
+            raise InputError(f"--out: directory {d.parent} does not exist")
+        d.mkdir(exist_ok=True)
+        check_writable_dir(d, f"--out: {out} cannot be written")
+        rec, truth, sds = recordings(load_case(case), dataset, None if noise_free else seed, beats, ectopic,
+                                     rate_variation, amplitude_variation, noise=not noise_free)
+        for mod, (t, cols) in rec.items():
+            if fmt == "csv":
+                recording.write_csv(d / f"{mod}.csv", t, cols)
+            else:
+                recording.write_wfdb(d / mod, t, cols)
+        write_output(dumps({"truth": truth.model_dump(mode="json"), "noise_sd_per_sample": sds,
+                            "provenance": provenance()}), str(d / "truth.json"))
+        if not quiet:
+            _note(f"wrote {', '.join(rec)} ({fmt}) and truth.json to {out}")
+
     _run(work)
+
+
+def _note(msg: str) -> None:
+    from rich.console import Console
+    from rich.markup import escape
+
+    Console(stderr=True, soft_wrap=True).print(escape(printable(msg, 2000)), highlight=False)
 
 
 @app.command()
@@ -450,6 +503,89 @@ def estimate(
         from .report import plot_estimate, print_estimate
 
         emit(result, out, plot, quiet, plot_estimate, print_estimate)
+
+    _run(work)
+
+
+def _pairs(values: list[str] | None, flag: str) -> dict[str, str]:
+    """``NAME=VALUE`` options as a dict; a malformed one is an InputError naming the flag."""
+    out = {}
+    for v in values or []:
+        k, eq, x = v.partition("=")
+        if not eq or not k.strip() or not x.strip():
+            raise InputError(f"{flag}: {v!r} is not NAME=VALUE")
+        out[k.strip()] = x.strip()
+    return out
+
+
+def import_config(id: str | None, rename, units, scalars, noise_sd, cuff: str | None, **options):
+    """The import options as an :class:`cvfit.recording.ImportConfig`; a bad value is an
+    InputError naming its flag."""
+    from pydantic import ValidationError
+
+    from .recording import ImportConfig
+
+    sc = {}
+    for k, v in _pairs(scalars, "--scalar").items():
+        val, _, sd = v.partition("+-")
+        try:
+            sc[k] = (float(val), float(sd) if sd else None)
+        except ValueError:
+            raise InputError(f"--scalar: {k}={v} is not VALUE or VALUE+-SD") from None
+        if not all(np.isfinite(x) and x > 0 for x in sc[k] if x is not None):
+            raise InputError(f"--scalar: {k}={v}: the value and its SD must be > 0")
+    cf = None
+    if cuff is not None:
+        try:
+            cf = tuple(float(x) for x in cuff.split("/"))
+        except ValueError:
+            cf = ()
+        if len(cf) != 2 or not (0 < cf[1] < cf[0] < 400):
+            raise InputError(f"--cuff: {cuff!r} is not SYSTOLIC/DIASTOLIC in mmHg (e.g. 120/80)")
+    flags = {"rename": "--map", "units": "--unit", "scalars": "--scalar", "noise_sd": "--noise-sd"}
+    try:
+        return ImportConfig(id=id, rename=_pairs(rename, "--map"), units=_pairs(units, "--unit"), scalars=sc,
+                            noise_sd=_pairs(noise_sd, "--noise-sd"), cuff=cf, **options)
+    except ValidationError as e:
+        err = e.errors()[0]
+        field = str(err["loc"][0]) if err["loc"] else ""
+        msg = err["msg"].removeprefix("Value error, ")
+        raise InputError(f"{flags.get(field, '--' + field.replace('_', '-'))}: {msg}") from None
+
+
+@app.command("import")
+def import_(
+    files: Annotated[list[str], typer.Argument(help="Recordings, one per modality: CSV (t [s], NAME [unit] columns), WFDB records (.hea), or directories of them.")],
+    out: Annotated[str, typer.Option("--out", "-o", help="Output patient file, or - for stdout.")] = "-",
+    id: Annotated[Optional[str], typer.Option("--id", help="Patient id (default: the first file's name).")] = None,
+    rename: Annotated[Optional[list[str]], typer.Option("--map", help="COLUMN=CHANNEL: a column's cvfit channel (P_SAT, Q_ao, V_lv, ..., ECG); COLUMN=- drops it. Repeatable.")] = None,
+    units: Annotated[Optional[list[str]], typer.Option("--unit", help="COLUMN=UNIT where the header gives none (kPa, L/min, m^3/s, ...). Repeatable.")] = None,
+    scalars: Annotated[Optional[list[str]], typer.Option("--scalar", help="NAME=VALUE or NAME=VALUE+-SD: EDV_lv, EDV_rv, V_la_ed, V_ra_ed, SV_lv, SV_rv in mL, or ESV_lv (mL) or EF_lv (a fraction) with EDV_lv. Repeatable.")] = None,
+    noise_sd: Annotated[Optional[list[str]], typer.Option("--noise-sd", help="PATTERN=SD or PATTERN=N%: the noise SD of channels matching PATTERN (e.g. 'V_*=3%'), where no scatter measures it. Repeatable.")] = None,
+    cuff: Annotated[Optional[str], typer.Option("--cuff", help="SYSTOLIC/DIASTOLIC cuff pressure (mmHg): P_SAT rescaled to it.")] = None,
+    samples_per_beat: Annotated[int, typer.Option("--samples-per-beat", help="Most samples per channel in the averaged beat.")] = 100,
+    max_rate_difference: Annotated[float, typer.Option("--max-rate-difference", help="Largest share by which a file's heart period may differ from the recordings'.")] = 0.15,
+    min_beats: Annotated[int, typer.Option("--min-beats", help="Accepted beats each multi-beat file must have.")] = 1,
+    ecg_delay: Annotated[float, typer.Option("--ecg-delay", help="Seconds from the R peak to the onset of ventricular systole.")] = 0.0,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Do not print the import's table to stderr.")] = False,
+):
+    """Recordings of many beats (CSV, WFDB) -> one patient file: beats found, ectopic ones
+    rejected, aligned at the onset of systole, averaged; noise SDs from their scatter."""
+
+    def work():
+        from . import recording
+
+        check_outputs(out)
+        cfg = import_config(id, rename, units, scalars, noise_sd, cuff, samples_per_beat=samples_per_beat,
+                            max_rate_difference=max_rate_difference, min_beats=min_beats, ecg_delay=ecg_delay)
+        if cfg.id is None and Path(files[0]).is_dir():  # a directory of recordings: its name
+            cfg = cfg.model_copy(update={"id": Path(files[0]).resolve().name})
+        patient = recording.import_recordings(recording.recording_files(files), cfg)
+        if not quiet:  # before the JSON: a pipe's next command then prints after it
+            from .report import print_import
+
+            print_import(patient)
+        write_output(dumps(patient.model_dump(mode="json", exclude_none=True)), out)
 
     _run(work)
 

@@ -27,6 +27,28 @@ def print_physiology(patient) -> None:
     _console().print(t)
 
 
+def print_import(patient) -> None:
+    """What ``cvfit import`` made of each recording, and each channel's noise SD."""
+    from rich.markup import escape
+
+    rec = patient.recording
+    c = _console()
+    c.print(escape(f"{patient.id}: one beat of {patient.heart_period:.3f} s ({60 / patient.heart_period:.0f} bpm) "
+                   f"from {len(rec.files)} recordings"), highlight=False)
+    for f in rec.files:
+        c.print(escape(f"  {f.file}: {', '.join(f.channels)} at {f.rate_hz:.4g} Hz; {f.beats_used} of "
+                       f"{f.beats_found} beats ({f.rejected_rr} ectopic, {f.rejected_shape} outliers), RR "
+                       f"{f.heart_period_s:.3f} s; t = 0 from {f.alignment} (SD {1e3 * f.timing_sd_s:.2g} ms)"),
+                highlight=False)
+    for name, how in rec.noise_sd.items():
+        sd = patient.channels[name].noise_sd
+        c.print(f"  {name}: noise SD {'-' if sd is None else f'{sd:.3g}'} {patient.channels[name].unit}, {escape(how)}",
+                highlight=False)
+    if any(ch.noise_sd is None for ch in patient.channels.values()):
+        c.print("[bold]![/] a channel without a noise SD: cvfit estimate weighs the channels by their range "
+                "(no goodness-of-fit test); give --noise-sd to state it", highlight=False)
+
+
 def print_registry() -> None:
     t = Table(title="cvfit parameter registry")
     for col in ("name", "unit", "nominal", "lower", "upper", "source", "description"):

@@ -92,6 +92,10 @@ class Channel(_Strict):
     t: list[float] = Field(min_length=2, description="sample times [s], strictly increasing, in [0, heart_period)")
     values: list[float] = Field(min_length=2, description="measured values, one per sample time")
     noise_sd: float | None = Field(default=None, gt=0, description="measurement noise SD, in `unit` (optional)")
+    resampled_s: float | None = Field(
+        default=None, gt=0, description="the sample interval [s, on this file's time axis] of the recorded beats "
+                                        "that cvfit import resampled by cubic convolution and averaged into these "
+                                        "values: the fit compares the model smoothed the same way")
 
     @model_validator(mode="after")
     def _check(self):
@@ -147,6 +151,32 @@ class Truth(_Strict):
         return _check_state(v)
 
 
+class RecordedFile(_Strict):
+    """One recording a patient file was imported from (``cvfit import``)."""
+
+    file: str
+    channels: list[str]
+    rate_hz: float = Field(gt=0)
+    beats_found: int = Field(ge=0)
+    beats_used: int = Field(ge=0)
+    rejected_rr: int = Field(ge=0, description="beats rejected as ectopic (RR interval)")
+    rejected_shape: int = Field(ge=0, description="beats rejected as outliers (shape)")
+    heart_period_s: float = Field(gt=0, description="median RR interval of the beats used")
+    alignment: str = Field(description="how t = 0 (the onset of ventricular systole) was found")
+    timing_sd_s: float = Field(ge=0, description="SD of the averaged beat's t = 0: ECG beats, one R time's SD about "
+                                                 "the others over sqrt(beats); a landmark, the spread of the "
+                                                 "pre-ejection period")
+
+
+class Recording(_Strict):
+    """Where an imported patient file's beat came from."""
+
+    files: list[RecordedFile]
+    noise_sd: dict[str, str] = Field(description="channel -> how its noise_sd was found (or that it was not)")
+    sample_noise_sd: dict[str, float] = Field(
+        default_factory=dict, description="channel -> a recorded sample's noise SD, from the beats' scatter")
+
+
 class Patient(_Strict):
     """A patient file: measurements of one heartbeat (``format`` = cvfit.patient/1)."""
 
@@ -162,6 +192,7 @@ class Patient(_Strict):
     known_parameters: dict[str, float] = Field(
         default_factory=dict, description="parameters known for this patient (registry names), fixed in fits")
     truth: Truth | None = None
+    recording: Recording | None = Field(default=None, description="the recordings it was imported from")
 
     @field_validator("channels")
     @classmethod
@@ -199,6 +230,9 @@ class Patient(_Strict):
                 raise ValueError(
                     f"channels.{name}.t: last sample {ch.t[-1]} s is not inside one heart period "
                     f"(heart_period = {T} s)")
+            if ch.resampled_s is not None and ch.resampled_s > T / 8:
+                raise ValueError(f"channels.{name}.resampled_s: {ch.resampled_s:g} s is more than an eighth of the "
+                                 f"{T:g} s beat")
             gaps = [b - a for a, b in zip(ch.t, ch.t[1:])] + [T - ch.t[-1] + ch.t[0]]
             if max(gaps) > MAX_GAP_SHARE * T:
                 raise ValueError(

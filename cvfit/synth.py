@@ -104,3 +104,76 @@ def synthesize(case: Case, dataset: str, seed: int | None, noise: bool = True,
         truth=truth,
     )
 
+
+
+#: What ``cvfit synth --beats`` records per modality: rate [Hz] (None: one ECG-gated beat at
+#: FRAMES frames), beats (a share of ``--beats``), heart period against the case's, ECG or not.
+MODALITIES = {
+    "pressure": dict(channels=("P_SAT",), rate=250.0, share=1.0, rr=1.0, ecg=True),
+    "flows": dict(channels=("Q_ao", "Q_mi", "Q_po", "Q_ti"), rate=200.0, share=0.25, rr=1.05, ecg=True),
+    "volumes": dict(channels=("V_la", "V_lv", "V_ra", "V_rv"), rate=None, share=0.0, rr=0.97, ecg=False),
+}
+FRAMES = 25
+
+
+def ecg_wave(t: np.ndarray, r: np.ndarray, rr: np.ndarray) -> np.ndarray:
+    """An ECG-like trace [mV]: P, Q, R, S and T waves as Gaussians about each R time ``r``."""
+    y = np.zeros_like(t)
+    for ri, T in zip(r, rr):
+        for off, a, w in ((-0.16, 0.15, 0.025), (-0.025, -0.12, 0.008), (0.0, 1.2, 0.01), (0.025, -0.25, 0.008),
+                          (0.3 * T, 0.3, 0.05)):
+            y += a * np.exp(-0.5 * ((t - ri - off) / w) ** 2)
+    return y
+
+
+def recordings(case: Case, dataset: str, seed: int | None, beats: int = 20, ectopic: int = 0,
+               rate_variation: float = 0.03, amplitude_variation: float = 0.0, noise: bool = True):
+    """Multi-beat recordings of ``case``'s steady state, one per modality of ``dataset``
+    (:data:`MODALITIES`): beat i lasts ``RR_i = T_m (1 + rate_variation N(0, 1))`` and is the
+    steady-state beat stretched linearly onto it, its pulse scaled by ``1 + amplitude_variation
+    N(0, 1)``; each recording starts at a random moment of a beat; ``ectopic`` premature beats
+    (RR 0.65 T, pulse x 0.7, then a 1.35 T pause) go into the pressure recording. Noise per
+    sample as :func:`synthesize`'s, the ECG's 0.02 mV plus a 0.1 mV, 0.2 Hz baseline wander.
+    Returns ({modality: (t, {column: (unit, values)})}, truth, {channel: noise SD per sample})."""
+    clean = synthesize(case, dataset, None, noise=False)
+    rng = np.random.default_rng(seed)
+    T = clean.heart_period
+    x0 = np.array([clean.truth.initial_state[s] for s in reg.STATES])
+    fine = np.arange(0.0, T, 1e-3)
+    ys = np.asarray(solve.beat(x0, case.parameter_vector(), fine, solve.SolverOptions(rtol=1e-8, atol=1e-8)).ys)
+    out, sds = {}, {}
+    for mod, m in MODALITIES.items():
+        chans = [c for c in m["channels"] if c in DATASETS[dataset]]
+        if not chans:
+            continue
+        clean_c = {c: ys[:, model.OUTPUT_INDEX[c]] for c in chans}
+        sd = {c: NOISE_FRACTION[c[0]] * abs(float(v.mean())) if noise else 0.0 for c, v in clean_c.items()}
+        sds.update(sd)
+        if m["rate"] is None:  # one gated beat, frames from the R wave
+            rr = T * m["rr"]
+            t = np.arange(FRAMES) * rr / FRAMES
+            cols = {c: (CHANNEL_UNITS[c], np.interp(t / rr * T, fine, v) + rng.normal(0, sd[c], t.size) if noise
+                        else np.interp(t / rr * T, fine, v)) for c, v in clean_c.items()}
+            out[mod] = (t, cols)
+            continue
+        n = max(3, int(round(beats * m["share"])))
+        Tm = T * m["rr"]
+        rr = Tm * (1 + rate_variation * rng.standard_normal(n + 2))
+        amp = 1 + amplitude_variation * rng.standard_normal(n + 2)
+        if mod == "pressure" and ectopic:
+            for i in rng.choice(np.arange(2, n - 1, 3), size=min(ectopic, len(range(2, n - 1, 3))), replace=False):
+                rr[i], rr[i + 1], amp[i] = 0.65 * Tm, 1.35 * Tm, 0.7
+        r = np.concatenate([[0.0], np.cumsum(rr)]) - rng.uniform(0.2, 0.8) * rr[0]
+        t = np.arange(0.0, r[n + 1] + 0.3 * rr[n + 1], 1.0 / m["rate"])  # n whole beats, both R peaks inside
+        i = np.clip(np.searchsorted(r, t, side="right") - 1, 0, n + 1)
+        phase = (t - r[i]) / rr[i]
+        cols = {}
+        for c, v in clean_c.items():
+            mean = float(v.mean())
+            y = mean + amp[i] * (np.interp(phase * T, fine, v, period=T) - mean)
+            cols[c] = (CHANNEL_UNITS[c], y + (rng.normal(0, sd[c], t.size) if noise else 0.0))
+        e = ecg_wave(t, r, np.r_[rr, rr[-1]]) + 0.1 * np.sin(2 * np.pi * 0.2 * t)
+        cols["ECG"] = ("mV", e + (rng.normal(0, 0.02, t.size) if noise else 0.0))
+        keep = t >= 0
+        out[mod] = (t[keep] - t[keep][0], {k: (u, v[keep]) for k, (u, v) in cols.items()})
+    return out, clean.truth, sds

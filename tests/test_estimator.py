@@ -141,9 +141,10 @@ def test_noise_weights_divide_each_channel_by_its_noise_sd(noisy_d2):
     prs = {w: B.build_problem(noisy_d2, PAPER.model_copy(update={"weights": w}))[0] for w in ("noise", "range")}
     assert B.build_problem(noisy_d2, PAPER)[0].weights == "noise"
     z = jnp.asarray(B.truth_point(noisy_d2, prs["noise"]))
-    r = {w: np.asarray(jax.jit(P.residuals)(z, pr))[:pr.data.size].reshape(pr.data.shape) for w, pr in prs.items()}
-    np.testing.assert_allclose(r["noise"] * np.asarray(prs["noise"].scale)[:, None],
-                               r["range"] * np.asarray(prs["range"].scale)[:, None], rtol=1e-9, atol=1e-9)
+    r = {w: np.asarray(jax.jit(P.residuals)(z, pr))[:pr.data.size] * np.asarray(pr.scale)[np.asarray(pr.channel)]
+         for w, pr in prs.items()}  # in the channels' units
+    np.testing.assert_allclose(r["noise"], r["range"], rtol=1e-9, atol=1e-9)
+    r["noise"] /= np.asarray(prs["noise"].scale)[np.asarray(prs["noise"].channel)]
     assert np.sqrt(np.mean(r["noise"] ** 2)) == pytest.approx(1.0, abs=0.15)  # at the truth: the noise, in SDs
     rw = P.range_weighted(prs["noise"])
     np.testing.assert_array_equal(np.asarray(rw.scale), np.asarray(prs["range"].scale))
@@ -240,7 +241,7 @@ def test_data_start_reads_the_end_systolic_elastance_off_the_beat(clean_d3, nois
 
 def test_misfit_names_the_channel_and_the_part_of_the_beat(noisy_d2):
     pr, _ = B.build_problem(noisy_d2, PAPER)
-    d, n_t = pr.data.shape
+    n_t = len(noisy_d2.channels["P_SAT"].t)
     r = np.random.default_rng(1).normal(size=pr.n_residuals)
     q = list(noisy_d2.channels).index("Q_mi")
     r[q * n_t + 55:q * n_t + 60] = 30.0  # Q_mi missed at t = 0.55-0.59 s
@@ -342,3 +343,39 @@ def test_channels_at_their_own_times(clean_d3):
     assert {c.channel: c.rms for c in m.channels}["V_lv"] == pytest.approx(np.sqrt(np.mean(ref[2] ** 2)), rel=1e-3)
     rw = P.range_weighted(pr)
     np.testing.assert_allclose(np.asarray(rw.scale), [np.ptp(c.values) for c in pat.channels.values()])
+
+
+def test_a_resampled_channel_is_compared_with_the_model_smoothed_as_its_beats_were(clean_d3):
+    """Beats sampled every h = 5 ms at random phases, each resampled by cubic convolution onto
+    100 phases and averaged (what cvfit import does), smear Q_mi's near-step opening; the cost
+    reads the model through the same kernel, so at the truth the residuals stay within 0.3 % of
+    the channel's range (0.14 %) where the plain model misses the average by 1.9 %, some 16 of
+    the averaged beat's noise SDs."""
+    from cvfit import solve
+    from cvfit.recording import _cubic
+
+    T, h = clean_d3.heart_period, 0.005
+    x0 = np.array([clean_d3.truth.initial_state[s] for s in reg.STATES])
+    p = reg.vector({**clean_d3.truth.parameters})
+    fine = np.arange(0, T, 1e-4)
+    q = np.asarray(solve.beat(jnp.asarray(x0), jnp.asarray(p), jnp.asarray(fine),
+                              solve.SolverOptions(rtol=1e-10, atol=1e-10)).ys)[:, model.OUTPUT_INDEX["Q_mi"]]
+    phi = np.arange(100) / 100
+    rng = np.random.default_rng(0)
+    beats = []
+    for off in rng.uniform(0, h, 400):
+        ts = np.arange(-3 * h, T + 3 * h, h) + off
+        beats.append(_cubic(ts, np.interp(ts % T, fine, q, period=T), phi * T)[0])
+    avg = np.mean(beats, axis=0)
+    rng_q = np.ptp(avg)
+    for resampled, bound in ((h, 0.003), (None, None)):
+        d = clean_d3.model_dump(mode="python")
+        d["channels"]["Q_mi"].update(t=list(phi * T), values=list(avg), resampled_s=resampled)
+        pat = Patient.model_validate(d)
+        pr, _ = B.build_problem(pat, PAPER.model_copy(update={"weights": "range", **TIGHT}))
+        r = np.asarray(jax.jit(P.residuals)(jnp.asarray(B.truth_point(pat, pr)), pr))
+        rq = r[B.channel_slices(pat)["Q_mi"]] * float(pr.scale[list(pat.channels).index("Q_mi")]) / rng_q
+        if bound is not None:
+            assert np.abs(rq).max() < bound, np.abs(rq).max()
+        else:
+            assert np.abs(rq).max() > 0.015, np.abs(rq).max()

@@ -188,3 +188,84 @@ def test_fuzz_patient_files_long(tmp_path_factory, text, weights):
 @given(text=mutated(_CASE))
 def test_fuzz_case_files_long(tmp_path_factory, text):
     _synth(tmp_path_factory, text)
+
+
+def _recording_csv() -> str:
+    """A small recording (pressure and ECG at 250 Hz, 4 beats) as CSV text."""
+    import io
+
+    import numpy as np
+
+    from cvfit.synth import ecg_wave
+
+    t = np.arange(0, 4.2, 0.004)
+    r = 0.1 + np.arange(5) * 1.0
+    p = 90 + 30 * np.clip(np.sin(2 * np.pi * ((t - 0.1) % 1.0) / 0.6), 0, None)
+    e = ecg_wave(t, r, np.ones(5))
+    buf = io.StringIO()
+    buf.write('"t [s]","P_SAT [mmHg]","ECG [mV]"\n')
+    for row in zip(t, p, e):
+        buf.write(",".join(f"{x:.6g}" for x in row) + "\n")
+    return buf.getvalue()
+
+
+_CSV = _recording_csv()
+
+
+@st.composite
+def mutated_csv(draw) -> str:
+    """The recording's text with a cell, a header or a line replaced, removed or cut."""
+    lines = _CSV.splitlines()
+    kind = draw(st.sampled_from(["cell", "header", "drop", "cut", "noise"]))
+    if kind == "header":
+        cols = lines[0].split(",")
+        cols[draw(st.integers(0, 2))] = draw(st.sampled_from(['"t"', '"P_SAT [kPa]"', '"P_SAT [furlong]"', '"X [mmHg]"',
+                                                              '"ECG"', '"P_SAT"', '""', '"t [ms]"', '"P_SAT [mL]"'])
+                                           | NASTY.map(json.dumps))
+        lines[0] = ",".join(cols)
+    elif kind == "cell":
+        i = draw(st.integers(1, len(lines) - 1))
+        cells = lines[i].split(",")
+        cells[draw(st.integers(0, 2))] = draw(st.sampled_from(["", "nan", "x", "1e400", "-1e308", "inf", "0", "'"]))
+        lines[i] = ",".join(cells)
+    elif kind == "drop":
+        i = draw(st.integers(1, len(lines) - 1))
+        del lines[i:i + draw(st.integers(1, 400))]
+    elif kind == "cut":
+        lines = lines[:draw(st.integers(0, len(lines)))]
+    else:
+        i = draw(st.integers(1, len(lines) - 1))
+        lines[i] = draw(NASTY)
+    return "\n".join(lines) + "\n"
+
+
+def _import(tmp_path_factory, text: str):
+    d = tmp_path_factory.mktemp("fuzz")
+    f = d / "rec.csv"
+    f.write_text(text)
+    out = d / "patient.json"
+    r = runner.invoke(app, ["import", str(f), "-o", str(out), "-q"])
+    event(f"import: exit {r.exit_code}")
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.exit_code in (0, 2), (r.exit_code, r.stderr, r.exception)
+    assert "Traceback" not in r.output
+    if r.exit_code == 0:
+        from cvfit.schema import Patient
+
+        Patient.model_validate_json(out.read_text())
+    else:
+        assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+        assert not out.exists()
+
+
+@settings(max_examples=FAST_EXAMPLES, **_SETTINGS)
+@given(text=mutated_csv())
+def test_fuzz_recordings(tmp_path_factory, text):
+    _import(tmp_path_factory, text)
+
+
+@pytest.mark.slow
+@settings(max_examples=SLOW_EXAMPLES // 10, **{**_SETTINGS, "derandomize": False})
+@given(text=mutated_csv())
+def test_fuzz_recordings_long(tmp_path_factory, text):
+    _import(tmp_path_factory, text)

@@ -102,18 +102,64 @@ def stated_noise(patient: Patient, scale) -> np.ndarray | None:
     return np.array([c.noise_sd for c in chans]) / np.asarray(scale)
 
 
+#: A resampled channel's smoothing kernel is integrated on this many nodes per sample interval.
+KERNEL_NODES = 4
+#: The model grid that a resampled channel's smoothing reads: at most this many points a beat, at
+#: least 8 per sample interval (saving 1,600 points costs a sensitivity solve nothing measurable).
+FINE_POINTS = 1600
+
+
+def _catmull_rom(u):
+    """The cubic-convolution (Catmull-Rom) kernel: the weight of a sample u intervals away."""
+    a = np.abs(u)
+    return np.where(a <= 1, 1.5 * a ** 3 - 2.5 * a ** 2 + 1, np.where(a < 2, -0.5 * a ** 3 + 2.5 * a ** 2 - 4 * a + 2, 0.0))
+
+
 def sample_grid(patient: Patient):
-    """The union ``ts`` of the channels' sample times, the (d, n_t) grid of their samples (0 where
-    a channel has none) and the flat positions of the measured entries, channel by channel."""
+    """Where the model is saved and how each sample reads it: ``ts`` (the union of the channels'
+    own times and, for a resampled channel, a fine grid), ``data`` (n,) and ``channel`` (n,)
+    channel by channel, ``taps`` and ``tap_weights`` (n, K) into the flattened (d, len(ts))
+    outputs. A resampled channel's sample at t reads ``int K(u) y(t + u h) du`` (trapezoid on
+    :data:`KERNEL_NODES` nodes per interval h, each node linearly between fine-grid points, the
+    beat periodic)."""
     chans = list(patient.channels.values())
-    ts = np.unique(np.concatenate([c.t for c in chans]))
-    data = np.zeros((len(chans), ts.size))
-    observed = []
+    T = patient.heart_period
+    hs = [c.resampled_s for c in chans if c.resampled_s is not None]
+    fine = np.zeros(0)
+    if hs:
+        n_f = int(min(FINE_POINTS, np.ceil(8 * T / min(hs))))
+        fine = np.arange(n_f) * (T / n_f)
+    ts = np.unique(np.concatenate([fine] + [c.t for c in chans if c.resampled_s is None]))
+    n_t = ts.size
+    u = np.arange(-2 * KERNEL_NODES, 2 * KERNEL_NODES + 1) / KERNEL_NODES
+    ku = _catmull_rom(u) / KERNEL_NODES
+    ku /= ku.sum()
+    rows = []
     for c, ch in enumerate(chans):
-        pos = np.searchsorted(ts, ch.t)
-        data[c, pos] = ch.values
-        observed.append(c * ts.size + pos)
-    return ts, data, np.concatenate(observed)
+        if ch.resampled_s is None:
+            rows += [{c * n_t + int(i): 1.0} for i in np.searchsorted(ts, ch.t)]
+            continue
+        at = np.searchsorted(ts, fine)  # the fine grid's places in ts
+        g = T / fine.size
+        for t in ch.t:
+            x = ((t + u * ch.resampled_s) % T) / g
+            j = np.floor(x).astype(int)
+            f = x - j
+            row: dict[int, float] = {}
+            for jj, ff, kk in zip(j, f, ku):
+                for q, wq in ((jj % fine.size, 1 - ff), ((jj + 1) % fine.size, ff)):
+                    key = c * n_t + int(at[q])
+                    row[key] = row.get(key, 0.0) + kk * wq
+            rows.append(row)
+    K = max(len(r) for r in rows)
+    taps = np.zeros((len(rows), K), dtype=np.int32)
+    weights = np.zeros((len(rows), K))
+    for i, r in enumerate(rows):
+        taps[i, :len(r)] = list(r)
+        weights[i, :len(r)] = list(r.values())
+    data = np.concatenate([ch.values for ch in chans])
+    channel = np.repeat(np.arange(len(chans)), [len(ch.t) for ch in chans])
+    return ts, data, channel, taps, weights
 
 
 def channel_slices(patient: Patient) -> dict[str, slice]:
@@ -159,7 +205,7 @@ def build_problem(patient: Patient, cfg: EstimateConfig) -> tuple[Problem, Initi
     pressures = cfg.initial_pressures()
     weights = resolve_weights(patient, cfg.weights)
     names_ch = list(patient.channels)
-    ts, data, observed = sample_grid(patient)
+    ts, data, channel, taps, tap_weights = sample_grid(patient)
     for n in params:
         if n in patient.known_parameters:
             raise InputError(f"known_parameters.{n}: a known parameter cannot also be estimated")
@@ -214,7 +260,9 @@ def build_problem(patient: Patient, cfg: EstimateConfig) -> tuple[Problem, Initi
         ts=jnp.asarray(ts, dtype=jnp.float64),
         out_index=jnp.asarray([model.OUTPUT_INDEX[n] for n in names_ch], dtype=jnp.int32),
         data=jnp.asarray(data),
-        observed=jnp.asarray(observed, dtype=jnp.int32),
+        channel=jnp.asarray(channel, dtype=jnp.int32),
+        taps=jnp.asarray(taps, dtype=jnp.int32),
+        tap_weights=jnp.asarray(tap_weights),
         scale=jnp.asarray(scale),
         prior_index=jnp.asarray([names.index(v) for v in priors], dtype=jnp.int32),
         prior_mean=jnp.asarray([m for m, _ in priors.values()], dtype=jnp.float64),
@@ -227,7 +275,7 @@ def build_problem(patient: Patient, cfg: EstimateConfig) -> tuple[Problem, Initi
         volumes=vols,
     )
     if pr.n_residuals <= pr.k:
-        raise InputError(f"channels: {observed.size} samples give {pr.n_residuals} residuals for {pr.k} unknowns; "
+        raise InputError(f"channels: {data.size} samples give {pr.n_residuals} residuals for {pr.k} unknowns; "
                          "a fit needs more residuals than unknowns")
     return pr, ic
 

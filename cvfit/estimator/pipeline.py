@@ -13,7 +13,7 @@ from .. import registry as reg
 from ..schema import InputError, Patient
 from ..solve import SolverError
 from . import intervals, refine
-from .build import build_problem, held_parameters, n_anchored, truth_point
+from .build import build_problem, channel_slices, held_parameters, n_anchored, truth_point
 from .config import EstimateConfig
 from .fit import Fitter, Stage
 from .methods import ic_directions
@@ -156,9 +156,10 @@ def _result(patient, config, pr, ic, f: Fitter, Z0, unc, gof, scale, prof, t_all
         timing=Timing(compile_s=compile_s, run_s=total - compile_s, total_s=total,
                       by_stage={"compile": f.compile_s, **by_stage}),
         fit=FitCurves(t=[float(t) for t in np.asarray(pr.ts)],
-                      channels={c: ChannelCurve(t=list(ch.t), measured=list(ch.values),
-                                                fitted=[float(v) for v in ys[np.searchsorted(np.asarray(pr.ts), ch.t),
-                                                                                model.OUTPUT_INDEX[c]]])
-                                for c, ch in patient.channels.items()},
+                      channels={c: ChannelCurve(t=list(ch.t), measured=list(ch.values),  # fitted: as measured
+                                                fitted=[float(v) for v in np.asarray(ch.values) + np.asarray(
+                                                    f.at[1])[sl] * float(pr.scale[i])])
+                                for i, ((c, ch), sl) in enumerate(zip(patient.channels.items(),
+                                                                      channel_slices(patient).values()))},
                       P_lv=[float(v) for v in ys[:, model.OUTPUT_INDEX["P_lv"]]],
                       V_lv=[float(v) for v in ys[:, model.OUTPUT_INDEX["V_lv"]]]))

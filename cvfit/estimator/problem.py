@@ -3,8 +3,11 @@
 **Unknowns.** ``z`` in [0, 1]^k: the estimated parameters, initial pressures, P_SAT(0) and
 initial volumes, min-max scaled by their bounds (eq. 21), ``theta = lb + z (ub - lb)``.
 
-**Residuals** (eq. 19-22). For channel c and each of its own sample times t_i (the model is
-saved on the union of all channels' times), ``(y_c(t_i; theta) - yhat_c(t_i)) / s_c``,
+**Residuals** (eq. 19-22). For channel c and each of its own sample times t_i,
+``(M_c y_c(t_i; theta) - yhat_c(t_i)) / s_c``: ``M_c`` is the model at t_i, or for a channel
+averaged from resampled beats (``resampled_s`` h) the model smoothed as that resampling smooths
+it, ``int K(u) y_c(t_i + u h) du`` with K the cubic-convolution kernel (the model is saved on
+the union of the times these need),
 ``s_c`` the channel's stated noise SD (noise weights: the cost is the chi-square and its
 minimum the maximum-likelihood estimate) or its measured range (range weights: the study's
 eq. 20). A volume measured by a scalar with a stated SD adds ``w (V(0) - scalar)``. Cost = sum
@@ -44,8 +47,10 @@ class Problem(eqx.Module):
     upper: jax.Array
     ts: jax.Array  # (n_t,) sample times: the union of the channels' own
     out_index: jax.Array  # (d,) model output of each channel
-    data: jax.Array  # (d, n_t): channel c's samples at its own times, 0 elsewhere
-    observed: jax.Array  # (n,) the measured entries of the flattened (d, n_t) grid, channel by channel
+    data: jax.Array  # (n,) every channel's samples, channel by channel
+    channel: jax.Array  # (n,) each sample's channel
+    taps: jax.Array  # (n, K) each sample's model points in the flattened (d, n_t) outputs, channel-major
+    tap_weights: jax.Array  # (n, K) their weights (one 1 for a sample compared with the model at its time)
     scale: jax.Array  # (d,) divisor of each channel's residuals (noise SD or range)
     prior_index: jax.Array  # (m,) unknowns measured by a scalar
     prior_mean: jax.Array  # (m,)
@@ -63,7 +68,7 @@ class Problem(eqx.Module):
 
     @property
     def n_residuals(self) -> int:
-        return int(self.observed.shape[0] + self.prior_index.shape[0])
+        return int(self.data.shape[0] + self.prior_index.shape[0])
 
     @property
     def weights(self) -> str:
@@ -79,8 +84,9 @@ def range_weighted(pr: Problem) -> Problem:
     residual keeps its weight relative to the channels' noise."""
     if pr.weights == "range":
         return pr
-    seen = jnp.zeros(pr.data.size, bool).at[pr.observed].set(True).reshape(pr.data.shape)
-    rng = jnp.max(jnp.where(seen, pr.data, -jnp.inf), axis=1) - jnp.min(jnp.where(seen, pr.data, jnp.inf), axis=1)
+    d = pr.out_index.shape[0]
+    rng = (jax.ops.segment_max(pr.data, pr.channel, num_segments=d)
+           - jax.ops.segment_min(pr.data, pr.channel, num_segments=d))
     sigma = jnp.sqrt(jnp.mean((pr.scale / rng) ** 2))  # the channels' noise SDs in range units, RMS
     return dataclasses.replace(pr, scale=rng, noise_weighted=jnp.asarray(False),
                                prior_weight=pr.prior_weight * sigma)
@@ -101,10 +107,16 @@ def point(z, pr: Problem, x_base=None):
     return p, x0
 
 
+def measured(flat, pr: Problem):
+    """The model as each sample measures it: ``flat`` (d n_t, ...) channel-major -> (n, ...)."""
+    w = pr.tap_weights.reshape(pr.tap_weights.shape + (1,) * (flat.ndim - 1))
+    return jnp.sum(w * flat[pr.taps], axis=1)
+
+
 def _scaled(ys, pr: Problem, z):
-    sim = ys[:, pr.out_index].T  # (d, n_t)
+    sim = measured(ys[:, pr.out_index].T.ravel(), pr)
     prior = pr.prior_weight * (pr.theta(z)[pr.prior_index] - pr.prior_mean)
-    return jnp.concatenate([((sim - pr.data) / pr.scale[:, None]).ravel()[pr.observed], prior])
+    return jnp.concatenate([(sim - pr.data) / pr.scale[pr.channel], prior])
 
 
 def _ok(result, r):
@@ -126,7 +138,7 @@ def jacobians(z, pr: Problem, ic_dirs):
     DP = jnp.concatenate([dp, jnp.zeros((m, pr.p_base.shape[0]))])
     sr = solve.beat_sensitivities(x0, p, DX0, DP, pr.ts, pr.opts)
     r = _ok(sr.result, _scaled(sr.ys, pr, z))
-    J = (sr.dys[:, :, pr.out_index] / pr.scale).transpose(2, 0, 1).reshape(-1, k + m)[pr.observed]
+    J = measured(sr.dys[:, :, pr.out_index].transpose(2, 0, 1).reshape(-1, k + m), pr) / pr.scale[pr.channel][:, None]
     n_pr = pr.prior_index.shape[0]
     Jp = jnp.zeros((n_pr, k)).at[jnp.arange(n_pr), pr.prior_index].set(1.0)
     Jp = Jp * (pr.prior_weight * (pr.upper - pr.lower)[pr.prior_index])[:, None]
