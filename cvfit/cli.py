@@ -162,6 +162,13 @@ def entry() -> None:
             print(f"error: internal error: {e.__class__.__name__}: {e} (please report it; CVFIT_DEBUG=1 shows where)",
                   file=sys.stderr)
             code = 1
+    import signal
+
+    # the work is done and written; the interpreter's teardown (Dask's threads and atexit hooks
+    # take a second) restores a signal's default action, which would kill the process with no
+    # line and exit -2: ignored from here, a late signal lets it end as it would
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
     sys.exit(code if isinstance(code, int) else 0)
 
 

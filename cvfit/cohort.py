@@ -193,20 +193,15 @@ def start_client(scheduler: str | None, workers: int | None):
 
 
 def quiet_resource_tracker() -> None:
-    """Start multiprocessing's resource tracker, if it is not running, without its leak warning.
-    Workers stopped by an interrupt leave it their semaphores, which it unlinks; the warning would
-    be a second line on stderr after "interrupted" (one run in three killed while fitting)."""
-    from multiprocessing import resource_tracker
-
-    old = os.environ.get("PYTHONWARNINGS")
-    os.environ["PYTHONWARNINGS"] = ",".join(filter(None, [old, "ignore:resource_tracker:UserWarning"]))
-    try:
-        resource_tracker.ensure_running()
-    finally:
-        if old is None:
-            del os.environ["PYTHONWARNINGS"]
-        else:
-            os.environ["PYTHONWARNINGS"] = old
+    """Keep multiprocessing's resource tracker, which this process's first worker starts, from
+    warning of leaked semaphores: workers stopped by an interrupt leave it theirs, which it unlinks,
+    and the warning would be a second line on stderr after "interrupted" (one run in three killed
+    while fitting). Through the environment it inherits: starting the tracker here instead let a
+    SIGINT kill the process outright (exit -2, no line) in 3 of 8 runs."""
+    rule = "ignore:resource_tracker:UserWarning"
+    old = os.environ.get("PYTHONWARNINGS", "")
+    if rule not in old.split(","):
+        os.environ["PYTHONWARNINGS"] = ",".join(filter(None, [old, rule]))
 
 
 class _signals_deferred:

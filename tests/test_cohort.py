@@ -199,4 +199,3 @@ def test_the_resource_tracker_does_not_warn_of_what_it_cleans_up(quiet):
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
     assert p.returncode == 0, p.stderr
     assert ("leaked semaphore" in p.stderr) is not quiet, p.stderr
-    assert "PYTHONWARNINGS" not in os.environ

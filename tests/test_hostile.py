@@ -332,3 +332,18 @@ def test_a_truth_of_zero_has_no_ape(tmp_path, d2):
     assert re.search(r"\(APE [0-9.]+ %, - %; MAPE [0-9.]+ %\)", r.stderr), r.stderr
     row = next(x for x in json.loads(out.read_text())["parameters"] if x["name"] == "E_lv_d")
     assert row["truth"] == 0.0 and row["ape_percent"] is None
+
+
+def test_a_signal_during_the_teardown_is_ignored():
+    """After the work is written the interpreter's teardown resets a handled signal to its default
+    action, which killed a finished cohort with exit -2 and no line (5 of 10 runs signalled at
+    11 s); the command now ignores SIGINT and SIGTERM from then on."""
+    code = ("import atexit, signal, sys\n"
+            "atexit.register(lambda: print(signal.getsignal(signal.SIGINT) is signal.SIG_IGN,"
+            " signal.getsignal(signal.SIGTERM) is signal.SIG_IGN))\n"
+            "sys.argv = ['cvfit', '--version']\n"
+            "from cvfit.__main__ import main\n"
+            "main()\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split()[-2:] == ["True", "True"], p.stdout
