@@ -17,7 +17,9 @@ averaged over the accepted beats, placed at ``t = phi T``, T the median accepted
 with the most accepted beats. The noise SD from the scatter about the mean: its median absolute
 value (robust to the few samples at a valve's near-step opening, which resampling smears),
 corrected for the interpolation's weights; the phases where the beats disagree beyond it
-(:data:`DISAGREE_P`) are left out.
+(:data:`DISAGREE_P`) are left out. Each averaged channel states the sample interval it was
+resampled from (``resampled_s``), through which the fit smooths the model as the averaging
+smoothed the data.
 """
 
 from __future__ import annotations
@@ -517,8 +519,7 @@ def import_recordings(paths: list[str | Path], cfg: ImportConfig | None = None) 
     for s in signals:
         for n in s.channels:
             if n in seen:
-                raise InputError(f"{s.source}: {n}: recorded in {seen[n]} too; keep one (--map {n}=- drops it "
-                                 "from every file, so split the file instead)")
+                raise InputError(f"{s.source}: {n}: recorded in {seen[n]} too; keep it in one file")
             seen[n] = s.source
     per_file = [select(s, beat_onsets(s, cfg), cfg) for s in signals]
     for fb in per_file:
@@ -549,7 +550,7 @@ def import_recordings(paths: list[str | Path], cfg: ImportConfig | None = None) 
             rate_hz=round(float(1.0 / np.median(np.diff(fb.signals.t))), 6), beats_found=int(fb.rr.size), beats_used=k,
             rejected_rr=fb.rejected_rr, rejected_shape=fb.rejected_shape,
             heart_period_s=float(np.median(fb.rr[fb.accepted])), alignment=fb.beats.how,
-            timing_sd_s=float(fb.beats.timing_sd / np.sqrt(k))))
+            timing_sd_s=float(fb.beats.timing_sd / (np.sqrt(k) if fb.beats.how.startswith(ECG) else 1.0))))
     if cfg.cuff is not None:
         if "P_SAT" not in channels:
             raise InputError("--cuff: no P_SAT channel to calibrate")

@@ -112,6 +112,9 @@ def test_no_ecg_upstroke_landmark(tmp_path):
     err = np.abs(b.onsets[:n] - truth[k:k + n])
     assert n >= 7 and err.max() < 0.012 and err.mean() < 0.005, err
     assert b.how == "P_SAT upstroke foot - 0.104 s" and b.timing_sd == R.LANDMARK_TIMING_SD
+    R.write_csv(tmp_path / "p.csv", t, {"P_SAT": cols["P_SAT"]})
+    f = R.import_recordings([tmp_path / "p.csv"]).recording.files[0]
+    assert f.timing_sd_s == R.LANDMARK_TIMING_SD  # a common offset: averaging beats does not shrink it
 
 
 def test_a_step_smeared_by_resampling_is_left_out():
