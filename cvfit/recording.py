@@ -611,9 +611,11 @@ def write_wfdb(path: Path, t: np.ndarray, cols: dict) -> None:
     tmp = tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.")
     with _signals.temporary(tmp):
         try:
-            wfdb.wrsamp(path.name, fs=fs, units=[u for u, _ in cols.values()], sig_name=list(cols),
-                        p_signal=np.column_stack([np.asarray(v, float) for _, v in cols.values()]),
-                        fmt=["16"] * len(cols), write_dir=tmp)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                wfdb.wrsamp(path.name, fs=fs, units=[u for u, _ in cols.values()], sig_name=list(cols),
+                            p_signal=np.column_stack([np.asarray(v, float) for _, v in cols.values()]),
+                            fmt=["16"] * len(cols), write_dir=tmp)
             for ext in (".dat", ".hea"):  # the header last: a record is read through it
                 os.replace(Path(tmp) / f"{path.name}{ext}", path.with_suffix(ext))
         finally:
