@@ -146,7 +146,7 @@ def convert(values: np.ndarray, unit: str, to: str, where: str) -> np.ndarray:
         raise InputError(f"{where}: unknown unit {unit!r}") from None
 
 
-def _read_csv(path: Path) -> tuple[np.ndarray, str, list[tuple[str, str | None, np.ndarray]]]:
+def _read_csv(path, name: str) -> tuple[np.ndarray, str, list[tuple[str, str | None, np.ndarray]]]:
     import pyarrow as pa
     import pyarrow.compute as pc
     import pyarrow.csv as pacsv
@@ -154,19 +154,19 @@ def _read_csv(path: Path) -> tuple[np.ndarray, str, list[tuple[str, str | None, 
     try:
         table = pacsv.read_csv(path, parse_options=pacsv.ParseOptions(newlines_in_values=False))
     except (pa.ArrowInvalid, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: not a CSV table ({str(e).splitlines()[0]})") from None
+        raise InputError(f"{name}: not a CSV table ({str(e).splitlines()[0]})") from None
     cols = []
-    for name, col in zip(table.column_names, table.columns):
-        m = _HEADER.match(name)
+    for head, col in zip(table.column_names, table.columns):
+        m = _HEADER.match(head)
         if m is None:
-            raise InputError(f"{path}: column header {name!r} is not 'NAME' or 'NAME [unit]'")
+            raise InputError(f"{name}: column header {head!r} is not 'NAME' or 'NAME [unit]'")
         try:
             x = pc.fill_null(col.cast(pa.float64()), float("nan")).to_numpy()
         except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
-            raise InputError(f"{path}: column {m['name']}: not numbers") from None
+            raise InputError(f"{name}: column {m['name']}: not numbers") from None
         cols.append((m["name"], m["unit"], x))
     if not cols or cols[0][0].lower() not in _TIME_NAMES:
-        raise InputError(f"{path}: the first column must be the time (t or time, in s unless its header says)")
+        raise InputError(f"{name}: the first column must be the time (t or time, in s unless its header says)")
     name, unit, t = cols[0]
     return convert(t, unit or "s", "s", f"{path}: column {name}"), name, cols[1:]
 
@@ -192,26 +192,38 @@ def _read_wfdb(path: Path) -> tuple[np.ndarray, str, list[tuple[str, str | None,
 
 
 def read(path: str | Path, cfg: ImportConfig) -> Signals:
-    """One recording file (``.csv``, or a WFDB record: ``.hea``, ``.dat`` or its name)."""
+    """One recording file (``.csv``, ``-`` for CSV on standard input, or a WFDB record: ``.hea``,
+    ``.dat`` or its name)."""
+    if str(path) == "-":
+        import io
+        import sys
+
+        t, tname, cols = _read_csv(io.BytesIO(sys.stdin.buffer.read()), "<stdin>")
+        return _signals_of("<stdin>", t, tname, cols, cfg)
     path = Path(path)
     if path.suffix.lower() == ".csv":
-        t, tname, cols = _read_csv(path)
+        t, tname, cols = _read_csv(path, str(path))
     elif path.suffix in (".hea", ".dat") or path.with_suffix(".hea").exists():
         t, tname, cols = _read_wfdb(path)
     else:
         raise InputError(f"{path}: not a .csv file or a WFDB record (.hea)")
+    return _signals_of(str(path), t, tname, cols, cfg)
+
+
+def _signals_of(source: str, t, tname: str, cols, cfg: ImportConfig) -> Signals:
+    """The columns read from ``source`` as cvfit channels in their units, and the ECG."""
     if t.size < 2 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
-        raise InputError(f"{path}: column {tname}: the times must be numbers, strictly increasing")
+        raise InputError(f"{source}: column {tname}: the times must be numbers, strictly increasing")
     channels, ecg = {}, None
     for raw, unit, x in cols:
-        name = cfg.rename.get(raw, raw)
-        where = f"{path}: {name}"
-        if name == "-":
+        chan = cfg.rename.get(raw, raw)
+        where = f"{source}: {chan}"
+        if chan == "-":
             continue
-        if name != ECG and name not in CHANNEL_UNITS:
-            raise InputError(f"{path}: column {raw!r} is not a cvfit channel ({', '.join(CHANNEL_UNITS)}) or {ECG}; "
+        if chan != ECG and chan not in CHANNEL_UNITS:
+            raise InputError(f"{source}: column {raw!r} is not a cvfit channel ({', '.join(CHANNEL_UNITS)}) or {ECG}; "
                              f"rename it (--map {raw}=NAME) or drop it (--map {raw}=-)")
-        if name in channels or (name == ECG and ecg is not None):
+        if chan in channels or (chan == ECG and ecg is not None):
             raise InputError(f"{where}: recorded twice in one file")
         bad = ~np.isfinite(x)
         if bad.any():
@@ -220,16 +232,16 @@ def read(path: str | Path, cfg: ImportConfig) -> Signals:
                              "cut the recording to a stretch without gaps")
         if np.ptp(x) == 0:
             raise InputError(f"{where}: a flat line (every sample {x[0]:g}): no signal")
-        if name == ECG:
+        if chan == ECG:
             ecg = x
             continue
         unit = cfg.units.get(raw, unit)
         if not unit:
             raise InputError(f"{where}: no unit (give it in the header, '{raw} [unit]', or by --unit {raw}=UNIT)")
-        channels[name] = convert(x, unit, CHANNEL_UNITS[name], where)
+        channels[chan] = convert(x, unit, CHANNEL_UNITS[chan], where)
     if not channels:
-        raise InputError(f"{path}: no cvfit channel in the file")
-    return Signals(str(path), t, channels, ecg)
+        raise InputError(f"{source}: no cvfit channel in the file")
+    return Signals(source, t, channels, ecg)
 
 
 # -- beats --------------------------------------------------------------------------------------
@@ -567,7 +579,7 @@ def import_recordings(paths: list[str | Path], cfg: ImportConfig | None = None) 
     _apply_noise_specs(channels, how, cfg)
     sc, sd = _scalars(cfg)
     order = [n for n in CHANNEL_UNITS if n in channels]
-    pid = cfg.id or Path(str(paths[0])).stem
+    pid = cfg.id or ("stdin" if str(paths[0]) == "-" else Path(str(paths[0])).stem)
     try:
         return Patient(format=PATIENT_FORMAT, id=pid, heart_period=T,
                        channels={n: {k: v for k, v in channels[n].items() if v is not None} for n in order},
@@ -625,9 +637,13 @@ def write_wfdb(path: Path, t: np.ndarray, cols: dict) -> None:
 def recording_files(sources: list[str]) -> list[str]:
     """Files and directories (every ``.csv`` and ``.hea`` in one, by name) as recording files."""
     out = []
+    if sources.count("-") > 1:
+        raise InputError("FILES: - (standard input) can be given once")
     for s in sources:
         p = Path(s)
-        if p.is_dir():
+        if s == "-":
+            out.append(s)
+        elif p.is_dir():
             found = sorted(str(f) for f in p.iterdir() if f.suffix in (".csv", ".hea") and not f.name.startswith("."))
             if not found:
                 raise InputError(f"{s}: no .csv or .hea recording in the directory")

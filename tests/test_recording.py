@@ -288,3 +288,15 @@ def test_imported_recordings_estimate_to_2_percent(tmp_path, case, dataset, T, f
     for n in ("E_lv_s", "E_lv_d"):
         assert res.elastances[n] == pytest.approx(truth.parameters[n], rel=0.02), (n, res.elastances[n])
     assert res.goodness_of_fit is not None
+
+
+def test_a_csv_recording_on_stdin(d2rec, tmp_path):
+    """``-`` reads one CSV recording from standard input (a pipe), named <stdin> in messages."""
+    R.write_csv(tmp_path / "p.csv", *d2rec["pressure"])
+    text = (tmp_path / "p.csv").read_text()
+    r = runner.invoke(app, ["import", "-", "-q", "--id", "piped"], input=text)
+    assert r.exit_code == 0, (r.stderr, r.exception)
+    p = json.loads(r.stdout)
+    assert p["id"] == "piped" and p["recording"]["files"][0]["file"] == "<stdin>"
+    r = runner.invoke(app, ["import", "-", "-q"], input=text.replace("P_SAT [mmHg]", "P_SAT [mL]"))
+    assert r.exit_code == 2 and r.stderr.strip() == "error: <stdin>: P_SAT: unit 'mL' cannot be converted to 'mmHg'"
