@@ -562,7 +562,7 @@ def import_config(id: str | None, rename, units, scalars, noise_sd, cuff: str | 
 
 @app.command("import")
 def import_(
-    files: Annotated[list[str], typer.Argument(help="Recordings, one per modality: CSV (t [s], NAME [unit] columns; - reads one from stdin), WFDB records (.hea), or directories of them.")],
+    files: Annotated[list[str], typer.Argument(help="Recordings, one per modality: CSV (t \\[s], NAME \\[unit] columns; - reads one from stdin), WFDB records (.hea), or directories of them.")],
     out: Annotated[str, typer.Option("--out", "-o", help="Output patient file, or - for stdout.")] = "-",
     id: Annotated[Optional[str], typer.Option("--id", help="Patient id (default: the first file's name).")] = None,
     rename: Annotated[Optional[list[str]], typer.Option("--map", help="COLUMN=CHANNEL: a column's cvfit channel (P_SAT, Q_ao, V_lv, ..., ECG); COLUMN=- drops it. Repeatable.")] = None,
