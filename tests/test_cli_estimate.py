@@ -49,6 +49,9 @@ BAD_PATIENTS = [
     (lambda d: d.update(extra=1), "extra: Extra inputs are not permitted"),
     (lambda d: d["channels"]["Q_ao"].update(t=[x + 0.02 for x in d["channels"]["Q_ao"]["t"]]),
      "channels.Q_ao.t: last sample 1.01 s is not inside one heart period"),
+    (lambda d: d["channels"]["Q_ao"].update(resampled_s=0.5),
+     "channels.Q_ao.resampled_s: 0.5 s is more than an eighth of the 1 s beat"),
+    (lambda d: d["channels"]["Q_ao"].update(resampled_s=-0.005), "resampled_s: Input should be greater than 0"),
     (lambda d: d["channels"]["Q_mi"].update(values=[40.0] * len(d["channels"]["Q_mi"]["values"])),
      "channels.Q_mi.values: constant channel (max = min) cannot be min-max scaled"),
 ]
