@@ -38,7 +38,7 @@ class InitialState(NamedTuple):
 def initial_state(patient: Patient, flows: str = "quasi-steady") -> InitialState:
     """Initial conditions from the measurements (sec. 2.2.2), a channel's value at t = 0 being
     :func:`value_at_0`: chamber volumes from their channel, else the end-diastolic scalar;
-    P_AS = P_SAT = the arterial pressure at t = 0; Q_AS, Q_PS the first semilunar valve flow sample, else 0 (closed at
+    P_AS = P_SAT = the arterial pressure; Q_AS, Q_PS the semilunar valve flows, else 0 (closed at
     end-diastole); Q_SAT, Q_PAT quasi-steady at the unknowns, or (``paper``) SV / T; the venous
     and pulmonary pressures start at eq. 29's values."""
     ch, sc, T = patient.channels, patient.scalars, patient.heart_period
