@@ -48,6 +48,9 @@ SHAPE_FACTOR = 3.0
 #: The shortest RR interval an R-peak search admits [s] (200 beats per minute).
 MIN_RR = 0.3
 ECG = "ECG"
+#: A recorded sample beyond this magnitude, in any unit, is an entry error (the patient file's
+#: limits then judge the averaged beat in the channel's unit).
+MAX_MAGNITUDE = 1e6
 _HEADER = re.compile(r"^\s*(?P<name>[^\[\]()]+?)\s*(?:[\[(](?P<unit>[^\[\]()]*)[\])])?\s*$")
 _TIME_NAMES = ("t", "time")
 #: Units written the WFDB or spreadsheet way that pint spells otherwise.
@@ -230,6 +233,10 @@ def _signals_of(source: str, t, tname: str, cols, cfg: ImportConfig) -> Signals:
             i = np.flatnonzero(bad)
             raise InputError(f"{where}: {i.size} samples are not numbers (t = {t[i[0]]:.3f}-{t[i[-1]]:.3f} s); "
                              "cut the recording to a stretch without gaps")
+        big = np.abs(x) > MAX_MAGNITUDE
+        if big.any():
+            raise InputError(f"{where}: a sample of {x[np.argmax(big)]:g} at t = {t[np.argmax(big)]:.3f} s is no "
+                             "measurement")
         if np.ptp(x) == 0:
             raise InputError(f"{where}: a flat line (every sample {x[0]:g}): no signal")
         if chan == ECG:

@@ -206,12 +206,18 @@ def _flat(t, c):
     return t, c
 
 
+def _huge(t, c):
+    c["ECG"][1][100] = -1e308
+    return t, c
+
+
 BAD = [
     ("no beat", lambda rec: _csv("p.csv", *_with(rec, "pressure", lambda t, c: (t[:200], {k: (u, v[:200]) for k, (u, v) in c.items()}))),
      (), "p.csv: ECG: no beat found (1 R peak; two delimit a beat)"),
     ("min beats", lambda rec: _csv("p.csv", *rec["pressure"]), ("--min-beats", "20"), "p.csv: ECG: 8 beats accepted, --min-beats asks for 20"),
     ("nan gap", lambda rec: _csv("p.csv", *_with(rec, "pressure", _nan)), (), "p.csv: P_SAT: 20 samples are not numbers (t = 0.400-0.476 s)"),
     ("flat", lambda rec: _csv("p.csv", *_with(rec, "pressure", _flat)), (), "p.csv: P_SAT: a flat line (every sample 90)"),
+    ("huge", lambda rec: _csv("p.csv", *_with(rec, "pressure", _huge)), (), "p.csv: ECG: a sample of -1e+308 at t = 0.400 s is no"),
     ("unknown unit", lambda rec: _csv("p.csv", *_with(rec, "pressure", lambda t, c: (t, {**c, "P_SAT": ("mmHgg", c["P_SAT"][1])}))),
      (), "p.csv: P_SAT: unknown unit 'mmHgg'"),
     ("wrong unit", lambda rec: _csv("p.csv", *_with(rec, "pressure", lambda t, c: (t, {**c, "P_SAT": ("mL", c["P_SAT"][1])}))),
