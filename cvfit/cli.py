@@ -320,13 +320,17 @@ def estimate_config(**options) -> "EstimateConfig":
     try:
         return EstimateConfig(**options)
     except ValidationError as e:
-        err = e.errors()[0]
-        field = str(err["loc"][0]) if err["loc"] else ""
-        msg = err["msg"].removeprefix("Value error, ")
-        if not field:  # a cross-field rule names its field itself ("seed: ...")
-            field, _, msg = msg.partition(": ")
-        flag = _FLAGS.get(field, "--" + field.replace("_", "-"))
-        raise InputError(f"{flag}: {msg}") from None
+        raise _option_error(e, _FLAGS) from None
+
+
+def _option_error(e, flags: dict[str, str]) -> InputError:
+    """A config model's first validation error as an InputError naming the CLI flag."""
+    err = e.errors()[0]
+    field = str(err["loc"][0]) if err["loc"] else ""
+    msg = err["msg"].removeprefix("Value error, ")
+    if not field:  # a cross-field rule names its field itself ("seed: ...")
+        field, _, msg = msg.partition(": ")
+    return InputError(f"{flags.get(field, '--' + field.replace('_', '-'))}: {msg}")
 
 
 def run_batch(sources: list[str], config, out: str, scheduler: str | None = None, workers: int | None = None,
@@ -554,10 +558,7 @@ def import_config(id: str | None, rename, units, scalars, noise_sd, cuff: str | 
         return ImportConfig(id=id, rename=_pairs(rename, "--map"), units=_pairs(units, "--unit"), scalars=sc,
                             noise_sd=_pairs(noise_sd, "--noise-sd"), cuff=cf, **options)
     except ValidationError as e:
-        err = e.errors()[0]
-        field = str(err["loc"][0]) if err["loc"] else ""
-        msg = err["msg"].removeprefix("Value error, ")
-        raise InputError(f"{flags.get(field, '--' + field.replace('_', '-'))}: {msg}") from None
+        raise _option_error(e, flags) from None
 
 
 @app.command("import")

@@ -72,7 +72,7 @@ class ImportConfig(BaseModel):
     cuff: tuple[float, float] | None = Field(default=None, description="cuff (systolic, diastolic) mmHg: P_SAT rescaled")
     samples_per_beat: int = Field(default=100, ge=10, le=1000)
     max_rate_difference: float = Field(default=0.15, gt=0, lt=1, description="largest share by which a file's "
-                                       "heart period may differ from the recordings' (median RR)")
+                                       "median RR may differ from that of the file with the most beats")
     min_beats: int = Field(default=1, ge=1, description="accepted beats each multi-beat file must have")
     ecg_delay: float = Field(default=0.0, ge=0, le=0.2, description="R peak to onset of systole [s]")
 
@@ -102,9 +102,11 @@ class Signals(NamedTuple):
 
 
 class Beats(NamedTuple):
-    """Where one file's beats start: ``onsets`` (k + 1,) delimit k beats; ``how`` says by what."""
+    """Where one file's beats start: ``onsets`` (k + 1,) delimit k beats, found in channel ``mark``;
+    ``how`` says by what; ``timing_sd`` is one beat's (ECG) or the whole file's (landmark, gating)."""
 
     onsets: np.ndarray
+    mark: str
     how: str
     timing_sd: float
     gated: bool
@@ -366,7 +368,7 @@ def beat_onsets(s: Signals, cfg: ImportConfig) -> Beats:
         r = r_peaks(s.ecg, s.t)
         if r.size < 2:
             raise InputError(f"{s.source}: {ECG}: no beat found ({r.size} R peak{'s' * (r.size != 1)}; two delimit a beat)")
-        return Beats(r + cfg.ecg_delay, f"ECG R peaks + {cfg.ecg_delay:g} s", r_peak_sd(s.ecg, s.t, r), False)
+        return Beats(r + cfg.ecg_delay, ECG, f"ECG R peaks + {cfg.ecg_delay:g} s", r_peak_sd(s.ecg, s.t, r), False)
     for name in ("P_SAT", "Q_ao"):
         if name in s.channels:
             feet = upstroke_feet(s.channels[name], s.t) - PRE_EJECTION[name]
@@ -374,12 +376,12 @@ def beat_onsets(s: Signals, cfg: ImportConfig) -> Beats:
             if feet.size < 2:
                 raise InputError(f"{s.source}: {name}: no beat found (no ECG column; {feet.size} systolic upstroke"
                                  f"{'s' * (feet.size != 1)} inside the recording, two delimit a beat)")
-            return Beats(feet, f"{name} upstroke foot - {PRE_EJECTION[name]:g} s", LANDMARK_TIMING_SD, False)
+            return Beats(feet, name, f"{name} upstroke foot - {PRE_EJECTION[name]:g} s", LANDMARK_TIMING_SD, False)
     dt = float(np.median(np.diff(s.t)))
     if s.t[0] > 0.5 * dt:
         raise InputError(f"{s.source}: no ECG and no P_SAT or Q_ao: read as one ECG-gated beat, which must start "
                          f"at its R wave (t = 0), not at t = {s.t[0]:g} s")
-    return Beats(np.array([0.0, s.t[-1] + dt]), "the gating (one ECG-gated beat)", 0.0, True)
+    return Beats(np.array([0.0, s.t[-1] + dt]), next(iter(s.channels)), "the gating (one ECG-gated beat)", 0.0, True)
 
 
 def _cubic(t: np.ndarray, y: np.ndarray, tau: np.ndarray):
@@ -544,17 +546,17 @@ def import_recordings(paths: list[str | Path], cfg: ImportConfig | None = None) 
     for fb in per_file:
         n_ok = int(fb.accepted.sum())
         if n_ok == 0:
-            raise InputError(f"{fb.signals.source}: {fb.beats.how.split()[0]}: no beat accepted "
+            raise InputError(f"{fb.signals.source}: {fb.beats.mark}: no beat accepted "
                              f"({fb.rr.size} found, {fb.rejected_rr} ectopic, {fb.rejected_shape} outliers)")
         if not fb.beats.gated and n_ok < cfg.min_beats:
-            raise InputError(f"{fb.signals.source}: {fb.beats.how.split()[0]}: {n_ok} beat{'s' * (n_ok != 1)} accepted, "
+            raise InputError(f"{fb.signals.source}: {fb.beats.mark}: {n_ok} beat{'s' * (n_ok != 1)} accepted, "
                              f"--min-beats asks for {cfg.min_beats}")
     ref = max(per_file, key=lambda fb: (not fb.beats.gated, int(fb.accepted.sum())))
     T = float(np.median(ref.rr[ref.accepted]))
     for fb in per_file:
         hp = float(np.median(fb.rr[fb.accepted]))
         if abs(hp / T - 1) > cfg.max_rate_difference:
-            raise InputError(f"{fb.signals.source}: {fb.beats.how.split()[0]}: heart period {hp:.3g} s is "
+            raise InputError(f"{fb.signals.source}: {fb.beats.mark}: heart period {hp:.3g} s is "
                              f"{100 * abs(hp / T - 1):.0f} % off {Path(ref.signals.source).name}'s {T:.3g} s (more than "
                              f"--max-rate-difference {cfg.max_rate_difference:g})")
     channels, how, sample_sd, files = {}, {}, {}, []
@@ -569,7 +571,7 @@ def import_recordings(paths: list[str | Path], cfg: ImportConfig | None = None) 
             rate_hz=round(float(1.0 / np.median(np.diff(fb.signals.t))), 6), beats_found=int(fb.rr.size), beats_used=k,
             rejected_rr=fb.rejected_rr, rejected_shape=fb.rejected_shape,
             heart_period_s=float(np.median(fb.rr[fb.accepted])), alignment=fb.beats.how,
-            timing_sd_s=float(fb.beats.timing_sd / (np.sqrt(k) if fb.beats.how.startswith(ECG) else 1.0))))
+            timing_sd_s=float(fb.beats.timing_sd / (np.sqrt(k) if fb.beats.mark == ECG else 1.0))))
     if cfg.cuff is not None:
         if "P_SAT" not in channels:
             raise InputError("--cuff: no P_SAT channel to calibrate")

@@ -306,3 +306,12 @@ def test_a_csv_recording_on_stdin(d2rec, tmp_path):
     assert p["id"] == "piped" and p["recording"]["files"][0]["file"] == "<stdin>"
     r = runner.invoke(app, ["import", "-", "-q"], input=text.replace("P_SAT [mmHg]", "P_SAT [mL]"))
     assert r.exit_code == 2 and r.stderr.strip() == "error: <stdin>: P_SAT: unit 'mL' cannot be converted to 'mmHg'"
+
+
+def test_a_gated_file_at_another_heart_rate_names_its_channel(tmp_path, d2rec):
+    """A gated beat whose length is far off the recordings' heart period: the line names the
+    file and its channel, not a word of how its beats were found."""
+    R.write_csv(tmp_path / "p.csv", *d2rec["pressure"])
+    t = np.arange(25) * 0.06  # 25 frames over 1.5 s
+    R.write_csv(tmp_path / "v.csv", t, {"V_lv": ("mL", 120 - 40 * np.sin(np.pi * t / 1.5))})
+    _bad(tmp_path, d2rec, lambda d, rec: [str(d / "p.csv"), str(d / "v.csv")], (), "v.csv: V_lv: heart period 1.5")

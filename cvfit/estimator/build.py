@@ -131,6 +131,7 @@ def sample_grid(patient: Patient):
         fine = np.arange(n_f) * (T / n_f)
     ts = np.unique(np.concatenate([fine] + [c.t for c in chans if c.resampled_s is None]))
     n_t = ts.size
+    at = np.searchsorted(ts, fine)  # the fine grid's places in ts
     u = np.arange(-2 * KERNEL_NODES, 2 * KERNEL_NODES + 1) / KERNEL_NODES
     ku = _catmull_rom(u) / KERNEL_NODES
     ku /= ku.sum()
@@ -139,7 +140,6 @@ def sample_grid(patient: Patient):
         if ch.resampled_s is None:
             rows += [{c * n_t + int(i): 1.0} for i in np.searchsorted(ts, ch.t)]
             continue
-        at = np.searchsorted(ts, fine)  # the fine grid's places in ts
         g = T / fine.size
         for t in ch.t:
             x = ((t + u * ch.resampled_s) % T) / g
