@@ -208,13 +208,21 @@ class Patient(_Strict):
 
     @field_validator("scalars", "scalar_noise_sd")
     @classmethod
-    def _scalars(cls, v: dict[str, float]):
-        """Known scalar names, finite positive values (for the values and their SDs alike)."""
+    def _scalars(cls, v: dict[str, float], info):
+        """Known scalar names; values positive and admissible for their unit; an SD between
+        MIN_NOISE_SHARE of the unit's admissible span and the whole span (as for channels)."""
         for name, val in v.items():
             if name not in SCALARS:
                 raise ValueError(f"unknown scalar {name!r}; known: {', '.join(SCALARS)}")
             if not math.isfinite(val) or val <= 0:
                 raise ValueError(f"{name} must be a finite positive number, got {val}")
+            unit = SCALARS[name][0]
+            lo, hi = VALUE_LIMITS[unit]
+            if info.field_name == "scalars" and val > hi:
+                raise ValueError(f"{name}: {val:g} {unit} is outside [{lo:g}, {hi:g}] {unit}")
+            if info.field_name == "scalar_noise_sd" and not MIN_NOISE_SHARE * (hi - lo) <= val <= hi - lo:
+                raise ValueError(f"{name}: {val:g} {unit} is outside [{MIN_NOISE_SHARE * (hi - lo):g}, {hi - lo:g}] "
+                                 f"{unit} ({MIN_NOISE_SHARE:g} of the admissible span to all of it)")
         return v
 
     @field_validator("known_parameters")

@@ -59,6 +59,9 @@ PATIENTS = [
     (_set(("channels", "Q_ao", "noise_sd"), 1e-300), "channels.Q_ao.noise_sd: 1e-300 mL/s is below"),
     (lambda d: [c.update(t=c["t"][:2], values=c["values"][:2]) for c in d["channels"].values()],
      "channels.P_SAT.t: the samples leave"),
+    (_set(("scalar_noise_sd", "EDV_lv"), 1e-300), "scalar_noise_sd.EDV_lv: 1e-300 mL is outside [0.1, 1000] mL"),
+    (_set(("scalar_noise_sd", "EDV_lv"), 1e4), "scalar_noise_sd.EDV_lv: 10000 mL is outside [0.1, 1000] mL"),
+    (_set(("scalars", "EDV_lv"), 1e300), "scalars.EDV_lv: 1e+300 mL is outside [0, 1000] mL"),
     (_set(("known_parameters", "AR_ao_max"), 5.0), "known_parameters.AR_ao_max: 5 is outside its range [0, 1]"),
     # 3: the truth block against the registry
     (_set(("truth", "parameters"), {}), "truth.parameters: missing parameter(s) E_la_max"),
