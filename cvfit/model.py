@@ -64,7 +64,25 @@ _I = {n: reg.index(n) for n in reg.NAMES}
 _S = reg.STATE_INDEX
 
 
-def ventricular_activation(t, T, T1_frac, T2_frac):
+#: Stergiopulos et al. (1996) double-Hill activation: onset and relaxation times as fractions of
+#: T, and steepness; its peak (computed once) is scaled to 2 like eq. 4's.
+HILL_TAU = (0.269, 0.452)
+HILL_M = (1.32, 27.4)
+
+
+def _hill(u, xp=jnp):
+    """``h(u)`` for u = tau / T in [0, 1); h(0) = 0 with finite derivatives there."""
+    pos = u > 0.0
+    lu = xp.log(xp.where(pos, u, 1.0))
+    g1 = xp.exp(HILL_M[0] * (lu - np.log(HILL_TAU[0])))
+    g2 = xp.exp(HILL_M[1] * (lu - np.log(HILL_TAU[1])))
+    return xp.where(pos, g1 / (1.0 + g1) / (1.0 + g2), 0.0)
+
+
+_HILL_PEAK = float(np.max(_hill(np.linspace(0.0, 1.0, 200_001), np)))
+
+
+def cosine_activation(t, T, T1_frac, T2_frac):
     """Bozkurt's ventricular activation f(t) in [0, 2] (eq. 4), periodic in T."""
     tau = jnp.mod(t, T)
     T1 = T1_frac * T
@@ -72,6 +90,27 @@ def ventricular_activation(t, T, T1_frac, T2_frac):
     rise = 1.0 - jnp.cos(jnp.pi * tau / T1)
     fall = 1.0 + jnp.cos(jnp.pi * (tau - T1) / (T2 - T1))
     return jnp.where(tau < T1, rise, jnp.where(tau < T2, fall, 0.0))
+
+
+def ventricular_activation(t, T, T1_frac, T2_frac, a_rise=0.0, a_fall=0.0, w_hill=0.0):
+    """Ventricular activation f(t) in [0, 2], periodic in T.
+
+    The study's cosine (eq. 4) on warped time (a = 0: eq. 4 exactly; smooth in t inside each
+    piece, flat at T1 and T2 as eq. 4)::
+
+        f = 1 - cos(pi w(tau / T1, a_rise))                   tau < T1
+        f = 1 + cos(pi w((tau - T1) / (T2 - T1), a_fall))     T1 <= tau < T2,    w(x, a) = x + a x (1 - x)
+
+    blended with weight ``w_hill`` into Stergiopulos' double-Hill ``2 h(tau / T) / max h``,
+    ``h(u) = g1 / (1 + g1) / (1 + g2)``, ``g_i = (u / tau_i) ** m_i`` (:data:`HILL_TAU`, :data:`HILL_M`)."""
+    tau = jnp.mod(t, T)
+    T1 = T1_frac * T
+    T2 = T2_frac * T
+    x, y = tau / T1, (tau - T1) / (T2 - T1)  # pi w(x) written as eq. 4's argument plus the warp's part
+    rise = 1.0 - jnp.cos(jnp.pi * tau / T1 + jnp.pi * a_rise * x * (1.0 - x))
+    fall = 1.0 + jnp.cos(jnp.pi * (tau - T1) / (T2 - T1) + jnp.pi * a_fall * y * (1.0 - y))
+    f = jnp.where(tau < T1, rise, jnp.where(tau < T2, fall, 0.0))
+    return (1.0 - w_hill) * f + w_hill * (2.0 / _HILL_PEAK) * _hill(tau / T)
 
 
 def atrial_activation(t, T, Ta_frac, D):
@@ -131,20 +170,35 @@ _ALL = ([f"P_{c}" for c in _CH] + list(reg.STATES)
 _OUT = np.array([_ALL.index(o) for o in OUTPUTS])
 
 
-def elastances(t, p):
-    """Time-varying elastances [e_lv, e_la, e_rv, e_ra] at time t [mmHg/mL] (eq. 3, 5)."""
+_EXT = np.array([_I[n] for n in reg.EXTENSIONS])
+_EXT_NOMINAL = reg.nominal_vector()[_EXT]
+
+
+def uses_extensions(p) -> bool:
+    """Whether a concrete parameter vector moves the activation off eq. 4 (:data:`cvfit.registry.EXTENSIONS`)."""
+    return bool(np.any(np.asarray(p)[_EXT] != _EXT_NOMINAL))
+
+
+def elastances(t, p, flexible: bool = True):
+    """Time-varying elastances [e_lv, e_la, e_rv, e_ra] at time t [mmHg/mL] (eq. 3, 5).
+    ``flexible`` False: eq. 4's cosine, the extensions ignored (a sensitivity solve of the flexible
+    form takes ~15 % longer: cvfit.solve compiles it only where they are used)."""
     T = p[_I["T"]]
-    f = ventricular_activation(t, T, p[_I["T1_frac"]], p[_I["T2_frac"]])
+    if flexible:
+        f = ventricular_activation(t, T, p[_I["T1_frac"]], p[_I["T2_frac"]], p[_I["a_rise"]], p[_I["a_fall"]],
+                                   p[_I["w_hill"]])
+    else:
+        f = cosine_activation(t, T, p[_I["T1_frac"]], p[_I["T2_frac"]])
     fa = atrial_activation(t, T, p[_I["Ta_frac"]], p[_I["D"]])
     lo = p[_CH_LO]
     return lo + 0.5 * (p[_CH_HI] - lo) * jnp.stack([f, fa, f, fa])
 
 
-def pressures_and_flows(t, x, p):
+def pressures_and_flows(t, x, p, flexible: bool = True):
     """Chamber pressures ``[P_lv, P_la, P_rv, P_ra]`` (eq. 1) and the ten flows
     ``[Q_mi, Q_ao, Q_ti, Q_po, Q_SVN, Q_PVN, Q_AS, Q_SAT, Q_PS, Q_PAT]`` (valves eq. 8-10,
     veins eq. 17, and the four inertial flows, which are states)."""
-    P_ch = p[_I["P_0"]] + elastances(t, p) * (x[_CH_V] - p[_CH_V0])
+    P_ch = p[_I["P_0"]] + elastances(t, p, flexible) * (x[_CH_V] - p[_CH_V0])
     pv = jnp.concatenate([P_ch, x[_SINUS]])
     Q_valve = valve_flow(pv[_V_IN], pv[_V_EX], p[_CQ], p[_AR_MAX], p[_AR_MIN])
     Q_vein = (x[_VEINS] - P_ch[_VEIN_SINK]) / p[_VEIN_R]
@@ -157,21 +211,21 @@ def _series_resistance(p):
     return jnp.stack([P("R_AS"), P("R_SAT") + P("R_SAR") + P("R_SCP"), P("R_PS"), P("R_PAT") + P("R_PAR") + P("R_PCP")])
 
 
-def vector_field(t, x, p):
+def vector_field(t, x, p, flexible: bool = True):
     """Right-hand side dx/dt of the 14 model ODEs (diffrax signature ``f(t, y, args)``).
 
     Chambers ``dV = Q_in - Q_out``; inertial vessels ``L dQ = P_up - P_down - R Q``;
-    compliances ``C dP = Q_in - Q_out`` (module docstring)."""
-    _, F = pressures_and_flows(t, x, p)
+    compliances ``C dP = Q_in - Q_out`` (module docstring); ``flexible``: :func:`elastances`."""
+    _, F = pressures_and_flows(t, x, p, flexible)
     dV = F[_CH_IN] - F[_CH_OUT]
     dQ = (x[_L_UP] - x[_L_DN] - _series_resistance(p) * x[_L_Q]) / p[_L_L]
     dP = (F[_C_IN] - F[_C_OUT]) / p[_C_C]
     return jnp.concatenate([dV, dQ, dP])[_STATE_ORDER]
 
 
-def outputs(t, x, p):
+def outputs(t, x, p, flexible: bool = True):
     """All observables (:data:`OUTPUTS`) at one time as a vector."""
-    P_ch, F = pressures_and_flows(t, x, p)
+    P_ch, F = pressures_and_flows(t, x, p, flexible)
     return jnp.concatenate([P_ch, x, F])[_OUT]
 
 

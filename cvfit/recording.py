@@ -34,7 +34,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .schema import (CHANNEL_UNITS, MIN_NOISE_SHARE, PATIENT_FORMAT, SCALARS, InputError, Patient, RecordedFile, Recording,
-                     _one_line)
+                     validation_line)
 
 #: Pre-ejection period [s]: onset of ventricular systole to the landmark's foot, in the healthy
 #: bundled case (0.089-0.115 s for P_SAT and 0.081-0.096 s for Q_ao over the three cases).
@@ -596,7 +596,7 @@ def import_recordings(paths: list[str | Path], cfg: ImportConfig | None = None) 
                        recording=Recording(files=files, noise_sd={n: how[n] for n in order},
                                            sample_noise_sd={n: sample_sd[n] for n in order if n in sample_sd}))
     except ValidationError as e:  # what the averaged beat breaks of the patient file's rules
-        raise InputError(f"the imported beat: {_one_line(e, 'patient')}") from None
+        raise InputError(f"the imported beat: {validation_line(e, 'patient')}") from None
 
 
 # -- writing (cvfit synth --beats) --------------------------------------------------------------

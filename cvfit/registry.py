@@ -106,6 +106,11 @@ PARAMETERS: tuple[Parameter, ...] = (
     _p("T2_frac", "1", 0.45, 0.2, 0.7, "end of ventricular relaxation, T2 = T2_frac*T", "paper"),
     _p("Ta_frac", "1", 0.8, 0.5, 0.95, "onset of atrial contraction, Ta = Ta_frac*T", "paper"),
     _p("D", "s", 0.04, 0.0, 0.2, "atrial activation delay (eq. 6: f_a evaluated at t - D)", "paper"),
+    # --- Ventricular activation beyond eq. 4 (cvfit; nominal values give the study's cosine) --
+    _p("a_rise", "1", 0.0, -0.9, 0.9, "time warp of the ventricular activation's rise (0: eq. 4)", "cvfit"),
+    _p("a_fall", "1", 0.0, -0.9, 0.9, "time warp of the ventricular activation's fall (0: eq. 4)", "cvfit"),
+    _p("w_hill", "1", 0.0, 0.0, 1.0, "weight of Stergiopulos' double-Hill ventricular activation (0: eq. 4)",
+       "cvfit"),
 )
 
 NAMES: tuple[str, ...] = tuple(p.name for p in PARAMETERS)
@@ -114,6 +119,14 @@ _INDEX: dict[str, int] = {n: i for i, n in enumerate(NAMES)}
 
 #: The parameters of the study's tables 1 and 2: the candidates of the sensitivity analysis.
 TABLE_PARAMETERS: tuple[str, ...] = tuple(p.name for p in PARAMETERS if p.source in ("table1", "table2"))
+
+#: Parameters beyond the study whose nominal values give the study's model exactly: a file's
+#: truth may omit them (they then hold those values).
+EXTENSIONS: tuple[str, ...] = ("a_rise", "a_fall", "w_hill")
+#: The flexible activation's shape (EstimateConfig.activation): the study's cosine at 0.
+ACTIVATION_SHAPE: tuple[str, ...] = EXTENSIONS
+#: The activation's timing, measured by valve opening and closing where flows are recorded.
+ACTIVATION_TIMING: tuple[str, ...] = ("T1_frac", "T2_frac")
 
 #: The 14 states in the paper's order (sec. 2.2.2), with units.
 STATES: tuple[str, ...] = (

@@ -138,12 +138,12 @@ class Truth(_Strict):
     @field_validator("parameters")
     @classmethod
     def _params(cls, v):
-        missing = [n for n in reg.NAMES if n not in v]
+        missing = [n for n in reg.NAMES if n not in v and n not in reg.EXTENSIONS]
         if missing:
             raise ValueError(f"missing parameter(s) {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}: "
                              "the truth is the full parameter vector")
         _check_parameters({n: x for n, x in v.items() if n != "T"})
-        return v
+        return {**v, **{n: reg.BY_NAME[n].nominal for n in reg.EXTENSIONS if n not in v}}
 
     @field_validator("initial_state")
     @classmethod
@@ -326,7 +326,8 @@ class Case(_Strict):
         return np.array([self.initial_state[s] for s in reg.STATES], dtype=np.float64)
 
 
-def _one_line(err: ValidationError, what: str) -> str:
+def validation_line(err: ValidationError, what: str) -> str:
+    """A model's first validation error as one line: ``field.path: message`` (``what``: the file's kind)."""
     e = err.errors()[0]
     loc = printable(".".join(str(x) for x in e["loc"]), 120)  # a key may hold any character
     msg = e["msg"]
@@ -393,7 +394,7 @@ def parse(model: type[BaseModel], text: str, what: str):
     try:
         return model.model_validate(data)
     except ValidationError as e:
-        raise InputError(_one_line(e, what)) from None
+        raise InputError(validation_line(e, what)) from None
     except RecursionError:
         raise InputError(f"{what}: nested too deeply to be a {model.__name__.lower()} file") from None
 

@@ -50,6 +50,9 @@ class SolverOptions(NamedTuple):
     pcoeff: float = 0.3
     icoeff: float = 0.3
     max_steps: int = 200_000
+    #: The model's ventricular activation: True the flexible form, False eq. 4 (faster), None
+    #: chosen from a concrete parameter vector (:func:`cvfit.model.uses_extensions`).
+    flexible: bool | None = None
 
 
 class Trajectory(NamedTuple):
@@ -144,16 +147,29 @@ def _controller(opts: SolverOptions, p):
     return diffrax.ClipStepSizeController(pid, jump_ts=activation_kinks(p))
 
 
-def _augmented_field(t, y, args):
+def _form(p, opts: SolverOptions) -> SolverOptions:
+    """``opts`` with the activation's form decided: eq. 4 where concrete ``p`` does not use the
+    extensions, the flexible form where it does or ``p`` is traced (correct in either case)."""
+    if opts.flexible is not None:
+        return opts
+    try:
+        return opts._replace(flexible=model.uses_extensions(p))
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return opts._replace(flexible=True)
+
+
+def _augmented_field(t, y, args, active, flexible):
     """d/dt of the flat augmented state ``[x, vec(S)]``, ``S`` (14, k) column j = direction j.
 
     One flat leaf instead of an ``(x, S)`` pytree: diffrax's per-step work is per leaf, and a
-    single leaf measured 15-20 % faster (benchmarks/solver.py)."""
+    single leaf measured 15-20 % faster (benchmarks/solver.py). Only the parameters ``active``
+    carry tangents (the others' rows of ``dP`` are zero)."""
     p, dP = args  # dP: (n_par, k)
     x = y[:14]
     S = y[14:].reshape(14, dP.shape[1])
-    fx, lin = jax.linearize(lambda x_, p_: model.vector_field(t, x_, p_), x, p)
-    dS = jax.vmap(lin, in_axes=(1, 1), out_axes=1)(S, dP)
+    fx, lin = jax.linearize(lambda x_, q_: model.vector_field(t, x_, p.at[active].set(q_), flexible), x,
+                            p[active])
+    dS = jax.vmap(lin, in_axes=(1, 1), out_axes=1)(S, dP[active])
     return jnp.concatenate([fx, dS.ravel()])
 
 
@@ -174,35 +190,47 @@ def _solve(field, y0, args, T, ts, opts):
     )
 
 
-@eqx.filter_jit
 def beat(x0, p, ts, opts: SolverOptions = SolverOptions()) -> Trajectory:
     """Integrate one beat t in [0, T] from ``x0`` with parameters ``p``; sample at ``ts``."""
+    return _beat(x0, p, ts, _form(p, opts))
+
+
+@eqx.filter_jit
+def _beat(x0, p, ts, opts: SolverOptions) -> Trajectory:
     T = p[reg.index("T")]
-    sol = _solve(lambda t, x, p_: model.vector_field(t, x, p_), x0, p, T, ts, opts)
+    sol = _solve(lambda t, x, p_: model.vector_field(t, x, p_, opts.flexible), x0, p, T, ts, opts)
     xs = sol.ys[:-1]
-    ys = jax.vmap(model.outputs, in_axes=(0, 0, None))(ts, xs, p)
+    ys = jax.vmap(lambda t, x: model.outputs(t, x, p, opts.flexible))(ts, xs)
     return Trajectory(ts, xs, ys, sol.ys[-1], _code(sol.result), sol.stats["num_accepted_steps"])
 
 
-@eqx.filter_jit
-def beat_sensitivities(x0, p, dx0, dp, ts, opts: SolverOptions = SolverOptions()) -> SensTrajectory:
+def beat_sensitivities(x0, p, dx0, dp, ts, opts: SolverOptions = SolverOptions(),
+                       active: tuple[int, ...] | None = None) -> SensTrajectory:
     """One beat with forward sensitivities along k directions.
 
-    ``dx0``: (k, 14) initial-state tangents, ``dp``: (k, n_par) parameter tangents. Returns
-    ``dxs[i, j] = d x(ts[i]) . (dx0_j, dp_j)`` and ``dys`` the same for :data:`model.OUTPUTS`.
+    ``dx0``: (k, 14) initial-state tangents, ``dp``: (k, n_par) parameter tangents, nonzero only in
+    the columns ``active`` (default: all). Returns ``dxs[i, j] = d x(ts[i]) . (dx0_j, dp_j)`` and
+    ``dys`` the same for :data:`model.OUTPUTS`.
     """
+    return _beat_sensitivities(x0, p, dx0, dp, ts, _form(p, opts), active)
+
+
+@eqx.filter_jit
+def _beat_sensitivities(x0, p, dx0, dp, ts, opts: SolverOptions, active) -> SensTrajectory:
     T = p[reg.index("T")]
     # T sets the integration interval; it is an input and never a differentiation direction.
     k = dx0.shape[0]
+    active = np.arange(p.shape[0]) if active is None else np.asarray(active, dtype=np.int32)
     y0 = jnp.concatenate([x0, dx0.T.ravel()])
-    sol = _solve(_augmented_field, y0, (p, dp.T), T, ts, opts)
+    sol = _solve(lambda t, y, a: _augmented_field(t, y, a, active, opts.flexible), y0, (p, dp.T), T, ts, opts)
     xs_all = sol.ys[:, :14]
     S_all = sol.ys[:, 14:].reshape(-1, 14, k).transpose(0, 2, 1)  # (n_t + 1, k, 14)
     xs, S = xs_all[:-1], S_all[:-1]
 
     def out_sens(t, x, s):
-        y, lin = jax.linearize(lambda x_, p_: model.outputs(t, x_, p_), x, p)
-        return y, jax.vmap(lin)(s, dp)
+        y, lin = jax.linearize(lambda x_, q_: model.outputs(t, x_, p.at[active].set(q_), opts.flexible), x,
+                               p[active])
+        return y, jax.vmap(lin)(s, dp[:, active])
 
     ys, dys = jax.vmap(out_sens)(ts, xs, S)
     return SensTrajectory(ts, xs, ys, xs_all[-1], S, dys, S_all[-1], _code(sol.result),

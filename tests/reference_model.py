@@ -17,14 +17,37 @@ STATES = ["V_lv", "V_la", "P_AS", "Q_AS", "P_SAT", "Q_SAT", "P_SVN",
           "V_rv", "V_ra", "P_PS", "Q_PS", "P_PAT", "Q_PAT", "P_PVN"]
 
 
-def f_vent(t, T, t1f, t2f):
+def f_vent(t, T, t1f, t2f, a_rise=0.0, a_fall=0.0, w_hill=0.0):
+    """Eq. 4 on warped time x -> x + a x (1 - x), blended with Stergiopulos et al.'s double-Hill
+    curve (tau1 0.269 T, tau2 0.452 T, m1 1.32, m2 27.4), whose peak is found here by bisection
+    of its derivative's sign."""
     tau = t % T
     T1, T2 = t1f * T, t2f * T
     if tau < T1:
-        return 1 - math.cos(math.pi * tau / T1)
-    if tau < T2:
-        return 1 + math.cos(math.pi * (tau - T1) / (T2 - T1))
-    return 0.0
+        x = tau / T1
+        f = 1 - math.cos(math.pi * (x + a_rise * x * (1 - x)))
+    elif tau < T2:
+        y = (tau - T1) / (T2 - T1)
+        f = 1 + math.cos(math.pi * (y + a_fall * y * (1 - y)))
+    else:
+        f = 0.0
+    return (1 - w_hill) * f + w_hill * 2 * _hill(tau / T) / _HILL_MAX if w_hill else f
+
+
+def _hill(u):
+    a, b = (u / 0.269) ** 1.32, (u / 0.452) ** 27.4
+    return a / (1 + a) / (1 + b)
+
+
+def _hill_max():
+    lo, hi = 0.2, 0.5  # the peak lies between onset and relaxation
+    for _ in range(200):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if _hill(mid + 1e-12) > _hill(mid - 1e-12) else (lo, mid)
+    return _hill(lo)
+
+
+_HILL_MAX = _hill_max()
 
 
 def f_atr(t, T, taf, D):
@@ -47,7 +70,7 @@ def rhs(t, x, P, delta=1e-3):
     (V_lv, V_la, P_AS, Q_AS, P_SAT, Q_SAT, P_SVN,
      V_rv, V_ra, P_PS, Q_PS, P_PAT, Q_PAT, P_PVN) = x
     T = P["T"]
-    fv = f_vent(t, T, P["T1_frac"], P["T2_frac"])
+    fv = f_vent(t, T, P["T1_frac"], P["T2_frac"], P.get("a_rise", 0.0), P.get("a_fall", 0.0), P.get("w_hill", 0.0))
     fa = f_atr(t, T, P["Ta_frac"], P["D"])
     e_lv = P["E_lv_d"] + (P["E_lv_s"] - P["E_lv_d"]) / 2 * fv
     e_rv = P["E_rv_d"] + (P["E_rv_s"] - P["E_rv_d"]) / 2 * fv

@@ -42,6 +42,40 @@ def test_activation_functions_periodic_and_continuous():
     assert float(model.atrial_activation(0.01, T, 0.8, 0.04)) > 0
 
 
+@pytest.mark.parametrize("a_rise,a_fall,w_hill", [(0.0, 0.0, 0.0), (0.8, -0.6, 0.0), (-0.5, 0.9, 0.35), (0.0, 0.0, 1.0)])
+def test_flexible_activation_matches_the_reference(a_rise, a_fall, w_hill):
+    T = 0.9
+    t = np.linspace(0.0, 2 * T, 3001)
+    f = np.asarray(model.ventricular_activation(jnp.asarray(t), T, 0.32, 0.5, a_rise, a_fall, w_hill))
+    want = np.array([ref.f_vent(s, T, 0.32, 0.5, a_rise, a_fall, w_hill) for s in t])
+    np.testing.assert_allclose(f, want, atol=1e-9)
+    assert f.min() >= 0.0 and f.max() <= 2.0 + 1e-12
+    if w_hill in (0.0, 1.0):  # a pure form peaks at 2, as eq. 4
+        assert f.max() == pytest.approx(2.0, abs=2e-3)
+    if (a_rise, a_fall, w_hill) == (0.0, 0.0, 0.0):  # the study's eq. 4, bit for bit
+        np.testing.assert_array_equal(f, np.asarray(model.cosine_activation(jnp.asarray(t), T, 0.32, 0.5)))
+
+
+def test_the_solver_uses_the_flexible_form_where_the_parameters_need_it(steady):
+    case, p, ts, ss = steady("healthy")
+    q = reg.vector({**reg.as_dict(p), "a_rise": 0.5})
+    assert not model.uses_extensions(p) and model.uses_extensions(q)
+    a, b = (np.asarray(solve.beat(ss.x0, q, ts, solve.SolverOptions(flexible=f)).ys) for f in (None, True))
+    np.testing.assert_array_equal(a, b)
+    c = np.asarray(solve.beat(ss.x0, q, ts, solve.SolverOptions(flexible=False)).ys)  # eq. 4: a_rise ignored
+    assert np.max(np.abs(a - c)) > 1.0
+
+
+def test_double_hill_beat_matches_reference(steady):
+    case, p, ts, ss = steady("healthy")
+    q = reg.vector({**reg.as_dict(p), "w_hill": 1.0, "a_rise": 0.5})
+    xs_ref, _ = ref.beat(ss.x0, reg.as_dict(q), ts, rtol=1e-10, atol=1e-10)
+    tr = solve.beat(ss.x0, q, ts)
+    solve.check(tr.result)
+    err = np.max(np.abs(np.asarray(tr.xs) - xs_ref), axis=0) / np.ptp(xs_ref, axis=0)
+    assert err.max() < 1e-3, f"{reg.STATES[int(np.argmax(err))]}: {err.max():.2e}"
+
+
 def test_valve_root_has_finite_derivatives_everywhere():
     g = jax.vmap(jax.grad(model.signed_sqrt))(jnp.array([-1.0, -1e-12, 0.0, 1e-12, 1.0]))
     assert np.all(np.isfinite(np.asarray(g)))

@@ -33,15 +33,15 @@ def _perturbed(p):
     return q
 
 
-def _check(x0, p, ts):
-    dx0, dp = solve.directions(DIRECTIONS)
+def _check(x0, p, ts, directions=DIRECTIONS):
+    dx0, dp = solve.directions(directions)
     r = solve.beat_sensitivities(x0, p, dx0, dp, ts)
     solve.check(r.result)
     dys = np.asarray(r.dys)
     assert np.all(np.isfinite(dys)) and np.all(np.isfinite(np.asarray(r.ys)))
     y_ref = np.asarray(solve.beat(x0, p, ts, FD_OPTS).ys)
     failures = []
-    for j, name in enumerate(DIRECTIONS):
+    for j, name in enumerate(directions):
         f = lambda h: np.asarray(solve.beat(x0 + h * dx0[j], p + h * dp[j], ts, FD_OPTS).ys)  # noqa: E731
         fd = central_difference(f, H)
         # Where a valve opens or closes between s = -H and s = +H at a sample, the output has
@@ -65,6 +65,13 @@ def test_beat_sensitivities_match_finite_differences(steady, case_name, point):
     if point == "perturbed":
         p = _perturbed(p)
     _check(ss.x0, p, ts)
+
+
+def test_activation_sensitivities_match_finite_differences(steady):
+    """The flexible activation's shape, timing and double-Hill weight, away from eq. 4."""
+    case, p, ts, ss = steady("healthy")
+    q = reg.vector({**reg.as_dict(p), "a_rise": 0.7, "a_fall": -0.6, "w_hill": 0.3})
+    _check(ss.x0, q, ts, ["a_rise", "a_fall", "w_hill", "T1_frac", "T2_frac", "E_lv_s"])
 
 
 @pytest.mark.slow

@@ -67,6 +67,11 @@ class Problem(eqx.Module):
         return int(self.lower.shape[0])
 
     @property
+    def active(self) -> tuple[int, ...]:
+        """Positions in p of the estimated parameters: the only ones a sensitivity solve differentiates."""
+        return tuple(reg.index(n) for n in self.names if n in reg.BY_NAME)
+
+    @property
     def n_residuals(self) -> int:
         return int(self.data.shape[0] + self.prior_index.shape[0])
 
@@ -136,7 +141,7 @@ def jacobians(z, pr: Problem, ic_dirs):
     k, m = dx0.shape[0], ic_dirs.shape[0]
     DX0 = jnp.concatenate([dx0, ic_dirs])
     DP = jnp.concatenate([dp, jnp.zeros((m, pr.p_base.shape[0]))])
-    sr = solve.beat_sensitivities(x0, p, DX0, DP, pr.ts, pr.opts)
+    sr = solve.beat_sensitivities(x0, p, DX0, DP, pr.ts, pr.opts, active=pr.active)
     r = _ok(sr.result, _scaled(sr.ys, pr, z))
     J = measured(sr.dys[:, :, pr.out_index].transpose(2, 0, 1).reshape(-1, k + m), pr) / pr.scale[pr.channel][:, None]
     n_pr = pr.prior_index.shape[0]
