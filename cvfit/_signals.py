@@ -14,6 +14,7 @@ import shutil
 import signal
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 _CODES = {signal.SIGINT: ("SIGINT", 130), signal.SIGTERM: ("SIGTERM", 143)}
@@ -75,6 +76,32 @@ def temporary(path: str):
         yield path
     finally:
         unregister(path)
+
+
+class deferred:
+    """SIGINT and SIGTERM held while the block runs; :meth:`deliver` then acts on one that came."""
+
+    def __enter__(self):
+        self.got, self.old = None, {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.old[sig] = signal.signal(sig, self._hold)
+        return self
+
+    def _hold(self, signum, frame):
+        self.got = (signum, frame)
+
+    def __exit__(self, *exc):
+        for sig, h in self.old.items():
+            signal.signal(sig, h)
+        return False
+
+    def deliver(self):
+        if self.got is not None:
+            h = self.old.get(self.got[0])
+            if callable(h):
+                h(*self.got)
+            raise KeyboardInterrupt
 
 
 @contextlib.contextmanager

@@ -303,7 +303,7 @@ def sensitivity(
     _run(work)
 
 
-_FLAGS = {"initial_flows": "--initial-flows", "initial_volumes": "--initial-volumes", "initial_p_pat": "--initial-p-pat",
+_FLAGS = {"activation": "--activation", "initial_flows": "--initial-flows", "initial_volumes": "--initial-volumes", "initial_p_pat": "--initial-p-pat",
           "initial_p_sat": "--initial-p-sat", "valve_check": "--valve-check", "max_iterations": "--max-iterations"}
 
 
@@ -467,6 +467,7 @@ def estimate(
     start: Annotated[str, typer.Option("--start", help="Starting point: nominal (registry values), data (nominal with E_lv_s read off the beat), mid (middle of the bounds, the study's) or random (needs --seed).")] = "nominal",
     seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of --start random and of the extra --starts.")] = None,
     starts: Annotated[int, typer.Option("--starts", help="Number of starts: --start, then a seeded Latin hypercube; the lowest cost is kept.")] = 1,
+    activation: Annotated[str, typer.Option("--activation", help="Ventricular activation: cosine (the study's eq. 4 at its nominal timing), flexible (its timing, time warps and double-Hill weight estimated too) or auto (cosine; flexible where the goodness-of-fit test fails and it lowers the BIC): benchmarks/results/misfit.json shows what each buys.")] = "cosine",
     initial_flows: Annotated[str, typer.Option("--initial-flows", help="Arterial flows at t = 0: quasi-steady (at the unknowns) or paper (SV / T).")] = "quasi-steady",
     initial_volumes: Annotated[str, typer.Option("--initial-volumes", help="Chamber volumes at t = 0: estimated (unknowns within 25 % of the measured values) or measured (held, the study's rule).")] = "estimated",
     initial_p_pat: Annotated[str, typer.Option("--initial-p-pat", help="Pulmonary artery pressure at t = 0: tied (= P_PS(0)) or estimated.")] = "tied",
@@ -504,7 +505,7 @@ def estimate(
         else:
             check_outputs(out, plot)
         cfg = estimate_config(method=method, params=params, start=start, seed=seed, starts=starts,
-                              initial_flows=initial_flows, initial_volumes=initial_volumes,
+                              activation=activation, initial_flows=initial_flows, initial_volumes=initial_volumes,
                               initial_p_pat=initial_p_pat, initial_p_sat=initial_p_sat, weights=weights,
                               valve_check=valve_check, profile=profile, rtol=rtol, atol=atol,
                               max_iterations=max_iterations)

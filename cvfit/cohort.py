@@ -29,7 +29,7 @@ from .schema import InputError
 #: The summary's columns, in order.
 COLUMNS = ("patient", "file", "status", "error", "E_lv_s", "E_lv_s_ci_low", "E_lv_s_ci_high", "E_lv_d",
            "E_lv_d_ci_low", "E_lv_d_ci_high", "goodness_of_fit_p", "model_describes_data", "flagged", "cost",
-           "mape_percent", "E_lv_s_ape_percent", "E_lv_d_ape_percent", "seconds", "stopped_by")
+           "mape_percent", "E_lv_s_ape_percent", "E_lv_d_ape_percent", "seconds", "stopped_by", "activation")
 #: Manifest files list one patient file per line (relative to the manifest; ``#`` comments).
 MANIFEST_SUFFIXES = (".txt", ".lst", ".manifest")
 
@@ -109,6 +109,7 @@ def summary_row(res, entry: Entry, status: str) -> dict:
     row.update(patient=res.patient, file=entry.file, status=status, goodness_of_fit_p=None if res.goodness_of_fit is None
                else res.goodness_of_fit.p_value, model_describes_data=res.misfit.described, cost=res.cost,
                mape_percent=res.mape_percent, seconds=res.timing.total_s, stopped_by=res.stopped_by,
+               activation=res.activation.split(":")[0],
                flagged=";".join(r.name for r in res.parameters if r.flags))
     for n in ("E_lv_s", "E_lv_d"):
         row[n] = res.elastances[n]
@@ -204,37 +205,6 @@ def quiet_resource_tracker() -> None:
         os.environ["PYTHONWARNINGS"] = ",".join(filter(None, [old, rule]))
 
 
-class _signals_deferred:
-    """SIGINT and SIGTERM held while the block runs; :meth:`deliver` then acts on one that came."""
-
-    def __enter__(self):
-        import signal
-        import threading
-
-        self.got, self.old = None, {}
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self.old[sig] = signal.signal(sig, self._hold)
-        return self
-
-    def _hold(self, signum, frame):
-        self.got = (signum, frame)
-
-    def __exit__(self, *exc):
-        import signal
-
-        for sig, h in self.old.items():
-            signal.signal(sig, h)
-        return False
-
-    def deliver(self):
-        if self.got is not None:
-            h = self.old.get(self.got[0])
-            if callable(h):
-                h(*self.got)
-            raise KeyboardInterrupt
-
-
 def _ignore_sigint():
     """A Dask worker plugin: the worker process ignores SIGINT (also when restarted)."""
     from distributed import WorkerPlugin
@@ -259,7 +229,7 @@ def run_cohort(todo: list[Entry], config, out_dir: str, scheduler: str | None = 
     order of ``todo``."""
     from distributed import as_completed
 
-    with _signals_deferred() as pending:  # a cluster half started cannot be closed cleanly
+    with _signals.deferred() as pending:  # a cluster half started cannot be closed cleanly
         client, cluster = start_client(scheduler, workers)
     try:
         with _signals.graceful():  # a signal raises here, so that the workers are closed first
@@ -302,6 +272,6 @@ def write_summary(rows: list[dict], out_dir: Path, prov: dict) -> None:
 def _schema():
     import pyarrow as pa
 
-    text = {"patient", "file", "status", "error", "flagged", "stopped_by"}
+    text = {"patient", "file", "status", "error", "flagged", "stopped_by", "activation"}
     return pa.schema([(c, pa.string() if c in text else pa.bool_() if c == "model_describes_data" else pa.float64())
                       for c in COLUMNS])

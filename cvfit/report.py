@@ -160,6 +160,7 @@ def print_estimate(res) -> None:
             f"{res.iterations} iterations, {res.model_solves} model solves; {escape(res.stopped_by)}", highlight=False)
     mis = res.misfit
     c.print(("" if mis.described else "[bold]! misfit:[/] ") + escape(mis.summary), highlight=False)
+    c.print(f"activation: {escape(res.activation)}", highlight=False)
     tm = res.timing
     c.print(f"time {tm.total_s:.1f} s (compile {tm.compile_s:.1f} s): "
             + ", ".join(f"{k} {v:.1f} s" for k, v in tm.by_stage.items() if v >= 0.05), highlight=False)

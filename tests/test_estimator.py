@@ -41,12 +41,27 @@ def _jac(pr, ic):
     return M.Jacobian(pr, M.ic_directions(ic.errors))
 
 
-def test_jacobian_matches_central_differences_of_tight_solves(noisy_d2):
-    """J from the sensitivity solve (every unknown: parameters, tied initial pressures, P_SAT(0),
-    volumes through the quasi-steady flows) against central differences of solves at 1e-10."""
-    pr, ic = B.build_problem(noisy_d2, PAPER)
-    tight, _ = B.build_problem(noisy_d2, PAPER.model_copy(update=TIGHT))
-    z = S.start_point(noisy_d2, pr, "random", 3)
+@pytest.fixture(scope="module")
+def hill_d2():
+    """Data from the double-Hill activation (w_hill = 1 known to the file: the flexible form)."""
+    case = load_case("healthy")
+    case = case.model_copy(update={"parameters": {**case.parameters, "w_hill": 1.0}, "known_parameters": ["w_hill"]})
+    return synthesize(case, "D2", 0)
+
+
+@pytest.mark.parametrize("activation", ["cosine", pytest.param("flexible", marks=pytest.mark.slow)])
+def test_jacobian_matches_central_differences_of_tight_solves(noisy_d2, hill_d2, activation):
+    """J from the sensitivity solve (every unknown: parameters, the flexible activation's timing and
+    warps, tied initial pressures, P_SAT(0), volumes through the quasi-steady flows) against
+    central differences of solves at 1e-10."""
+    patient = noisy_d2 if activation == "cosine" else hill_d2
+    cfg = PAPER.model_copy(update={"activation": activation})
+    pr, ic = B.build_problem(patient, cfg)
+    tight, _ = B.build_problem(patient, cfg.model_copy(update=TIGHT))
+    assert pr.opts.flexible == (activation == "flexible")
+    if activation == "flexible":
+        assert pr.names[12:16] == reg.ACTIVATION_TIMING + reg.ACTIVATION_SHAPE
+    z = S.start_point(patient, pr, "random", 3)
     _, r, J, _ = _jac(pr, ic)(z)
     res = jax.jit(P.residuals)
     h = 1e-5
@@ -54,9 +69,10 @@ def test_jacobian_matches_central_differences_of_tight_solves(noisy_d2):
           for e in np.eye(pr.k)]
     fd = np.stack([(a - b) / (2 * h) for a, b in pm], axis=1)
     assert np.all(np.isfinite(J))
-    # a sample next to a valve's opening is not smooth at the step's scale: 2 of 10,080 entries
+    # a sample next to a valve's opening is not smooth at the step's scale: at most two samples
+    # (cosine: 2 of 10,080 entries; the double-Hill file: 7 entries of one sample)
     bad = np.abs(J - fd) > 2e-3 * np.abs(fd).max()
-    assert bad.sum() <= 3, np.argwhere(bad)
+    assert np.unique(np.argwhere(bad)[:, 0]).size <= 2, np.argwhere(bad)
     def c(x):  # P.cost's sum of squares through the program compiled above
         return float(np.sum(np.asarray(res(jnp.asarray(x), tight)) ** 2))
 

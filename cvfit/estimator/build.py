@@ -195,13 +195,24 @@ def held_parameters(patient: Patient, cfg: EstimateConfig) -> dict[str, str]:
             if n in cfg.parameter_names() and c not in patient.channels and n not in patient.known_parameters}
 
 
-def build_problem(patient: Patient, cfg: EstimateConfig) -> tuple[Problem, InitialState]:
+def activation_unknowns(patient: Patient, cfg: EstimateConfig) -> tuple[str, ...]:
+    """What the flexible activation adds to the unknowns: its timing and warps, less those known
+    or already estimated."""
+    listed = cfg.parameter_names()
+    return tuple(n for n in reg.ACTIVATION_TIMING + reg.ACTIVATION_SHAPE
+                 if n not in listed and n not in patient.known_parameters)
+
+
+def build_problem(patient: Patient, cfg: EstimateConfig, flexible: bool | None = None) -> tuple[Problem, InitialState]:
     """The least-squares problem and the data-derived initial state. Unknowns in ``z`` order:
-    parameters, initial pressures, P_SAT(0) (rule ``estimated``), initial volumes (rule
-    ``estimated``: those from a channel, and those from a scalar with a stated SD, which adds one
-    residual weighted as one sample of the channels' noise)."""
+    parameters (with :func:`activation_unknowns` where ``flexible``, by default where
+    ``cfg.activation`` is flexible), initial pressures, P_SAT(0) (rule ``estimated``), initial
+    volumes (rule ``estimated``: those from a channel, and those from a scalar with a stated SD,
+    which adds one residual weighted as one sample of the channels' noise)."""
     held = held_parameters(patient, cfg)
+    flexible = cfg.activation == "flexible" if flexible is None else flexible
     params = tuple(n for n in cfg.parameter_names() if n not in held)
+    params += activation_unknowns(patient, cfg) if flexible else ()
     pressures = cfg.initial_pressures()
     weights = resolve_weights(patient, cfg.weights)
     names_ch = list(patient.channels)
@@ -249,9 +260,11 @@ def build_problem(patient: Patient, cfg: EstimateConfig) -> tuple[Problem, Initi
     lo_x, hi_x = reg.initial_pressure_bounds(pressures)
     names = tuple(params) + tuple(pressures) + anchored
     sigma = float(np.sqrt(np.mean(stated ** 2))) if stated is not None else 1.0
-    opts = solve.SolverOptions(rtol=cfg.rtol, atol=cfg.atol, max_steps=ESTIMATE_MAX_STEPS)
+    p_base = reg.vector({**patient.known_parameters, "T": patient.heart_period})
+    opts = solve.SolverOptions(rtol=cfg.rtol, atol=cfg.atol, max_steps=ESTIMATE_MAX_STEPS,
+                               flexible=bool(set(params) & set(reg.EXTENSIONS)) or model.uses_extensions(p_base))
     pr = Problem(
-        p_base=jnp.asarray(reg.vector({**patient.known_parameters, "T": patient.heart_period})),
+        p_base=jnp.asarray(p_base),
         x_base=jnp.asarray(ic.x0),
         p_index=jnp.asarray([reg.index(n) for n in params], dtype=jnp.int32),
         x_index=jnp.asarray([reg.STATE_INDEX[n] for n in tuple(pressures) + anchored], dtype=jnp.int32),

@@ -34,6 +34,10 @@ class EstimateConfig(BaseModel):
         "beat), mid (middle of the bounds, the study's) or random (needs seed).")
     seed: Optional[int] = Field(None, ge=0, description="Seed of start random and of the extra starts.")
     starts: int = Field(1, ge=1, le=64, description="Starts: start, then a seeded Latin hypercube; lowest cost kept.")
+    activation: Literal["cosine", "auto", "flexible"] = Field(
+        "cosine", description="Ventricular activation: cosine (the study's eq. 4 at its nominal timing), flexible "
+        "(its timing T1_frac, T2_frac, time warps a_rise, a_fall and double-Hill weight w_hill estimated too), or "
+        "auto (cosine; flexible where the goodness-of-fit test fails and it lowers the BIC).")
     initial_flows: Literal["quasi-steady", "paper"] = "quasi-steady"
     initial_volumes: Literal["estimated", "measured"] = "estimated"
     initial_p_pat: Literal["tied", "estimated"] = "tied"

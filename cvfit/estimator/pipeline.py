@@ -19,6 +19,7 @@ from .fit import Fitter, Stage
 from .methods import ic_directions
 from .result import (ChannelCurve, Correlation, EstimateResult, FitCurves, GoodnessOfFit, ParameterRow, StageRecord,
                      Timing, ValveCheck)
+from .problem import Z_EPS
 from .start import starting_points
 
 
@@ -43,15 +44,14 @@ def estimate(patient: Patient, config: EstimateConfig = EstimateConfig()) -> Est
     f.first_fit(Z0)
     if not np.isfinite(f.cost):
         raise SolverError("no fit reached a finite cost: the model solve failed at every point tried")
-    # guards, each only when its trigger fires; every refit keeps the lower cost
-    bad, zr = refine.valve_proposal(patient, pr, f.z, f.at[1])
-    if bad and config.valve_check == "repair":
-        f.refit_keep_lower("t = 0 valve repair", zr, detail=f"{', '.join(bad)} more than "
-                           f"{refine.VALVE_T0_LIMIT:g} noise SDs off at t = 0: atrial V(0) from the valve law")
-    sd = intervals.linearised(patient, pr, ic, f.z, f.at).sd
-    for name, zs in refine.release_proposals(pr, f.z, f.at, sd):
-        f.refit_keep_lower("release from a bound", zs, detail=f"{name} at a bound that does not hold it: refitted "
-                           "from mid-range", max_iterations=refine.SEARCH_ITERATIONS)
+    activation = ("flexible: eq. 4's timing, time warps and double-Hill weight estimated" if config.activation == "flexible"
+                  else "cosine: eq. 4 at its nominal timing")
+    _guards(patient, config, pr, ic, f)
+    gof = _gof(f)
+    if config.activation == "auto" and gof is not None and not gof["passed"]:  # eq. 4 misses the data
+        pr, f, Z0, activation = _flexible(patient, config, pr, ic, f, Z0)
+        if activation.startswith("flexible"):  # its guards on the search's budget (a repair ran 33 s)
+            _guards(patient, config, pr, ic, f, refine.SEARCH_ITERATIONS)
     gof = _gof(f)
     if gof is not None and not gof["passed"]:  # not at the noise floor: a search with a fixed budget
         t = time.perf_counter()
@@ -65,8 +65,9 @@ def estimate(patient: Patient, config: EstimateConfig = EstimateConfig()) -> Est
                                f"lowers the cost to {c_scan:.6g}", extra_solves=n, max_iterations=refine.SEARCH_ITERATIONS,
                                started=t)
         gof = _gof(f)
-    if gof is not None and not gof["passed"] and gof["chi_square"] < refine.RESCUE_RATIO * gof["dof"]:
-        # near the noise floor, not far above it: a local minimum, not a model that misses the data
+    if (gof is not None and not gof["passed"] and gof["chi_square"] < refine.RESCUE_RATIO * gof["dof"]
+            and activation.startswith("cosine")):
+        # eq. 4 near the noise floor, not far above it: a local minimum, not a model that misses the data
         for j, z0 in enumerate(starting_points(patient, pr, "nominal", 0, refine.RESCUE_STARTS + 1)[1:]):
             f.refit_keep_lower(f"rescue start {j + 1}", z0, whole=True,
                                detail=f"chi-square {gof['chi_square']:.5g} on {gof['dof']} degrees of freedom: "
@@ -89,7 +90,62 @@ def estimate(patient: Patient, config: EstimateConfig = EstimateConfig()) -> Est
             prof = {}
         f.stages.append(Stage("profile likelihood", 0, f.jac.solves - s0, 0.0, time.perf_counter() - t, c0, f.cost,
                               bool(prof), "", f"{len(prof)} unknowns profiled"))
-    return _result(patient, config, pr, ic, f, Z0, unc, gof, scale, prof, t_all)
+    return _result(patient, config, pr, ic, f, Z0, unc, gof, scale, prof, t_all, activation)
+
+
+def _guards(patient: Patient, config: EstimateConfig, pr, ic, f: Fitter, budget: int | None = None) -> None:
+    """The t = 0 valve repair and the release from a bound, each only when its trigger fires, each a
+    refit that keeps the lower cost (``budget``: the repair's iteration limit)."""
+    bad, zr = refine.valve_proposal(patient, pr, f.z, f.at[1])
+    if bad and config.valve_check == "repair":
+        f.refit_keep_lower("t = 0 valve repair", zr, detail=f"{', '.join(bad)} more than "
+                           f"{refine.VALVE_T0_LIMIT:g} noise SDs off at t = 0: atrial V(0) from the valve law",
+                           max_iterations=budget)
+    sd = intervals.linearised(patient, pr, ic, f.z, f.at).sd
+    for name, zs in refine.release_proposals(pr, f.z, f.at, sd):
+        f.refit_keep_lower("release from a bound", zs, detail=f"{name} at a bound that does not hold it: refitted "
+                           "from mid-range", max_iterations=refine.SEARCH_ITERATIONS)
+
+
+def _carry(z, pr, pr2) -> np.ndarray:
+    """Scaled point ``z`` of ``pr`` in the unknowns of ``pr2`` (the new ones at their nominal values)."""
+    lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
+    theta = dict(zip(pr.names, lo + np.asarray(z) * (hi - lo)))
+    lo2, hi2 = np.asarray(pr2.lower), np.asarray(pr2.upper)
+    th2 = np.array([theta.get(n, reg.BY_NAME[n].nominal if n in reg.BY_NAME else np.nan) for n in pr2.names])
+    return np.clip((th2 - lo2) / (hi2 - lo2), Z_EPS, 1 - Z_EPS)
+
+
+def _flexible(patient: Patient, config: EstimateConfig, pr, ic, f: Fitter, Z0):
+    """``activation auto`` where the cosine misses the data: the flexible activation fitted from the
+    start (from the cosine's estimate it stayed in the cosine's basin: docs/model.md), kept where its
+    BIC ``chi2 + k ln n`` is below the guarded cosine's. Returns (pr, f, Z0, how)."""
+    t = time.perf_counter()
+    pr2, _ = build_problem(patient, config, flexible=True)
+    if pr2.k == pr.k:
+        return pr, f, Z0, "cosine: eq. 4 (its timing known or estimated: no flexible activation to try)"
+    f2 = Fitter(pr2, ic_directions(ic.errors), config.method, config.max_iterations)
+    Z02 = np.array([_carry(z, pr, pr2) for z in np.atleast_2d(Z0)])
+    f2.refit_keep_lower("flexible activation", Z02[0], started=t, whole=True,
+                        detail="the goodness-of-fit test failed: " + ", ".join(n for n in pr2.names if n not in pr.names)
+                        + " estimated with the others, from the start")
+    log_n = np.log(pr.n_residuals)
+    bic = f.cost + pr.k * log_n
+    if not f2.cost + pr2.k * log_n < bic:  # the start's basin is worse: from the cosine's estimate too
+        f2.refit_keep_lower("flexible activation", _carry(f.z, pr, pr2), detail="from the cosine's estimate")
+    bic2 = f2.cost + pr2.k * log_n
+    verdict = f"BIC {bic2:.6g} against the cosine's {bic:.6g}"
+    won = bool(bic2 < bic)
+    tried = [st._replace(adopted=won and st.adopted) for st in f2.stages]
+    tried[0] = tried[0]._replace(cost_before=f.cost, compile_s=f2.compile_s + tried[0].compile_s)
+    tried[-1] = tried[-1]._replace(detail=tried[-1].detail + "; " + verdict)
+    if not won:
+        f.stages += tried
+        return pr, f, Z0, f"cosine: eq. 4 at its nominal timing (the flexible activation's {verdict})"
+    f2.stages = f.stages + tried
+    f2.compile_s = f.compile_s
+    return pr2, f2, Z02, (
+        f"flexible: eq. 4's timing, time warps and double-Hill weight estimated (the goodness-of-fit test failed; {verdict})")
 
 
 def _gof(f: Fitter) -> dict | None:
@@ -101,7 +157,7 @@ def _none(v):
     return v if np.isfinite(v) else None
 
 
-def _result(patient, config, pr, ic, f: Fitter, Z0, unc, gof, scale, prof, t_all) -> EstimateResult:
+def _result(patient, config, pr, ic, f: Fitter, Z0, unc, gof, scale, prof, t_all, activation) -> EstimateResult:
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
     theta, theta0 = lo + f.z * (hi - lo), lo + Z0[0] * (hi - lo)
     truth = patient.truth
@@ -140,7 +196,7 @@ def _result(patient, config, pr, ic, f: Fitter, Z0, unc, gof, scale, prof, t_all
                     for n in ("E_lv_s", "E_lv_d")},
         parameters=rows, mape_percent=float(np.mean(apes)) if apes else None,
         cost=f.cost, mse=f.cost / pr.n_residuals, n_residuals=pr.n_residuals, weights=pr.weights,
-        noise_model=unc.noise_model, goodness_of_fit=None if gof is None else GoodnessOfFit(**gof),
+        activation=activation, noise_model=unc.noise_model, goodness_of_fit=None if gof is None else GoodnessOfFit(**gof),
         misfit=intervals.misfit(patient, pr, f.at[1], gof, scale), cost_at_truth=cost_at_truth,
         iterations=f.iterations, model_solves=f.solves + (1 if zt is not None else 0),
         stopped_by=next((s.stopped_by for s in reversed(f.stages) if s.adopted and s.stopped_by), ""),

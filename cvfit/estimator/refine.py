@@ -43,10 +43,10 @@ RELEASE_Z, RELEASE_MAX = 1e-3, 2
 SCAN_POINTS, SCAN_Z, SCAN_GAIN = 8, (0.02, 0.98), 1e-3
 #: Iteration limit of each refit after a failed goodness-of-fit test: the searches' fixed budget.
 SEARCH_ITERATIONS = 15
-#: A fit that still fails the test with chi-square below RESCUE_RATIO x its degrees of freedom is
-#: in a local minimum (those measured sat at 1.2-1.7 x dof; a model that misses the data, at 25-200 x):
-#: it is fitted again from up to RESCUE_STARTS Latin-hypercube starts, until one passes.
-RESCUE_RATIO, RESCUE_STARTS = 4.0, 4
+#: A fit of eq. 4 that still fails the test with chi-square below RESCUE_RATIO x its degrees of
+#: freedom is in a local minimum (those measured sat at 1.2-1.7 x dof; a model that misses the data
+#: at 2.5-1,800 x): it is fitted again from up to RESCUE_STARTS Latin-hypercube starts, until one passes.
+RESCUE_RATIO, RESCUE_STARTS = 2.0, 4
 _AV_VALVES = (("Q_mi", "mi", "la", "lv"), ("Q_ti", "ti", "ra", "rv"))  # (channel, valve, upstream, downstream)
 _CH_POS = {"lv": 0, "la": 1, "rv": 2, "ra": 3}  # order of model.pressures_and_flows' pressures
 _VALVES = ("mi", "ao", "ti", "po")  # order of its valve flows

@@ -131,6 +131,7 @@ class EstimateResult(_Out):
     mse: float
     n_residuals: int
     weights: Literal["noise", "range"]
+    activation: str = "cosine: eq. 4 at its nominal timing"  # which ventricular activation was fitted, and why
     noise_model: str
     goodness_of_fit: Optional[GoodnessOfFit]
     misfit: Misfit
