@@ -64,6 +64,9 @@ def test_the_solver_uses_the_flexible_form_where_the_parameters_need_it(steady):
     np.testing.assert_array_equal(a, b)
     c = np.asarray(solve.beat(ss.x0, q, ts, solve.SolverOptions(flexible=False)).ys)  # eq. 4: a_rise ignored
     assert np.max(np.abs(a - c)) > 1.0
+    # a traced vector cannot be read: the flexible form, which holds eq. 4 too
+    assert solve._form(jnp.asarray(p), solve.SolverOptions()).flexible is False
+    assert jax.jit(lambda v: jnp.asarray(solve._form(v, solve.SolverOptions()).flexible))(jnp.asarray(p))
 
 
 def test_double_hill_beat_matches_reference(steady):
