@@ -60,7 +60,7 @@ def test_jacobian_matches_central_differences_of_tight_solves(noisy_d2, hill_d2,
     tight, _ = B.build_problem(patient, cfg.model_copy(update=TIGHT))
     assert pr.opts.flexible == (activation == "flexible")
     if activation == "flexible":
-        assert pr.names[12:16] == reg.ACTIVATION_TIMING + reg.ACTIVATION_SHAPE
+        assert pr.names[12:16] == ("T1_frac", "T2_frac", "a_rise", "a_fall")  # w_hill is known to the file
     z = S.start_point(patient, pr, "random", 3)
     _, r, J, _ = _jac(pr, ic)(z)
     res = jax.jit(P.residuals)
