@@ -123,8 +123,6 @@ TABLE_PARAMETERS: tuple[str, ...] = tuple(p.name for p in PARAMETERS if p.source
 #: Parameters beyond the study whose nominal values give the study's model exactly: a file's
 #: truth may omit them (they then hold those values).
 EXTENSIONS: tuple[str, ...] = ("a_rise", "a_fall", "w_hill")
-#: The flexible activation's shape (EstimateConfig.activation): the study's cosine at 0.
-ACTIVATION_SHAPE: tuple[str, ...] = EXTENSIONS
 #: The activation's timing, measured by valve opening and closing where flows are recorded.
 ACTIVATION_TIMING: tuple[str, ...] = ("T1_frac", "T2_frac")
 

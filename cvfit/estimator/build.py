@@ -196,10 +196,10 @@ def held_parameters(patient: Patient, cfg: EstimateConfig) -> dict[str, str]:
 
 
 def activation_unknowns(patient: Patient, cfg: EstimateConfig) -> tuple[str, ...]:
-    """What the flexible activation adds to the unknowns: its timing and warps, less those known
-    or already estimated."""
+    """What the flexible activation adds to the unknowns: its timing and its shape (the
+    registry's extensions), less those known or already estimated."""
     listed = cfg.parameter_names()
-    return tuple(n for n in reg.ACTIVATION_TIMING + reg.ACTIVATION_SHAPE
+    return tuple(n for n in reg.ACTIVATION_TIMING + reg.EXTENSIONS
                  if n not in listed and n not in patient.known_parameters)
 
 
