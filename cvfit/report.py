@@ -168,19 +168,16 @@ def print_estimate(res) -> None:
 
 def plot_estimate(res, path: str) -> None:
     """Measured vs fitted channels, the inferred LV pressure, the PV loop, the correlations (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.figure import Figure  # no pyplot: no backend, no global figure to close
 
     fit = res.fit
     chans = list(fit.channels)
     n = len(chans) + 3
     cols = 3
     rows = -(-n // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows))
-    axes = axes.ravel()
+    fig = Figure(figsize=(4.2 * cols, 3.0 * rows))
+    axes = fig.subplots(rows, cols).ravel()
     for ax, ch in zip(axes, chans):
         ax.plot(fit.channels[ch].t, fit.channels[ch].measured, ".", ms=3, label="measured")
         ax.plot(fit.channels[ch].t, fit.channels[ch].fitted, "-", label="fitted")
@@ -208,10 +205,11 @@ def plot_estimate(res, path: str) -> None:
         ax.axis("off")
     e = res.elastances
     fig.suptitle(f"{res.patient} ({res.config.method}): E_lv_s {e['E_lv_s']:.3g}, E_lv_d {e['E_lv_d']:.3g} mmHg/mL")
-    fig.tight_layout()
+    # margins in inches, not tight_layout: its extra draw was 0.6 s of the README's first command
+    h = fig.get_figheight()
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.5 / h, top=1 - 0.65 / h, wspace=0.3, hspace=0.5)
     with _signals.atomic(path) as tmp:
         fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
 
 
 def print_summary(rows: list, skipped: int = 0) -> None:
