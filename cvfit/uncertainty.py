@@ -57,7 +57,8 @@ def covariance(J: np.ndarray, sigma2: np.ndarray, J_nuisance: np.ndarray | None 
                sd_nuisance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Sandwich covariance of the unknowns and a mask of directions outside J's range.
 
-    ``J`` (n, k), ``sigma2`` (n,) noise variance of each residual. ``J_nuisance`` (n, m): the
+    ``J`` (n, k), ``sigma2`` (n,) noise variance of each residual, or (n, n) their covariance
+    (:func:`misfit_covariance`). ``J_nuisance`` (n, m): the
     residuals' sensitivity to m inputs held fixed in the fit but measured with error of SD
     ``sd_nuisance`` (the initial state taken from single samples); the estimate moves with them
     by ``G = -(J^T J)^+ J^T J_nuisance`` (implicit function theorem), adding ``G diag(sd^2) G^T``."""
@@ -66,7 +67,7 @@ def covariance(J: np.ndarray, sigma2: np.ndarray, J_nuisance: np.ndarray | None 
     inv = np.where(keep, 1.0 / np.where(keep, s, 1.0), 0.0)
     # (J^T J)^+ J^T = V diag(1/s) U^T
     A = (Vt.T * inv) @ U.T  # (k, n)
-    cov = (A * sigma2) @ A.T
+    cov = (A * sigma2) @ A.T if sigma2.ndim == 1 else A @ sigma2 @ A.T
     if J_nuisance is not None and J_nuisance.size:
         G = -A @ J_nuisance
         cov = cov + (G * sd_nuisance**2) @ G.T
@@ -107,12 +108,40 @@ def noise_variances(r: np.ndarray, channel_of: np.ndarray, k: int, stated: np.nd
     return var[channel_of], "estimated per channel from the residuals"
 
 
+def misfit_covariance(r: np.ndarray, channel_of: np.ndarray, k: int, stated: np.ndarray | None) -> np.ndarray:
+    """The residuals' covariance (n, n) where the model misses the data: the misfit is systematic,
+    so a channel's residuals are neither at its stated noise nor independent. Per channel ``c``
+    (residuals in time order), an AR(1) process fitted to its own residuals,
+
+        Sigma_c[i, j] = v_c rho_c^|i - j|,   v_c = max(sigma_c^2, SSE_c / (n_c - k n_c / n)),
+        rho_c = clip(sum_t r_t r_(t+1) / sum_t r_t^2, 0, 0.99),
+
+    ``sigma_c`` the stated noise SD (0 where none); channels independent of one another."""
+    n = r.size
+    cov = np.zeros((n, n))
+    for c in np.unique(channel_of):
+        idx = np.flatnonzero(channel_of == c)
+        rc = r[idx]
+        sse = float(rc @ rc)
+        v = max(sse / max(idx.size - k * idx.size / n, 1.0), 0.0 if stated is None else float(stated[c]) ** 2)
+        rho = min(max(float(rc[:-1] @ rc[1:]) / sse, 0.0), 0.99) if idx.size > 2 and sse > 0 else 0.0
+        lag = np.abs(np.subtract.outer(np.arange(idx.size), np.arange(idx.size)))
+        cov[np.ix_(idx, idx)] = v * rho ** lag
+    return cov
+
+
 def analyse(names, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, z: np.ndarray, J: np.ndarray,
             r: np.ndarray, channel_of: np.ndarray, stated_sd_scaled: np.ndarray | None,
-            rel_width: float = REL_WIDTH, corr_limit: float = CORR, J_nuisance=None, sd_nuisance=None) -> Uncertainty:
-    """Intervals and identifiability flags for estimates ``theta`` (physical units)."""
+            rel_width: float = REL_WIDTH, corr_limit: float = CORR, J_nuisance=None, sd_nuisance=None,
+            misfit: bool = False) -> Uncertainty:
+    """Intervals and identifiability flags for estimates ``theta`` (physical units); with
+    ``misfit`` the data's part from :func:`misfit_covariance` in place of the noise variances."""
     k = theta.size
     sigma2, how = noise_variances(r, channel_of, k, stated_sd_scaled)
+    if misfit:
+        sigma2 = misfit_covariance(r, channel_of, k, stated_sd_scaled)
+        how = ("each channel's own residual variance and lag-1 autocorrelation (AR(1)), not less than its stated "
+               "noise: the goodness-of-fit test failed")
     cov_z, unresolved = covariance(J, sigma2, J_nuisance, sd_nuisance)
     if J_nuisance is not None and J_nuisance.size:
         how += f"; error of {J_nuisance.shape[1]} measured initial-state inputs propagated"

@@ -269,17 +269,21 @@ def test_misfit_names_the_channel_and_the_part_of_the_beat(noisy_d2):
     assert "Q_mi" in m.summary and m.interval_scale > 1
 
 
-def test_widened_intervals_scale_the_data_part(noisy_d2):
-    """Widening by s multiplies the data's part of each variance by s^2 and leaves the measured
-    inputs' part alone."""
+def test_misfit_intervals_leave_the_measured_inputs_part_alone(noisy_d2):
+    """Under misfit the data's part of each variance comes from the residuals (here the truth's
+    residuals times 2.5: white, so ~2.5^2 times the stated part) and the measured inputs' part
+    stays as it was."""
     pr, ic = B.build_problem(noisy_d2, PAPER)
     z = B.truth_point(noisy_d2, pr)
-    at = _jac(pr, ic)(z)
-    u1 = I.linearised(noisy_d2, pr, ic, z, at, 1.0)
-    u2 = I.linearised(noisy_d2, pr, ic, z, at, 2.5)
+    ys, r, J, J_ic = _jac(pr, ic)(z)
+    u1 = I.linearised(noisy_d2, pr, ic, z, (ys, r, J, J_ic))
+    u2 = I.linearised(noisy_d2, pr, ic, z, (ys, 2.5 * r, J, J_ic), misfit=True)
     assert np.any(u1.sd_inputs > 0)
-    np.testing.assert_allclose(u2.sd ** 2, 2.5 ** 2 * (u1.sd ** 2 - u1.sd_inputs ** 2) + u1.sd_inputs ** 2, rtol=1e-8)
-    assert "widened x 2.5" in u2.noise_model
+    np.testing.assert_allclose(u2.sd_inputs, u1.sd_inputs, rtol=1e-8)
+    data1, data2 = u1.sd ** 2 - u1.sd_inputs ** 2, u2.sd ** 2 - u2.sd_inputs ** 2
+    ok = data1 > 0
+    assert 2.0 ** 2 < np.median(data2[ok] / data1[ok]) < 3.2 ** 2
+    assert "autocorrelation" in u2.noise_model
 
 
 def test_release_only_unknowns_the_bound_holds_against_the_data(noisy_d2):

@@ -63,10 +63,11 @@ def test_the_studys_method_from_mid():
     assert _ape(res, "E_lv_s") < 1 and _ape(res, "E_lv_d") < 1
 
 
-def test_a_model_that_does_not_describe_the_data_is_reported_and_its_intervals_widened():
+def test_a_model_that_does_not_describe_the_data_is_reported_and_its_intervals_from_the_residuals():
     """A beat made with the ventricles' activation ending later than the fitted model holds it
     (T1_frac 0.33 against the fixed 0.3): the test fails, the report names a channel and a window,
-    the intervals are widened by sqrt(chi2 / dof), and the search after the failed test is bounded."""
+    the intervals come from the residuals' own variance and correlation (wider than the stated
+    noise's), and the search after the failed test is bounded."""
     case = load_case("healthy")
     case = case.model_copy(update={"parameters": {**case.parameters, "T1_frac": 0.33}})
     pat = synthesize(case, "D2", 0)
@@ -74,7 +75,7 @@ def test_a_model_that_does_not_describe_the_data_is_reported_and_its_intervals_w
     assert not res.goodness_of_fit.passed and not res.misfit.described
     s = res.misfit.interval_scale
     assert s == pytest.approx(np.sqrt(res.goodness_of_fit.chi_square / res.goodness_of_fit.dof))
-    assert "widened" in res.noise_model and res.misfit.channels[0].channel in res.misfit.summary
+    assert "autocorrelation" in res.noise_model and res.misfit.channels[0].channel in res.misfit.summary
     searches = [st for st in res.stages if st.name in ("release from a bound", "coordinate scan")]
     assert 1 <= len(searches) <= 3 and all(st.iterations <= 15 for st in searches)
 

@@ -118,3 +118,63 @@ def test_goodness_of_fit_against_the_closed_form_survival_function():
     # no degrees of freedom left, or no finite cost: no p-value, not passed
     for g in (U.goodness_of_fit(1.0, 20, 20), U.goodness_of_fit(float("inf"), 504, 20)):
         assert np.isnan(g["p_value"]) and not g["passed"]
+
+
+def _ar1(rng, n, rho, v):
+    """An AR(1) series of stationary variance v and lag-1 correlation rho."""
+    e = rng.normal(0.0, np.sqrt(v * (1 - rho ** 2)), n)
+    x = np.empty(n)
+    x[0] = rng.normal(0.0, np.sqrt(v))
+    for t in range(1, n):
+        x[t] = rho * x[t - 1] + e[t]
+    return x
+
+
+def test_misfit_covariance_recovers_each_channels_ar1_process():
+    """Two channels of AR(1) residuals (rho 0.8, variance 4; rho 0.3, variance 0.5 under a stated
+    variance 1): each block is v rho^|i-j| with v and rho read off that channel's residuals, the
+    stated noise a floor, and nothing between the channels."""
+    rng = np.random.default_rng(3)
+    n_c = 1500
+    r = np.concatenate([_ar1(rng, n_c, 0.8, 4.0), _ar1(rng, n_c, 0.3, 0.5)])
+    ch = np.repeat([0, 1], n_c)
+    S = U.misfit_covariance(r, ch, 3, np.array([1.0, 1.0]))
+    a, b = S[:n_c, :n_c], S[n_c:, n_c:]
+    assert a[0, 0] == pytest.approx(4.0, rel=0.2) and a[0, 1] / a[0, 0] == pytest.approx(0.8, abs=0.04)
+    np.testing.assert_allclose(a[0, 5], a[0, 0] * (a[0, 1] / a[0, 0]) ** 5, rtol=1e-12)
+    assert b[0, 0] == 1.0  # 0.5 measured, under the stated floor
+    assert b[0, 1] == pytest.approx(0.3, abs=0.06)
+    assert not np.any(S[:n_c, n_c:])
+
+
+def test_correlated_residuals_give_the_monte_carlo_spread_of_the_estimate():
+    """With residual covariance Sigma (n, n) the sandwich (J^T J)^-1 J^T Sigma J (J^T J)^-1 is the
+    covariance of the least-squares estimate: against 20,000 least-squares fits of correlated noise."""
+    rng = np.random.default_rng(4)
+    n, k = 120, 3
+    t = np.linspace(0.0, 1.0, n)  # smooth sensitivities, as a beat's are
+    J = np.column_stack([t, np.sin(2 * np.pi * t), np.cos(3 * np.pi * t)]) + 0.1 * rng.normal(size=(n, k))
+    lag = np.abs(np.subtract.outer(np.arange(n), np.arange(n)))
+    Sigma = 2.0 * 0.9 ** lag
+    cov, _ = U.covariance(J, Sigma)
+    E = rng.normal(size=(20_000, n)) @ np.linalg.cholesky(Sigma).T
+    Z = np.linalg.lstsq(J, E.T, rcond=None)[0].T
+    np.testing.assert_allclose(np.diag(cov), Z.var(axis=0), rtol=0.05)
+    # the independent-noise formula misses it: the correlation is what widens the interval
+    assert np.all(np.diag(U.covariance(J, np.full(n, 2.0))[0]) < 0.5 * Z.var(axis=0))
+
+
+def test_misfit_intervals_of_white_residuals_are_the_stated_ones_times_their_scale():
+    """Residuals that are white noise 2.5 times the stated SD: the misfit rule gives intervals 2.5
+    times the stated noise's (within the sampling error of the variance and the lag-1 estimate)."""
+    rng = np.random.default_rng(5)
+    n, k, sigma = 600, 3, 0.05
+    A = rng.normal(size=(n, k))
+    r = rng.normal(0.0, 2.5 * sigma, n)
+    ch = np.repeat([0, 1, 2], n // 3)
+    lower, upper = np.zeros(k), np.ones(k)
+    z = np.full(k, 0.5)
+    stated = U.analyse(list("abc"), z, lower, upper, z, A, r, ch, np.full(3, sigma))
+    mis = U.analyse(list("abc"), z, lower, upper, z, A, r, ch, np.full(3, sigma), misfit=True)
+    np.testing.assert_allclose(mis.sd / stated.sd, 2.5, rtol=0.15)
+    assert "autocorrelation" in mis.noise_model

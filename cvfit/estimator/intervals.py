@@ -2,9 +2,9 @@
 
 **Linearised intervals** from the final Jacobian (:func:`cvfit.uncertainty.analyse`). **Under
 misfit** (the goodness-of-fit test failed) the stated noise is not the error: the residuals' own
-scale ``s = sqrt(chi2 / dof)`` multiplies every channel's noise SD, as SciPy's ``curve_fit`` does
-without ``absolute_sigma``, so the data's part of every interval widens by ``s`` and the
-profile threshold becomes ``3.84 s^2``.
+variance and lag-1 autocorrelation per channel take its place
+(:func:`cvfit.uncertainty.misfit_covariance`), and the profile threshold becomes ``3.84 s^2``,
+``s = sqrt(chi2 / dof)``.
 """
 
 from __future__ import annotations
@@ -33,20 +33,15 @@ def residual_channels(patient: Patient, pr: Problem):
     return stated, np.concatenate([np.repeat(np.arange(d), counts), d + np.arange(m)])
 
 
-def linearised(patient: Patient, pr: Problem, ic: InitialState, z, at, scale: float = 1.0):
-    """:class:`cvfit.uncertainty.Uncertainty` at ``z`` from ``at`` = (outputs, r, J, J_ic), the
-    stated noise multiplied by ``scale``."""
+def linearised(patient: Patient, pr: Problem, ic: InitialState, z, at, misfit: bool = False):
+    """:class:`cvfit.uncertainty.Uncertainty` at ``z`` from ``at`` = (outputs, r, J, J_ic); with
+    ``misfit`` the data's part from the residuals themselves (module docstring)."""
     _, r, J, J_ic = at
     stated, channel_of = residual_channels(patient, pr)
-    if stated is not None:
-        stated = stated * scale
     lo, hi = np.asarray(pr.lower), np.asarray(pr.upper)
-    unc = uncertainty.analyse(list(pr.names), lo + z * (hi - lo), lo, hi, np.asarray(z), J, r, channel_of, stated,
-                              J_nuisance=J_ic, sd_nuisance=np.array([sd for _, sd in ic.errors]))
-    if scale != 1.0:
-        unc = unc._replace(noise_model=unc.noise_model + f"; widened x {scale:.3g} (the residuals' own scale, "
-                                                           "sqrt(chi2 / dof): the goodness-of-fit test failed)")
-    return unc
+    return uncertainty.analyse(list(pr.names), lo + z * (hi - lo), lo, hi, np.asarray(z), J, np.asarray(r), channel_of,
+                               stated, J_nuisance=J_ic, sd_nuisance=np.array([sd for _, sd in ic.errors]),
+                               misfit=misfit)
 
 
 def misfit(patient: Patient, pr: Problem, r, gof, scale: float) -> Misfit:
@@ -76,7 +71,7 @@ def misfit(patient: Patient, pr: Problem, r, gof, scale: float) -> Misfit:
         summary = (f"the model does not describe these data (chi-square {gof['chi_square']:.4g} on {gof['dof']} degrees "
                    f"of freedom, p = {gof['p_value']:.2g}): {worst.channel} carries {100 * worst.cost_share:.0f} % of "
                    f"the cost, RMS {worst.rms:.2g} noise SDs, worst at t = {worst.worst_window_s[0]:.2f}-"
-                   f"{worst.worst_window_s[1]:.2f} s; intervals widened x {scale:.3g}")
+                   f"{worst.worst_window_s[1]:.2f} s; intervals from the residuals' own variance and correlation")
         described = False
     return Misfit(described=described, summary=summary, interval_scale=scale, channels=rows)
 

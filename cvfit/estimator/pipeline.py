@@ -75,10 +75,11 @@ def estimate(patient: Patient, config: EstimateConfig = EstimateConfig()) -> Est
             gof = _gof(f)
             if gof["passed"]:
                 break
-    # intervals from the final Jacobian, widened by the residuals' scale under misfit
+    # intervals from the final Jacobian; under misfit from the residuals' own variance and correlation
     t = time.perf_counter()
-    scale = 1.0 if gof is None or gof["passed"] else float(np.sqrt(gof["chi_square"] / max(gof["dof"], 1)))
-    unc = intervals.linearised(patient, pr, ic, f.z, f.at, scale)
+    missed = gof is not None and not gof["passed"]
+    scale = float(np.sqrt(gof["chi_square"] / max(gof["dof"], 1))) if missed else 1.0
+    unc = intervals.linearised(patient, pr, ic, f.z, f.at, missed)
     f.stages.append(Stage("linearised intervals", 0, 0, 0.0, time.perf_counter() - t, f.cost, f.cost, True, ""))
     prof = {}
     which = intervals.pick(config.profile, unc, pr.names)
@@ -86,7 +87,7 @@ def estimate(patient: Patient, config: EstimateConfig = EstimateConfig()) -> Est
         t, s0, c0 = time.perf_counter(), f.jac.solves, f.cost
         prof = intervals.profiles(f, unc, which, scale)
         if f.cost < c0:  # a lower minimum was adopted: intervals again, from there
-            unc = intervals.linearised(patient, pr, ic, f.z, f.at, scale)
+            unc = intervals.linearised(patient, pr, ic, f.z, f.at, missed)
             prof = {}
         f.stages.append(Stage("profile likelihood", 0, f.jac.solves - s0, 0.0, time.perf_counter() - t, c0, f.cost,
                               bool(prof), "", f"{len(prof)} unknowns profiled"))

@@ -76,7 +76,7 @@ class Misfit(_Out):
 
     described: bool
     summary: str
-    interval_scale: float  # factor the intervals were widened by: sqrt(chi2 / dof) when the test failed, else 1
+    interval_scale: float  # the residuals' RMS in noise SDs, sqrt(chi2 / dof), when the test failed, else 1
     channels: list[ChannelMisfit]
 
 
