@@ -14,15 +14,13 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .methods import FTOL, Jacobian, Run, levenberg_marquardt, study_method
+from .methods import Jacobian, Run, levenberg_marquardt, study_method
 from .problem import Problem, range_weighted
 
 
-#: Levenberg-Marquardt iterations of the range-weighted first pass, and the gain (units of
-#: chi-square) below which it stops: it only has to reach the basin the noise-weighted pass
-#: refines (docs/model.md "two passes").
+#: Levenberg-Marquardt iterations of the range-weighted first pass: it only has to reach the basin
+#: the noise-weighted pass refines (docs/model.md "two passes").
 FIRST_PASS_ITERATIONS = 30
-FIRST_PASS_FTOL = 3.0
 
 
 class Stage(NamedTuple):
@@ -59,24 +57,24 @@ class Fitter:
 
     # ---- the method's stages -------------------------------------------------------------------
 
-    def _last_stage(self, pr: Problem, z0, at=None, max_iterations=None, ftol=FTOL) -> tuple[list[Run], tuple | None]:
+    def _last_stage(self, pr: Problem, z0, at=None, max_iterations=None) -> tuple[list[Run], tuple | None]:
         """The method's last stage on ``pr`` from ``z0``: Levenberg-Marquardt for lm and adam-lbfgs
         (its polish), Adam for adam / fd-adam. Returns (runs, the Jacobian's value at the end)."""
         jac = self.jac if pr is self.pr else self.jac.with_problem(pr)
         if self.method in ("lm", "adam-lbfgs"):
             run, end = levenberg_marquardt(jac, z0, min(max_iterations or self.max_iterations, self.max_iterations),
-                                           ftol=ftol, at=at)
+                                           at=at)
             return [run], end
         runs = study_method(self.method, pr, z0, refine=True)
         return runs, jac(runs[-1].z)
 
-    def _whole(self, pr: Problem, z0, max_iterations=None, ftol=FTOL) -> tuple[list[Run], tuple | None]:
+    def _whole(self, pr: Problem, z0, max_iterations=None) -> tuple[list[Run], tuple | None]:
         """The whole method on ``pr`` from ``z0``."""
         runs = [] if self.method == "lm" else study_method(self.method, pr, z0, refine=False)
         if self.method in ("adam", "fd-adam"):
             jac = self.jac if pr is self.pr else self.jac.with_problem(pr)
             return runs, jac(runs[-1].z)
-        more, end = self._last_stage(pr, runs[-1].z if runs else z0, max_iterations=max_iterations, ftol=ftol)
+        more, end = self._last_stage(pr, runs[-1].z if runs else z0, max_iterations=max_iterations)
         return runs + more, end
 
     def fit_from(self, z0, label: str = "fit") -> tuple[np.ndarray, float, tuple | None, list[Stage], list[float]]:
@@ -84,7 +82,7 @@ class Fitter:
         stages, hist = [], []
         runs = []
         if self.pr.weights == "noise":
-            first, _ = self._whole(range_weighted(self.pr), z0, FIRST_PASS_ITERATIONS, FIRST_PASS_FTOL)
+            first, _ = self._whole(range_weighted(self.pr), z0, FIRST_PASS_ITERATIONS)
             runs += [(r, " (range weights)") for r in first]
             last, end = self._last_stage(self.pr, first[-1].z)
             runs += [(r, " (noise weights)") for r in last]
