@@ -1,5 +1,6 @@
 """Model-form error: data the fitted model cannot reproduce, fitted with the study's cosine
-activation (``--activation cosine``) and with the default (``auto``).
+activation (``--activation cosine``, the default) and with ``auto`` (the flexible activation where
+the chi-square test fails and it lowers the BIC).
 
 Generators, each a model the fit does not have (or, marked *, one inside the flexible family):
 
@@ -87,6 +88,7 @@ def one(p, activation: str) -> dict:
         r, tv = res.row(n), p.truth.parameters[n]
         row[f"{n}_ape"] = 100 * abs(r.estimate / tv - 1)
         row[f"{n}_covered"] = bool(r.ci95[0] <= tv <= r.ci95[1])
+        row[n] = dict(truth=tv, estimate=r.estimate, ci95=list(r.ci95))
     g = res.goodness_of_fit
     row.update(chi2_per_dof=g.chi_square / g.dof, activation=res.activation.split(":")[0], fit_s=res.timing.total_s)
     return row
