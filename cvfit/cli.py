@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import re
 import sys
+import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Optional
 
@@ -511,12 +512,29 @@ def estimate(
                               max_iterations=max_iterations)
         if several:
             return run_batch(list(patients), cfg, out, scheduler, workers, keep_going, quiet)
+        _import_ahead(plot is not None)
         result = fit(load_patient(patients[0]), cfg).model_copy(update={"provenance": provenance()})
         from .report import plot_estimate, print_estimate
 
         emit(result, out, plot, quiet, plot_estimate, print_estimate)
 
     _run(work)
+
+
+def _import_ahead(plot: bool) -> None:
+    """Import what the end of an estimate needs (SciPy's chi-square, matplotlib for ``--plot``) on
+    a second thread while the fit runs on the first: XLA releases the GIL, so the second core does it."""
+
+    def work():
+        try:
+            import scipy.special  # noqa: F401
+            if plot:
+                import matplotlib.backends.backend_agg  # noqa: F401
+                import matplotlib.figure  # noqa: F401
+        except Exception:  # the main thread's own import reports it
+            pass
+
+    threading.Thread(target=work, name="cvfit-import-ahead", daemon=True).start()
 
 
 def _pairs(values: list[str] | None, flag: str) -> dict[str, str]:

@@ -26,7 +26,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import optimistix as optx
 
 from .. import registry as reg
@@ -237,6 +236,8 @@ def levenberg_marquardt(jac: Jacobian, z0, max_iterations: int, ftol: float = FT
 
 
 def _adam(pr: Problem, z0, iters: int, grad_fn, tag: str, early_stop: bool, name: str = "Adam") -> Run:
+    import optax  # the study's methods only: 0.1 s of every other estimate's start
+
     opt = optax.adam(ADAM_LR)
 
     def step(z, state, pr):
