@@ -250,7 +250,7 @@ def test_ctrl_c_in_process_is_exit_130_not_the_end_of_the_caller(tmp_path, d2, m
     assert not out.exists()
 
 
-def _kill_run(tmp_path, d2, sig, several: bool, delay: float):
+def _kill_run(tmp_path, d2, sig, several: bool, delay: float, extra: tuple = ()):
     import os
     import signal
     import time
@@ -265,7 +265,7 @@ def _kill_run(tmp_path, d2, sig, several: bool, delay: float):
     out = tmp_path / "out"
     out.mkdir()
     target = str(out) if several else str(out / "r.json")
-    p = subprocess.Popen([sys.executable, "-m", "cvfit", "estimate", *files, "-o", target, "-q"],
+    p = subprocess.Popen([sys.executable, "-m", "cvfit", "estimate", *files, "-o", target, "-q", *extra],
                          stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     time.sleep(delay)
     t = time.perf_counter()
@@ -306,9 +306,11 @@ def _kill_run(tmp_path, d2, sig, several: bool, delay: float):
 def test_a_killed_run_leaves_only_complete_files(tmp_path, d2, sig_name, several, delay):
     import signal
 
-    rc, waited = _kill_run(tmp_path, d2, getattr(signal, sig_name), several, delay)
+    # profiles of every unknown keep the work going well past the moment (a plain warm fit can end
+    # before 6 s), so the signal lands inside it
+    rc, waited = _kill_run(tmp_path, d2, getattr(signal, sig_name), several, delay, ("--profile", "all"))
     print(f"{sig_name} after {delay} s: exit {rc} {waited:.2f} s later")
-    assert rc != 0  # the moments are inside the fit: the run was cut short
+    assert rc != 0  # the moments are inside the work: the run was cut short
 
 
 @pytest.mark.slow
