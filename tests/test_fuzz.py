@@ -32,7 +32,10 @@ _CASE = json.loads(bundled_cases()["healthy"])
 NASTY = st.lists(st.sampled_from(list("[]/\\bold red x:.'\"\x00\x07\x1b\n\té€") + ["[/]", "[bold]", "[/x]"]),
                  max_size=8).map("".join)
 #: Values of the wrong type or out of any range; the RAW ones are written into the text itself.
-ODD = st.one_of(st.sampled_from(["1.0", "", True, False, None, [], {}, [1.0], {"a": 1}]), NASTY)
+#: A fresh copy each draw: a shared [] or {} mutated by one example changed what the next drew
+#: (Hypothesis: FlakyStrategyDefinition in the long fuzz).
+ODD = st.one_of(st.sampled_from(["1.0", "", True, False, None, [], {}, [1.0], {"a": 1}]).map(
+    lambda v: json.loads(json.dumps(v))), NASTY)
 NUMBERS = st.sampled_from([0, -1, 1e-300, -1e-300, 1e300, -1e308, 1e308, 10**30, 2.5, 0.5, 0.999, 5000.0, -0.0])
 #: auto (noise weights: the guards run, ~5 s a valid file) or range (the fit alone, ~0.7 s).
 WEIGHTS = st.sampled_from(["auto", "range"])
