@@ -137,11 +137,12 @@ def analyse(names, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, z: n
     """Intervals and identifiability flags for estimates ``theta`` (physical units); with
     ``misfit`` the data's part from :func:`misfit_covariance` in place of the noise variances."""
     k = theta.size
-    sigma2, how = noise_variances(r, channel_of, k, stated_sd_scaled)
     if misfit:
         sigma2 = misfit_covariance(r, channel_of, k, stated_sd_scaled)
         how = ("each channel's own residual variance and lag-1 autocorrelation (AR(1)), not less than its stated "
                "noise: the goodness-of-fit test failed")
+    else:
+        sigma2, how = noise_variances(r, channel_of, k, stated_sd_scaled)
     cov_z, unresolved = covariance(J, sigma2, J_nuisance, sd_nuisance)
     if J_nuisance is not None and J_nuisance.size:
         how += f"; error of {J_nuisance.shape[1]} measured initial-state inputs propagated"
